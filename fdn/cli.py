@@ -1,0 +1,53 @@
+"""The ``fdn`` command. Each subcommand lives in its own module, imported only
+when it runs (so ``fdn --help`` is fast and ``fdn predict`` needs no renderer)."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from fdn.errors import UserError
+
+# name -> (module with main(argv, prog) -> int, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "demo": ("synth.demo", "the main job: render a small synthetic set, train, evaluate, report"),
+    "camera": ("fdn.camera_info", "inspect a WoodScape calibration: field of view, isolines picture"),
+    "synth": ("synth.cli", "render synthetic fisheye sequences and datasets (Mitsuba 3)"),
+    "train": ("fdn.train", "train FisheyeDistanceNet (self-supervised, scale-aware)"),
+    "eval": ("fdn.evaluate", "evaluate a checkpoint against ground-truth distance"),
+    "predict": ("fdn.predict", "run a checkpoint on images, folders or videos"),
+}
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="fdn",
+        description="FisheyeDistanceNet: self-supervised scale-aware distance estimation on fisheye "
+        "cameras, with a rendered ground-truth harness. Run `fdn COMMAND --help` for a command's options.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for name, (_, help_text) in COMMANDS.items():
+        sub.add_parser(name, help=help_text, add_help=False)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] not in COMMANDS:
+        _parser().parse_args(argv)  # prints help or a usage error and exits
+        return 2
+    command, rest = argv[0], argv[1:]
+    module = importlib.import_module(COMMANDS[command][0])
+    try:
+        return int(module.main(rest, prog=f"fdn {command}") or 0)
+    except UserError as err:
+        print(f"fdn {command}: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"fdn {command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,147 @@
+"""Differentiable view synthesis on any camera model (paper Eqs. 6-7 and 12).
+
+The chain for every target pixel p_t: unproject with its distance (Eq. 6),
+transform with T_source_target (the paper's T_{t->t'}), project into the source
+(Eq. 7), sample the source bilinearly (grid_sample, align_corners=True, which
+matches the integer-centre pixel convention with x_norm = 2 u / (W - 1) - 1).
+
+``camera`` is one camera for the whole batch or a sequence of B cameras (mixed
+batches, e.g. front and rear views); per-sample cameras loop over the batch, each
+sample vectorised.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence, Union
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from fdn.camera import CameraModel
+
+__all__ = ["backproject", "project_points", "uv_to_grid", "inverse_warp", "warp_distance", "transform_map"]
+
+Cameras = Union[CameraModel, Sequence[CameraModel]]
+
+
+def _per_sample(camera: Cameras, batch: int) -> list[CameraModel] | None:
+    if isinstance(camera, CameraModel):
+        return None
+    cameras = list(camera)
+    if len(cameras) != batch:
+        raise ValueError(f"got {len(cameras)} cameras for a batch of {batch}")
+    return cameras
+
+
+def _check_map(name: str, x: Tensor, camera: CameraModel) -> None:
+    if x.dim() != 4:
+        raise ValueError(f"{name} must be [B, C, H, W], got shape {tuple(x.shape)}")
+    if x.shape[-2:] != (camera.height, camera.width):
+        raise ValueError(
+            f"{name} is {x.shape[-1]}x{x.shape[-2]} but the camera is {camera.width}x{camera.height}"
+        )
+
+
+def _rays_chw(camera: CameraModel, like: Tensor) -> tuple[Tensor, Tensor]:
+    directions, valid = camera.pixel_rays(like.device, like.dtype)
+    return directions.permute(2, 0, 1), valid
+
+
+def backproject(distance: Tensor, camera: Cameras) -> Tensor:
+    """Eq. (6): P_t = Pi^-1(p_t, D_t). distance [B,1,H,W] -> camera points [B,3,H,W]."""
+    cameras = _per_sample(camera, distance.shape[0])
+    if cameras is None:
+        _check_map("distance", distance, camera)  # type: ignore[arg-type]
+        rays, _ = _rays_chw(camera, distance)  # type: ignore[arg-type]
+        return rays.unsqueeze(0) * distance
+    rays = []
+    for cam in cameras:
+        _check_map("distance", distance, cam)
+        rays.append(_rays_chw(cam, distance)[0])
+    return torch.stack(rays) * distance
+
+
+def _target_valid(camera: Cameras, like: Tensor) -> Tensor:
+    cameras = _per_sample(camera, like.shape[0])
+    if cameras is None:
+        return camera.pixel_rays(like.device, like.dtype)[1].expand(like.shape[0], 1, -1, -1)  # type: ignore[union-attr]
+    return torch.stack([cam.pixel_rays(like.device, like.dtype)[1] for cam in cameras]).unsqueeze(1)
+
+
+def transform_map(T: Tensor, points: Tensor) -> Tensor:
+    """Rigid transforms T [B,4,4] applied to point maps [B,3,H,W] -> [B,3,H,W]."""
+    b, _, h, w = points.shape
+    flat = points.reshape(b, 3, h * w)
+    T = T.to(points.dtype)
+    return (T[:, :3, :3] @ flat + T[:, :3, 3:4]).reshape(b, 3, h, w)
+
+
+def project_points(points: Tensor, camera: Cameras) -> tuple[Tensor, Tensor]:
+    """Camera points [B,3,H,W] -> uv [B,H,W,2] and valid [B,1,H,W] (in image and FOV)."""
+    cameras = _per_sample(camera, points.shape[0])
+    xyz = points.permute(0, 2, 3, 1)
+    if cameras is None:
+        uv, valid = camera.project(xyz)  # type: ignore[union-attr]
+    else:
+        pairs = [cam.project(xyz[i]) for i, cam in enumerate(cameras)]
+        uv = torch.stack([p[0] for p in pairs])
+        valid = torch.stack([p[1] for p in pairs])
+    return uv, valid.unsqueeze(1)
+
+
+def uv_to_grid(uv: Tensor, valid: Tensor, width: int, height: int) -> Tensor:
+    """Pixel coordinates [B,H,W,2] -> grid_sample grid (align_corners=True).
+
+    Invalid samples are sent far outside [-1, 1] so that zero padding returns 0 and
+    no NaN or inf from a degenerate projection reaches grid_sample.
+    """
+    scale = uv.new_tensor([2.0 / max(width - 1, 1), 2.0 / max(height - 1, 1)])
+    grid = uv * scale - 1.0
+    return torch.where(valid.squeeze(1).unsqueeze(-1), grid, torch.full_like(grid, -3.0))
+
+
+def _sample_grid(source: Tensor, distance: Tensor, T_source_target: Tensor, camera: Cameras):
+    """Shared chain: grid into the source, ego mask, and the transformed points."""
+    if T_source_target.shape != (distance.shape[0], 4, 4):
+        raise ValueError(f"T_source_target must be [B,4,4], got {tuple(T_source_target.shape)}")
+    points_target = backproject(distance, camera)
+    points_source = transform_map(T_source_target, points_target)
+    uv, valid = project_points(points_source, camera)
+    valid = valid & _target_valid(camera, distance) & (distance > 0)
+    grid = uv_to_grid(uv, valid, source.shape[-1], source.shape[-2])
+    return grid, valid, points_source
+
+
+def inverse_warp(
+    source: Tensor, distance: Tensor, T_source_target: Tensor, camera: Cameras
+) -> tuple[Tensor, Tensor]:
+    """Reconstruct the target from a source frame: the paper's I^_{t'->t} (Eq. 7).
+
+    source [B,C,H,W], distance of the target pixels [B,1,H,W] (metres),
+    T_source_target [B,4,4] (maps target-camera points into the source camera)
+    -> warped [B,C,H,W] and valid [B,1,H,W] bool: the ego mask M_{t->t'}, true where
+    the target pixel is in the field of view, its point projects inside the source
+    image and within the source's field of view.
+    """
+    grid, valid, _ = _sample_grid(source, distance, T_source_target, camera)
+    warped = F.grid_sample(source, grid.to(source.dtype), mode="bilinear", padding_mode="zeros", align_corners=True)
+    return warped, valid
+
+
+def warp_distance(
+    source_distance: Tensor, distance: Tensor, T_source_target: Tensor, camera: Cameras
+) -> tuple[Tensor, Tensor, Tensor]:
+    """The two distances the cross-sequence consistency loss compares (Eq. 12).
+
+    Returns (sampled, transformed, valid), each [B,1,H,W]:
+    sampled = D^_{t->t'}(p_t), the source distance map sampled bilinearly at p^_{t'};
+    transformed = D_{t->t'}(p_t) = ||T_{t->t'} P_t||, the distance of the target's
+    point seen from the source camera; valid = the ego mask M_{t->t'}.
+    """
+    grid, valid, points_source = _sample_grid(source_distance, distance, T_source_target, camera)
+    sampled = F.grid_sample(
+        source_distance, grid.to(source_distance.dtype), mode="bilinear", padding_mode="zeros", align_corners=True
+    )
+    transformed = torch.linalg.vector_norm(points_source, dim=1, keepdim=True)
+    return sampled, transformed, valid
