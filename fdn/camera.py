@@ -170,10 +170,10 @@ class FisheyeCamera(CameraModel):
     Unprojection inverts rho with a lookup table over [0, theta_limit] refined by
     Newton steps; its gradient is the implicit one, d theta / d rho = 1 / rho'(theta).
 
-    Validity: theta_limit is where rho stops increasing (first root of rho'), at
-    most pi; a calibration whose rho turns over inside the image is rejected.
-    theta_max, the largest incidence angle the image sees, bounds valid points
-    and pixels.
+    Validity: theta_max (= theta_limit) is where rho stops increasing (the first
+    root of rho'), at most pi; a calibration whose rho turns over inside the image
+    is rejected. theta_image is the largest incidence angle the image sees (its
+    farthest corner).
     """
 
     def __init__(
@@ -246,7 +246,10 @@ class FisheyeCamera(CameraModel):
                 f"image: rho(theta) peaks at {self.rho_limit:.1f} px (theta = "
                 f"{math.degrees(self.theta_limit):.1f} deg) but the image reaches {self.image_radius:.1f} px"
             )
-        self.theta_max = float(min(self.theta_limit, self.theta_from_rho_numpy(min(self.image_radius, self.rho_limit))))
+        # Valid incidence angles: the whole monotonic range. The image itself may show
+        # less (theta_image); projection checks the image bounds separately.
+        self.theta_max = float(self.theta_limit)
+        self.theta_image = float(self.theta_from_rho_numpy(min(self.image_radius, self.rho_limit)))
         self._torch_lut: dict[tuple[str, torch.dtype], tuple[Tensor, Tensor]] = {}
 
     # -- loading -------------------------------------------------------------
@@ -395,12 +398,24 @@ class FisheyeCamera(CameraModel):
         return self.k1 + theta * (2 * self.k2 + theta * (3 * self.k3 + theta * 4 * self.k4))
 
     def _monotonic_limit(self) -> float:
-        """Smallest theta in (0, pi] where rho'(theta) = 0, or pi if rho increases throughout."""
-        # rho' is a cubic: its real roots in (0, pi] bound the monotonic range.
-        roots = np.roots([4 * self.k4, 3 * self.k3, 2 * self.k2, self.k1])
-        real = roots[np.abs(roots.imag) < 1e-9].real
-        real = real[(real > 0) & (real <= math.pi)]
-        return float(real.min()) if real.size else math.pi
+        """Smallest theta in (0, pi] where rho'(theta) = 0, or pi if rho increases throughout.
+
+        A dense scan of rho' then bisection: robust where np.roots is not (vanishing or
+        denormal leading coefficients).
+        """
+        grid = np.linspace(0.0, math.pi, 65537)
+        slope = self._drho_numpy(grid)
+        bad = np.nonzero(slope <= 0)[0]
+        if bad.size == 0:
+            return math.pi
+        lo, hi = grid[bad[0] - 1], grid[bad[0]]  # slope(lo) > 0 >= slope(hi); k1 > 0 so bad[0] >= 1
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            if self._drho_numpy(mid) > 0:
+                lo = mid
+            else:
+                hi = mid
+        return float(lo)
 
     def theta_from_rho_numpy(self, rho: np.ndarray | float) -> np.ndarray:
         """Inverse of Eq. (3) on the monotonic range, float64: lookup table + Newton.
@@ -510,7 +525,7 @@ class FisheyeCamera(CameraModel):
         return {
             "horizontal": angle(left) + angle(right),
             "vertical": angle(top) + angle(bottom),
-            "diagonal": 2 * math.degrees(self.theta_max),
+            "diagonal": 2 * math.degrees(self.theta_image),
         }
 
     # -- exact image transforms -----------------------------------------------
@@ -550,7 +565,7 @@ class FisheyeCamera(CameraModel):
         return (
             f"FisheyeCamera({self.name or 'unnamed'} {self.width}x{self.height}, k=({self.k1:.4g}, "
             f"{self.k2:.4g}, {self.k3:.4g}, {self.k4:.4g}), cx={self.cx:.3f}, cy={self.cy:.3f}, "
-            f"aspect={self.aspect_ratio:.6g}, theta_max={math.degrees(self.theta_max):.1f} deg)"
+            f"aspect={self.aspect_ratio:.6g}, theta_image={math.degrees(self.theta_image):.1f} deg)"
         )
 
     def __eq__(self, other: object) -> bool:

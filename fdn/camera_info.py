@@ -33,8 +33,8 @@ def describe(camera: FisheyeCamera) -> dict[str, float]:
         "fov_horizontal_deg": fov["horizontal"],
         "fov_vertical_deg": fov["vertical"],
         "fov_diagonal_deg": fov["diagonal"],
+        "theta_image_deg": math.degrees(camera.theta_image),
         "theta_max_deg": math.degrees(camera.theta_max),
-        "theta_limit_deg": math.degrees(camera.theta_limit),
         "image_circle_90deg_radius_px": rho_90,
         "model_circle_radius_px": camera.rho_limit,
         "image_corner_radius_px": camera.image_radius,
@@ -114,10 +114,10 @@ def main(argv: list[str], prog: str = "fdn camera") -> int:
     info = describe(camera)
     print(f"camera {camera.name or '?'} from {calib}: {camera.width}x{camera.height}")
     print(f"  field of view: horizontal {info['fov_horizontal_deg']:.1f} deg, vertical {info['fov_vertical_deg']:.1f} deg, "
-          f"diagonal {info['fov_diagonal_deg']:.1f} deg (theta_max {info['theta_max_deg']:.1f} deg)")  # fmt: skip
+          f"diagonal {info['fov_diagonal_deg']:.1f} deg (corner at {info['theta_image_deg']:.1f} deg)")  # fmt: skip
     print(f"  image circle: theta = 90 deg at radius {info['image_circle_90deg_radius_px']:.1f} px; "
           f"image corners at {info['image_corner_radius_px']:.1f} px; rho monotonic up to "
-          f"{info['theta_limit_deg']:.1f} deg ({info['model_circle_radius_px']:.1f} px)")  # fmt: skip
+          f"{info['theta_max_deg']:.1f} deg ({info['model_circle_radius_px']:.1f} px)")  # fmt: skip
     print(f"  {100 * info['fraction_pixels_beyond_90deg']:.1f}% of the pixels see beyond 90 deg")
     write_png(args.out, draw_theta_isolines(rgb, camera, args.step))
     print(f"  wrote {args.out}")
