@@ -1,0 +1,1 @@
+"""Regression benchmarks; each module writes benchmarks/results/<name>.json."""

@@ -1,0 +1,174 @@
+"""Benchmark of fdn.nn on CPU: DistanceNet forward+backward, deformable vs plain,
+and deform_conv2d vs F.conv2d on typical layers.
+
+Run: .venv/bin/python -m benchmarks.bench_nn [--repeats N] [--threads T] [--out PATH]
+Writes benchmarks/results/nn.json atomically:
+{"commit", "machine", "torch", "results": {...}} with median seconds per call.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+from typing import Callable
+
+import torch
+import torch.nn.functional as F
+
+from fdn.nn import DistanceNet, deform_conv2d
+
+RESULTS = Path(__file__).resolve().parent / "results" / "nn.json"
+
+
+def _commit() -> str:
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent,
+                             capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return "uncommitted"
+    commit = out.stdout.strip()
+    return commit if out.returncode == 0 and len(commit) == 40 else "uncommitted"
+
+
+def _machine() -> dict:
+    cpu = platform.processor() or ""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as handle:
+            for line in handle:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    info = {"platform": platform.platform(), "cpu": cpu, "cores": os.cpu_count(),
+            "torch_threads": torch.get_num_threads(), "python": platform.python_version()}
+    try:
+        info["loadavg_at_start"] = os.getloadavg()[0]
+    except OSError:
+        pass
+    return info
+
+
+def _median_time(fn: Callable[[], None], repeats: int, warmup: int = 1) -> dict:
+    for _ in range(warmup):
+        fn()
+    times, cpu_times = [], []
+    for _ in range(repeats):
+        start, cpu_start = time.perf_counter(), time.process_time()
+        fn()
+        times.append(time.perf_counter() - start)
+        cpu_times.append(time.process_time() - cpu_start)
+    # Wall time is what a user waits; process CPU time (all threads) is far
+    # less sensitive to other jobs sharing this 2-core box, so ratios use it too.
+    return {"median_s": statistics.median(times), "min_s": min(times),
+            "median_cpu_s": statistics.median(cpu_times), "repeats": repeats}
+
+
+def bench_distancenet(height: int, width: int, batch: int, repeats: int) -> dict:
+    """Median forward+backward of DistanceNet (ResNet18, group norm, pixel shuffle)."""
+    out = {}
+    image = torch.rand(batch, 3, height, width)
+    for deformable in (True, False):
+        torch.manual_seed(0)
+        net = DistanceNet(18, deformable=deformable)
+
+        def step() -> None:
+            net.zero_grad(set_to_none=True)
+            loss = sum(o.mean() for o in net(image).values())
+            loss.backward()
+
+        out["deformable" if deformable else "plain"] = _median_time(step, repeats)
+    out["overhead_ratio"] = out["deformable"]["median_s"] / out["plain"]["median_s"]
+    out["overhead_ratio_cpu"] = out["deformable"]["median_cpu_s"] / out["plain"]["median_cpu_s"]
+    return out
+
+
+def bench_layer(name: str, batch: int, in_ch: int, out_ch: int, height: int, width: int, repeats: int) -> dict:
+    """deform_conv2d (random offsets, mask) vs F.conv2d, 3x3, padding 1: forward and forward+backward."""
+    gen = torch.Generator().manual_seed(0)
+    x = torch.randn(batch, in_ch, height, width, generator=gen, requires_grad=True)
+    w = (0.05 * torch.randn(out_ch, in_ch, 3, 3, generator=gen)).requires_grad_(True)
+    offset = torch.randn(batch, 18, height, width, generator=gen, requires_grad=True)
+    mask = torch.rand(batch, 9, height, width, generator=gen, requires_grad=True)
+    result: dict = {"shape": f"B{batch} {in_ch}->{out_ch} {height}x{width}"}
+
+    def deform_fwd() -> None:
+        with torch.no_grad():
+            deform_conv2d(x, offset, w, padding=1, mask=mask)
+
+    def conv_fwd() -> None:
+        with torch.no_grad():
+            F.conv2d(x, w, padding=1)
+
+    def deform_fb() -> None:
+        deform_conv2d(x, offset, w, padding=1, mask=mask).sum().backward()
+
+    def conv_fb() -> None:
+        F.conv2d(x, w, padding=1).sum().backward()
+
+    for key, fn in (("deform_forward", deform_fwd), ("conv_forward", conv_fwd),
+                    ("deform_forward_backward", deform_fb), ("conv_forward_backward", conv_fb)):
+        result[key] = _median_time(fn, repeats)
+    result["forward_ratio"] = result["deform_forward"]["median_s"] / result["conv_forward"]["median_s"]
+    result["forward_backward_ratio"] = (result["deform_forward_backward"]["median_s"]
+                                        / result["conv_forward_backward"]["median_s"])
+    result["forward_ratio_cpu"] = result["deform_forward"]["median_cpu_s"] / result["conv_forward"]["median_cpu_s"]
+    result["forward_backward_ratio_cpu"] = (result["deform_forward_backward"]["median_cpu_s"]
+                                            / result["conv_forward_backward"]["median_cpu_s"])
+    return result
+
+
+def _write_atomic(path: Path, payload: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as handle:
+            json.dump(payload, handle, indent=2)
+            handle.write("\n")
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def main(argv: list[str] | None = None, prog: str = "bench_nn") -> int:
+    parser = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=3, help="timed runs per case (median reported)")
+    parser.add_argument("--out", type=Path, default=RESULTS, help="output JSON path")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch intra-op threads (default 1: stable medians on a shared box; 0: torch default)")
+    args = parser.parse_args(argv)
+    if args.repeats < 1:
+        parser.error("--repeats must be >= 1")
+    if args.threads > 0:
+        torch.set_num_threads(args.threads)
+    started = time.perf_counter()
+    machine = _machine()
+    results: dict = {}
+    for width, height in ((256, 128), (512, 256)):
+        key = f"distancenet_fwd_bwd_{width}x{height}_b2"
+        results[key] = bench_distancenet(height, width, batch=2, repeats=args.repeats)
+        print(key, json.dumps({k: (v["median_s"] if isinstance(v, dict) else v) for k, v in results[key].items()}),
+              flush=True)
+    # Typical layers at 512x256 input: encoder layer2 (stride 8) and the full-resolution decoder block.
+    for name, spec in (("layer_encoder_128ch_64x32", (2, 128, 128, 32, 64)),
+                       ("layer_decoder_16ch_256x512", (2, 16, 16, 256, 512))):
+        results[name] = bench_layer(name, *spec, repeats=args.repeats)
+        print(name, json.dumps({k: v for k, v in results[name].items() if "ratio" in k}), flush=True)
+    payload = {"commit": _commit(), "machine": machine, "torch": torch.__version__,
+               "results": results, "total_wall_s": time.perf_counter() - started}
+    _write_atomic(args.out, payload)
+    print(f"wrote {args.out} in {payload['total_wall_s']:.1f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

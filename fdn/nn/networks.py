@@ -1,0 +1,167 @@
+"""DistanceNet and PoseNet (paper, "Network Details" / "Implementation Details").
+
+* `sigmoid_to_distance`: fisheye output, D = a*sigma + b spanning
+  [min_distance, max_distance] (linear in sigma).
+* `sigmoid_to_depth`: pinhole output, D = 1 / (a*sigma + b) with
+  a*sigma + b spanning [1/max_depth, 1/min_depth] (monodepth2's disp_to_depth).
+* `DistanceNet`: ResNet encoder + DistanceDecoder; forward(image) gives
+  distance (or depth) per scale, `forward_sigmoid` the raw sigmoids.
+* `PoseNet`: ResNet encoder on the 6-channel (target, source) pair and a
+  monodepth2 pose decoder (squeeze 1x1, two 3x3 convs, 1x1 to 6, spatial
+  mean, x0.01) predicting Euler angles and translation of T_source_target.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from .decoder import DistanceDecoder
+from .deform import DeformConv2d
+from .resnet import ResNetEncoder
+
+__all__ = ["sigmoid_to_distance", "sigmoid_to_depth", "DistanceNet", "PoseNet", "PoseDecoder"]
+
+_WHERE = "fdn/nn/networks.py"
+
+
+def _check_range(low: float, high: float, low_name: str, high_name: str, where: str) -> None:
+    if not (low > 0.0 and high > low):
+        raise ValueError(f"{_WHERE}: {where}: need 0 < '{low_name}' < '{high_name}', got {low} and {high}")
+
+
+def sigmoid_to_distance(sigma: Tensor, min_distance: float = 0.1, max_distance: float = 100.0) -> Tensor:
+    """Fisheye distance D = a*sigma + b, a = max - min, b = min (paper, Implementation Details).
+
+    sigma: any shape, in [0, 1]. Returns distance in metres, same shape, in
+    [min_distance, max_distance].
+    """
+    _check_range(min_distance, max_distance, "min_distance", "max_distance", "sigmoid_to_distance")
+    return min_distance + (max_distance - min_distance) * sigma
+
+
+def sigmoid_to_depth(sigma: Tensor, min_depth: float = 0.1, max_depth: float = 100.0) -> Tensor:
+    """Pinhole depth D = 1 / (a*sigma + b), a = 1/min - 1/max, b = 1/max (monodepth2 disp_to_depth).
+
+    sigma: any shape, in [0, 1]. Returns depth in [min_depth, max_depth]
+    (sigma = 0 -> max_depth, sigma = 1 -> min_depth).
+    """
+    _check_range(min_depth, max_depth, "min_depth", "max_depth", "sigmoid_to_depth")
+    min_disp = 1.0 / max_depth
+    max_disp = 1.0 / min_depth
+    return 1.0 / (min_disp + (max_disp - min_disp) * sigma)
+
+
+class DistanceNet(nn.Module):
+    """Deformable super-resolution distance network.
+
+    Args:
+        num_layers: ResNet depth, 18 (paper) or 50.
+        norm: "group" (paper, G = 32) or "batch", encoder and decoder.
+        deformable: DCNv2 in encoder conv3-conv5 and the decoder conv blocks.
+        upsample: "pixelshuffle" (sub-pixel conv, ICNR) or "nearest" (ablation).
+        output: "distance" (fisheye, linear map) or "depth" (pinhole, inverse map).
+        min_value, max_value: range of the output, metres.
+        scales: output scales (default 0..3).
+
+    forward(image [B, 3, H, W] in [0, 1], H and W multiples of 32)
+        -> {scale: distance_or_depth [B, 1, H/2^scale, W/2^scale]}.
+    forward_sigmoid(image) -> {scale: sigmoid [B, 1, H/2^scale, W/2^scale]}
+    (what the smoothness loss or a custom mapping may want); `to_output(sigma)`
+    applies the configured mapping to one sigmoid map.
+    """
+
+    def __init__(
+        self,
+        num_layers: int = 18,
+        norm: Literal["group", "batch"] = "group",
+        deformable: bool = True,
+        upsample: Literal["pixelshuffle", "nearest"] = "pixelshuffle",
+        output: Literal["distance", "depth"] = "distance",
+        min_value: float = 0.1,
+        max_value: float = 100.0,
+        scales: tuple[int, ...] = (0, 1, 2, 3),
+    ) -> None:
+        super().__init__()
+        if output not in ("distance", "depth"):
+            raise ValueError(f"{_WHERE}: DistanceNet: 'output' must be 'distance' or 'depth', got {output!r}")
+        _check_range(min_value, max_value, "min_value", "max_value", "DistanceNet")
+        self.output = output
+        self.min_value = float(min_value)
+        self.max_value = float(max_value)
+        self.scales = tuple(scales)
+        self.encoder = ResNetEncoder(num_layers, in_channels=3, norm=norm, deformable=deformable)
+        self.decoder = DistanceDecoder(self.encoder.num_ch_enc, scales=self.scales, upsample=upsample,
+                                       deformable=deformable, norm=norm)
+
+    def to_output(self, sigma: Tensor) -> Tensor:
+        """Sigmoid -> distance (linear) or depth (inverse), in [min_value, max_value]."""
+        if self.output == "distance":
+            return sigmoid_to_distance(sigma, self.min_value, self.max_value)
+        return sigmoid_to_depth(sigma, self.min_value, self.max_value)
+
+    def forward_sigmoid(self, image: Tensor) -> dict[int, Tensor]:
+        """image [B, 3, H, W] -> {scale: sigmoid [B, 1, H/2^scale, W/2^scale]}."""
+        if image.dim() != 4 or image.shape[1] != 3:
+            raise ValueError(f"{_WHERE}: DistanceNet: 'image' must be [B, 3, H, W], got shape {tuple(image.shape)}")
+        height, width = image.shape[-2:]
+        if height % 32 or width % 32:
+            raise ValueError(f"{_WHERE}: DistanceNet: image height and width must be multiples of 32, "
+                             f"got {height}x{width}")
+        return self.decoder(self.encoder(image))
+
+    def forward(self, image: Tensor) -> dict[int, Tensor]:
+        """image [B, 3, H, W] -> {scale: distance_or_depth [B, 1, H/2^scale, W/2^scale]}."""
+        return {scale: self.to_output(sigma) for scale, sigma in self.forward_sigmoid(image).items()}
+
+
+class PoseDecoder(nn.Module):
+    """monodepth2 pose decoder: 1x1 squeeze + ReLU, two 3x3 convs + ReLU, 1x1 to 6, mean, x0.01.
+
+    features [B, C, h, w] (the encoder's last map) -> [B, 6] = (euler, translation).
+    The 3x3 convs are DCNv2 layers when deformable=True. The 0.01 output
+    scale keeps the initial poses small (|angle| ~ 1e-2 rad, |t| ~ 1e-2).
+    """
+
+    def __init__(self, in_ch: int, deformable: bool = True, hidden: int = 256, scale: float = 0.01) -> None:
+        super().__init__()
+        self.squeeze = nn.Conv2d(in_ch, hidden, kernel_size=1)
+        conv = DeformConv2d if deformable else nn.Conv2d
+        self.pose0 = conv(hidden, hidden, 3, 1, 1)
+        self.pose1 = conv(hidden, hidden, 3, 1, 1)
+        self.pose2 = nn.Conv2d(hidden, 6, kernel_size=1)
+        self.scale = scale
+
+    def forward(self, features: Tensor) -> Tensor:
+        x = F.relu(self.squeeze(features))
+        x = F.relu(self.pose0(x))
+        x = F.relu(self.pose1(x))
+        return self.scale * self.pose2(x).mean(dim=(2, 3))
+
+
+class PoseNet(nn.Module):
+    """Pose network on a (target, source) pair.
+
+    forward(target [B, 3, H, W], source [B, 3, H, W], both in [0, 1])
+        -> (euler [B, 3] radians (rx, ry, rz; fdn.pose convention R = Rz Ry Rx),
+            translation [B, 3])
+    describing T_source_target: it maps points of the target camera into the
+    source camera (the paper's T_{t->t'}). The translation is up to scale;
+    fdn.pose.scale_translation gives it metric length.
+    """
+
+    def __init__(self, num_layers: int = 18, norm: Literal["group", "batch"] = "group",
+                 deformable: bool = True) -> None:
+        super().__init__()
+        self.encoder = ResNetEncoder(num_layers, in_channels=6, norm=norm, deformable=deformable)
+        self.decoder = PoseDecoder(self.encoder.num_ch_enc[-1], deformable=deformable)
+
+    def forward(self, target: Tensor, source: Tensor) -> tuple[Tensor, Tensor]:
+        if target.dim() != 4 or target.shape[1] != 3 or target.shape != source.shape:
+            raise ValueError(f"{_WHERE}: PoseNet: 'target' and 'source' must both be [B, 3, H, W], got "
+                             f"{tuple(target.shape)} and {tuple(source.shape)}")
+        pose = self.decoder(self.encoder(torch.cat((target, source), dim=1))[-1])
+        return pose[:, :3], pose[:, 3:]

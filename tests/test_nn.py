@@ -1,0 +1,369 @@
+"""Tests of fdn.nn: DCNv2, ResNet encoders, ICNR decoder, DistanceNet, PoseNet.
+
+The deformable convolution is checked against independent references:
+F.conv2d (zero offsets, integer shifts), hand-computed bilinear values, a
+gather-based re-implementation of torchvision's bilinear_interpolate (four
+corners, floor, validity per corner; no grid_sample), and finite differences.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from fdn.nn import (
+    DeformConv2d,
+    DistanceDecoder,
+    DistanceNet,
+    PoseNet,
+    ResNetEncoder,
+    SubPixelUpsample,
+    count_deformable,
+    deform_conv2d,
+    sigmoid_to_depth,
+    sigmoid_to_distance,
+)
+
+
+def _reference_deform_conv2d(x, offset, weight, bias, stride, padding, dilation, mask):
+    """torchvision's DCNv2 written out: floor/ceil corners gathered by index, zero outside."""
+    batch, in_ch, height, width = x.shape
+    out_ch, in_per_group, kh, kw = weight.shape
+    groups = in_ch // in_per_group
+    taps = kh * kw
+    out_h, out_w = offset.shape[-2:]
+    offset_groups = offset.shape[1] // (2 * taps)
+    cpg = in_ch // offset_groups
+    tap_y, tap_x = torch.meshgrid(torch.arange(kh), torch.arange(kw), indexing="ij")
+    tap_y = tap_y.reshape(taps, 1, 1).to(x.dtype) * dilation
+    tap_x = tap_x.reshape(taps, 1, 1).to(x.dtype) * dilation
+    base_y = tap_y + (torch.arange(out_h, dtype=x.dtype) * stride - padding).view(1, out_h, 1)
+    base_x = tap_x + (torch.arange(out_w, dtype=x.dtype) * stride - padding).view(1, 1, out_w)
+    off = offset.view(batch, offset_groups, taps, 2, out_h, out_w)
+    pos_y = base_y + off[:, :, :, 0]
+    pos_x = base_x + off[:, :, :, 1]  # [B, G, K, Ho, Wo]
+    y0, x0 = torch.floor(pos_y), torch.floor(pos_x)
+    ly, lx = pos_y - y0, pos_x - x0
+    flat = x.view(batch, offset_groups, cpg, height * width)
+    value = torch.zeros(batch, offset_groups, cpg, taps * out_h * out_w, dtype=x.dtype)
+    for dy in (0, 1):
+        for dx in (0, 1):
+            yi, xi = y0 + dy, x0 + dx
+            corner_weight = (ly if dy else 1 - ly) * (lx if dx else 1 - lx)
+            inside = (yi >= 0) & (yi <= height - 1) & (xi >= 0) & (xi <= width - 1)
+            index = (yi.clamp(0, height - 1) * width + xi.clamp(0, width - 1)).long()
+            index = index.view(batch, offset_groups, 1, -1).expand(-1, -1, cpg, -1)
+            scale = (corner_weight * inside).view(batch, offset_groups, 1, -1)
+            value = value + flat.gather(3, index) * scale
+    value = value.view(batch, offset_groups, cpg, taps, out_h, out_w)
+    if mask is not None:
+        value = value * mask.view(batch, offset_groups, 1, taps, out_h, out_w)
+    value = value.reshape(batch, groups, in_per_group, taps, out_h, out_w)
+    kernel = weight.view(groups, out_ch // groups, in_per_group, taps)
+    out = torch.einsum("bgckhw,gock->bgohw", value, kernel).reshape(batch, out_ch, out_h, out_w)
+    if bias is not None:
+        out = out + bias.view(1, -1, 1, 1)
+    return out
+
+
+# (stride, padding, dilation, groups, offset_groups, kernel, H, W)
+_COMBOS = [
+    (1, 1, 1, 1, 1, 3, 7, 9),
+    (2, 1, 1, 2, 1, 3, 8, 7),
+    (1, 2, 2, 1, 2, 3, 9, 9),
+    (2, 0, 1, 4, 2, 3, 10, 11),
+    (1, 0, 1, 1, 1, 1, 6, 5),
+    (1, 1, 1, 2, 4, 3, 1, 6),   # H == 1
+    (1, 1, 1, 1, 1, 3, 1, 1),   # H == W == 1
+]
+
+
+@pytest.mark.parametrize("stride,padding,dilation,groups,offset_groups,k,height,width", _COMBOS)
+def test_zero_offsets_unit_mask_equal_conv2d(stride, padding, dilation, groups, offset_groups, k, height, width):
+    gen = torch.Generator().manual_seed(1)
+    x = torch.randn(2, 8, height, width, generator=gen, dtype=torch.float64)
+    w = torch.randn(4, 8 // groups, k, k, generator=gen, dtype=torch.float64)
+    b = torch.randn(4, generator=gen, dtype=torch.float64)
+    ref = F.conv2d(x, w, b, stride, padding, dilation, groups)
+    out_h, out_w = ref.shape[-2:]
+    offset = torch.zeros(2, 2 * offset_groups * k * k, out_h, out_w, dtype=torch.float64)
+    mask = torch.ones(2, offset_groups * k * k, out_h, out_w, dtype=torch.float64)
+    torch.testing.assert_close(deform_conv2d(x, offset, w, b, stride, padding, dilation, mask), ref)
+    # mask=None means an all-ones mask (DCNv1).
+    torch.testing.assert_close(deform_conv2d(x, offset, w, b, stride, padding, dilation), ref)
+
+
+@pytest.mark.parametrize("shift_y,shift_x", [(1, -2), (-3, 0), (2, 3)])
+def test_integer_offsets_shift_exactly(shift_y, shift_x):
+    gen = torch.Generator().manual_seed(2)
+    x = torch.randn(1, 4, 9, 10, generator=gen)
+    w = torch.randn(3, 4, 3, 3, generator=gen)
+    # Sampling at (y + sy, x + sx) == a plain 3x3 conv over the zero-padded input
+    # read from a window moved by (sy, sx); the window includes the 1-pixel
+    # padding ring, so samples beyond the crop still come from the true input.
+    pad = 5
+    padded = F.pad(x, (pad, pad, pad, pad))
+    top, left = pad + shift_y - 1, pad + shift_x - 1
+    shifted = padded[:, :, top: top + 9 + 2, left: left + 10 + 2]
+    ref = F.conv2d(shifted, w, padding=0)
+    offset = torch.zeros(1, 18, 9, 10)
+    offset[:, 0::2] = float(shift_y)
+    offset[:, 1::2] = float(shift_x)
+    out = deform_conv2d(x, offset, w, padding=1)
+    torch.testing.assert_close(out, ref, atol=1e-4, rtol=1e-4)
+
+
+def test_fractional_offset_hand_computed_bilinear():
+    x = torch.tensor([[1.0, 2.0, 4.0], [8.0, 16.0, 32.0]], dtype=torch.float64).view(1, 1, 2, 3)
+    w = torch.ones(1, 1, 1, 1, dtype=torch.float64)
+    offset = torch.zeros(1, 2, 2, 3, dtype=torch.float64)
+    # Output pixel (0, 0) samples (y, x) = (0.25, 0.5):
+    # 0.75*(0.5*1 + 0.5*2) + 0.25*(0.5*8 + 0.5*16) = 1.125 + 3 = 4.125.
+    offset[0, 0, 0, 0], offset[0, 1, 0, 0] = 0.25, 0.5
+    # Output pixel (1, 2) samples (1.5, 2.0): half in the image: 0.5*32 + 0.5*0 = 16.
+    offset[0, 0, 1, 2] = 0.5
+    # Output pixel (0, 1) samples (-0.25, 0.75): top row outside (zero);
+    # 0.75*(0.25*1 + 0.75*2) = 1.3125.
+    offset[0, 0, 0, 1], offset[0, 1, 0, 1] = -0.25, -0.25
+    # Output pixel (1, 0) samples (1, -1): a full pixel outside -> 0.
+    offset[0, 1, 1, 0] = -1.0
+    out = deform_conv2d(x, offset, w)
+    assert out[0, 0, 0, 0].item() == pytest.approx(4.125)
+    assert out[0, 0, 1, 2].item() == pytest.approx(16.0)
+    assert out[0, 0, 0, 1].item() == pytest.approx(1.3125)
+    assert out[0, 0, 1, 0].item() == pytest.approx(0.0, abs=1e-12)
+    assert out[0, 0, 0, 2].item() == pytest.approx(4.0)  # untouched pixel
+    # Mask scales the sample: 0.5 * 4.125.
+    mask = torch.ones(1, 1, 2, 3, dtype=torch.float64)
+    mask[0, 0, 0, 0] = 0.5
+    assert deform_conv2d(x, offset, w, mask=mask)[0, 0, 0, 0].item() == pytest.approx(2.0625)
+
+
+@pytest.mark.parametrize("stride,padding,dilation,groups,offset_groups,k,height,width", _COMBOS)
+def test_random_offsets_match_gather_reference(stride, padding, dilation, groups, offset_groups, k,
+                                               height, width):
+    gen = torch.Generator().manual_seed(3)
+    x = torch.randn(2, 8, height, width, generator=gen, dtype=torch.float64)
+    w = torch.randn(4, 8 // groups, k, k, generator=gen, dtype=torch.float64)
+    b = torch.randn(4, generator=gen, dtype=torch.float64)
+    out_h = (height + 2 * padding - dilation * (k - 1) - 1) // stride + 1
+    out_w = (width + 2 * padding - dilation * (k - 1) - 1) // stride + 1
+    # Offsets up to +-3 px: many samples straddle or leave the border.
+    offset = 6 * torch.rand(2, 2 * offset_groups * k * k, out_h, out_w, generator=gen, dtype=torch.float64) - 3
+    mask = torch.rand(2, offset_groups * k * k, out_h, out_w, generator=gen, dtype=torch.float64)
+    ref = _reference_deform_conv2d(x, offset, w, b, stride, padding, dilation, mask)
+    out = deform_conv2d(x, offset, w, b, stride, padding, dilation, mask)
+    torch.testing.assert_close(out, ref)
+
+
+def test_zero_mask_gives_bias_only():
+    gen = torch.Generator().manual_seed(4)
+    x = torch.randn(2, 4, 6, 6, generator=gen)
+    w = torch.randn(5, 4, 3, 3, generator=gen)
+    b = torch.randn(5, generator=gen)
+    offset = torch.randn(2, 18, 6, 6, generator=gen)
+    out = deform_conv2d(x, offset, w, b, padding=1, mask=torch.zeros(2, 9, 6, 6))
+    torch.testing.assert_close(out, b.view(1, 5, 1, 1).expand(2, 5, 6, 6))
+
+
+def test_gradcheck_input_offset_mask_weight():
+    gen = torch.Generator().manual_seed(5)
+    x = torch.randn(1, 2, 4, 5, generator=gen, dtype=torch.float64, requires_grad=True)
+    w = torch.randn(2, 2, 3, 3, generator=gen, dtype=torch.float64, requires_grad=True)
+    b = torch.randn(2, generator=gen, dtype=torch.float64, requires_grad=True)
+    # Integer part in {-1, 0, 1}, fractional part in [0.2, 0.8]: away from the
+    # kinks of bilinear interpolation at integer positions.
+    whole = torch.randint(-1, 2, (1, 18, 4, 5), generator=gen).to(torch.float64)
+    frac = 0.2 + 0.6 * torch.rand(1, 18, 4, 5, generator=gen, dtype=torch.float64)
+    offset = (whole + frac).requires_grad_(True)
+    mask = torch.rand(1, 9, 4, 5, generator=gen, dtype=torch.float64, requires_grad=True)
+
+    def fn(x_, offset_, mask_, w_, b_):
+        return deform_conv2d(x_, offset_, w_, b_, padding=1, mask=mask_)
+
+    assert torch.autograd.gradcheck(fn, (x, offset, mask, w, b), eps=1e-6, atol=1e-5)
+
+
+def test_bad_shapes_raise_clear_errors():
+    x = torch.randn(1, 4, 5, 5)
+    w = torch.randn(2, 4, 3, 3)
+    with pytest.raises(ValueError, match="offset"):
+        deform_conv2d(x, torch.zeros(1, 17, 5, 5), w, padding=1)
+    with pytest.raises(ValueError, match="offset"):
+        deform_conv2d(x, torch.zeros(1, 18, 4, 5), w, padding=1)
+    with pytest.raises(ValueError, match="mask"):
+        deform_conv2d(x, torch.zeros(1, 18, 5, 5), w, padding=1, mask=torch.ones(1, 8, 5, 5))
+    with pytest.raises(ValueError, match="offset groups"):
+        deform_conv2d(x, torch.zeros(1, 54, 5, 5), w, padding=1)  # 3 groups do not divide 4 channels
+
+
+def test_deformconv2d_module_is_plain_conv_at_init_and_learns_offsets():
+    torch.manual_seed(6)
+    layer = DeformConv2d(6, 5, kernel_size=3, stride=2, padding=1)
+    x = torch.randn(2, 6, 9, 8)
+    ref = F.conv2d(x, layer.weight, layer.bias, stride=2, padding=1)
+    out = layer(x)
+    torch.testing.assert_close(out, ref, atol=1e-5, rtol=1e-5)
+    # The offset/mask branch receives gradient, so offsets can be learned.
+    out.square().sum().backward()
+    assert layer.offset_conv.weight.grad is not None
+    assert layer.offset_conv.weight.grad.abs().sum() > 0
+    # And it is live: non-zero offsets change the output.
+    with torch.no_grad():
+        layer.offset_conv.bias[:18].fill_(0.5)
+    assert (layer(x) - ref).abs().max() > 1e-3
+
+
+def test_icnr_pixelshuffle_equals_nearest_upsampling_at_init():
+    torch.manual_seed(7)
+    up = SubPixelUpsample(channels=5)
+    x = torch.randn(2, 5, 6, 7)
+    out = up(x)
+    # Independent reference: a C-channel conv (the ICNR kernel: every 4th
+    # filter) on the same reflection-padded input, then nearest upsampling.
+    kernel, bias = up.conv.weight[0::4], up.conv.bias[0::4]
+    conv = F.conv2d(F.pad(x, (1, 1, 1, 1), mode="reflect"), kernel, bias)
+    ref = F.interpolate(conv, scale_factor=2, mode="nearest")
+    assert out.shape == (2, 5, 12, 14)
+    torch.testing.assert_close(out, ref)
+    # All four sub-pixel filters of a channel are identical, and not zero.
+    weights = up.conv.weight.view(5, 4, *up.conv.weight.shape[1:])
+    assert torch.equal(weights, weights[:, :1].expand_as(weights))
+    assert weights.abs().sum() > 0
+
+
+@pytest.mark.parametrize("num_layers,channels,n_deform", [(18, [64, 64, 128, 256, 512], 12),
+                                                          (50, [64, 256, 512, 1024, 2048], 13)])
+def test_encoder_shapes_strides_and_deformable_count(num_layers, channels, n_deform):
+    torch.manual_seed(8)
+    enc = ResNetEncoder(num_layers=num_layers)
+    assert enc.num_ch_enc == channels
+    # Paper: 12 deformable layers in ResNet18 (conv3-conv5, 2 blocks x 2 convs);
+    # a bottleneck has one 3x3, so ResNet50 has 4 + 6 + 3 = 13.
+    assert count_deformable(enc) == n_deform
+    assert count_deformable(enc.layer1) == 0 and count_deformable(enc.conv1) == 0
+    assert all(count_deformable(stage) > 0 for stage in (enc.layer2, enc.layer3, enc.layer4))
+    norms = [m for m in enc.modules() if isinstance(m, nn.GroupNorm)]
+    assert norms and all(m.num_groups == 32 for m in norms)
+    assert not any(isinstance(m, nn.BatchNorm2d) for m in enc.modules())
+    with torch.no_grad():
+        feats = enc(torch.rand(1, 3, 64, 96))
+    assert len(feats) == 5
+    for i, (f, c) in enumerate(zip(feats, channels)):
+        stride = 2 ** (i + 1)
+        assert f.shape == (1, c, 64 // stride, 96 // stride)
+
+
+def test_encoder_batchnorm_plain_and_six_channels():
+    enc = ResNetEncoder(18, in_channels=6, norm="batch", deformable=False)
+    assert count_deformable(enc) == 0
+    assert any(isinstance(m, nn.BatchNorm2d) for m in enc.modules())
+    assert not any(isinstance(m, nn.GroupNorm) for m in enc.modules())
+    assert enc.conv1.weight.shape == (64, 6, 7, 7)
+    enc.eval()
+    with torch.no_grad():
+        assert enc(torch.rand(2, 6, 64, 64))[-1].shape == (2, 512, 2, 2)
+    with pytest.raises(ValueError, match="num_layers"):
+        ResNetEncoder(34)
+    with pytest.raises(ValueError, match="norm"):
+        ResNetEncoder(18, norm="layer")
+
+
+def test_deformable_encoder_equals_plain_encoder_at_init():
+    """He init must not touch the offset branches: with the same main weights
+    (and the normalisation inside), the deformable encoder equals the plain one."""
+    torch.manual_seed(9)
+    deformable = ResNetEncoder(18, deformable=True)
+    plain = ResNetEncoder(18, deformable=False)
+    missing, unexpected = plain.load_state_dict(deformable.state_dict(), strict=False)
+    assert not missing and unexpected and all("offset_conv" in key for key in unexpected)
+    x = torch.rand(1, 3, 64, 64)
+    with torch.no_grad():
+        for a, b in zip(deformable(x), plain(x)):
+            torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)
+    # Input normalisation (x - 0.45) / 0.225 happens inside: a constant 0.45 image
+    # gives the same first feature as a zero image through the bare conv1 + norm + relu.
+    with torch.no_grad():
+        first = plain(torch.full((1, 3, 64, 64), 0.45))[0]
+        bare = plain.relu(plain.norm1(plain.conv1(torch.zeros(1, 3, 64, 64))))
+    torch.testing.assert_close(first, bare)
+
+
+@pytest.mark.parametrize("upsample", ["pixelshuffle", "nearest"])
+def test_decoder_output_scales(upsample):
+    torch.manual_seed(10)
+    channels = [64, 64, 128, 256, 512]
+    dec = DistanceDecoder(channels, scales=(0, 2), upsample=upsample, deformable=False)
+    feats = [torch.randn(1, c, 64 // 2 ** (i + 1), 32 // 2 ** (i + 1)) for i, c in enumerate(channels)]
+    out = dec(feats)
+    assert sorted(out) == [0, 2]
+    assert out[0].shape == (1, 1, 64, 32) and out[2].shape == (1, 1, 16, 8)
+    assert all(((o > 0) & (o < 1)).all() for o in out.values())
+    n_sub = sum(isinstance(m, SubPixelUpsample) for m in dec.modules())
+    assert n_sub == (5 if upsample == "pixelshuffle" else 0)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("output,deformable,width,height", [("distance", True, 256, 128),
+                                                            ("depth", False, 64, 32)])
+def test_distancenet_outputs_range_and_shapes(output, deformable, width, height):
+    torch.manual_seed(11)
+    net = DistanceNet(18, deformable=deformable, output=output, min_value=0.5, max_value=40.0)
+    assert count_deformable(net.encoder) == (12 if deformable else 0)
+    assert count_deformable(net.decoder) == (10 if deformable else 0)
+    image = torch.rand(1, 3, height, width)
+    with torch.no_grad():
+        out = net(image)
+        sig = net.forward_sigmoid(image)
+    assert sorted(out) == [0, 1, 2, 3]
+    for s in range(4):
+        assert out[s].shape == (1, 1, height // 2 ** s, width // 2 ** s)
+        assert (out[s] >= 0.5).all() and (out[s] <= 40.0).all()
+        expected = sigmoid_to_distance(sig[s], 0.5, 40.0) if output == "distance" else sigmoid_to_depth(sig[s], 0.5, 40.0)
+        torch.testing.assert_close(out[s], expected)
+    with pytest.raises(ValueError, match="multiples of 32"):
+        net(torch.rand(1, 3, 100, 256))
+
+
+def test_sigmoid_mappings_endpoints():
+    sigma = torch.tensor([0.0, 0.5, 1.0], dtype=torch.float64)
+    distance = sigmoid_to_distance(sigma, 0.1, 100.0)
+    torch.testing.assert_close(distance, torch.tensor([0.1, 50.05, 100.0], dtype=torch.float64))
+    depth = sigmoid_to_depth(sigma, 0.1, 100.0)
+    # sigma 0 -> 1/min_disp = max_depth, sigma 1 -> min_depth, midpoint: 1 / mean of the disparities.
+    torch.testing.assert_close(depth, torch.tensor([100.0, 1.0 / (0.5 * (10.0 + 0.01)), 0.1], dtype=torch.float64))
+    with pytest.raises(ValueError, match="min_depth"):
+        sigmoid_to_depth(sigma, 0.0, 10.0)
+    with pytest.raises(ValueError, match="max_distance"):
+        sigmoid_to_distance(sigma, 5.0, 1.0)
+
+
+@pytest.mark.parametrize("net_kind", ["pose", "distance"])
+def test_gradients_reach_every_parameter(net_kind):
+    torch.manual_seed(12)
+    # 64 x 32 images keep the backward cheap; the pose decoder then sees a 1 x 2
+    # map, which also exercises deform_conv2d's size-1 path.
+    target, source = torch.rand(2, 3, 32, 64), torch.rand(2, 3, 32, 64)
+    if net_kind == "distance":
+        target = target[:1]
+    if net_kind == "pose":
+        net = PoseNet(18, deformable=True)
+        assert count_deformable(net.encoder) == 12 and count_deformable(net.decoder) == 2
+        euler, translation = net(target, source)
+        assert euler.shape == (2, 3) and translation.shape == (2, 3)
+        # Initial poses are small (output scaled by 0.01).
+        assert euler.abs().max() < 0.05 and translation.abs().max() < 0.05
+        loss = euler.square().sum() + (translation - 1.0).square().sum()
+    else:
+        net = DistanceNet(18, deformable=True)
+        loss = sum(o.mean() for o in net(target).values())
+    loss.backward()
+    missing = [name for name, p in net.named_parameters() if p.grad is None]
+    assert not missing, missing
+    assert all(torch.isfinite(p.grad).all() for p in net.parameters())
+    # Gradients are not only present but non-zero in (almost) every tensor; the
+    # offset branches included, so the deformation can be learned from init.
+    zero = [name for name, p in net.named_parameters() if p.grad.abs().sum() == 0]
+    assert not zero, zero
