@@ -1,0 +1,249 @@
+"""Readers of WoodScape-schema sequence folders (rendered by synth, or real).
+
+Layout (docs/ARCHITECTURE.md, "Data on disk"; synth.sequence writes it)::
+
+    calibration.json          WoodScape intrinsic + extrinsic + name (also: calibration/<one>.json)
+    rgb/000000.png            8-bit RGB (also: rgb_images/, .jpg; names like 00000_FV.png)
+    vehicle_data/000000.json  {"timestamp": us, "ego_speed": km/h, "yaw_rate": deg/s}
+    distance/000000.npy       optional: float32 metres, 0 = no surface
+    dynamic/000000.png        optional: uint8, 255 where a moving object is seen
+    poses.json                optional: [{"frame", "timestamp", "T_world_camera", "T_world_vehicle"}, ...]
+
+A real WoodScape recording has rgb + vehicle_data + calibration only; asking
+for a missing optional item raises :class:`MissingDataError` (a
+FileNotFoundError). Malformed files raise :class:`FormatError`; both name the
+file and the field. fdn never imports synth: this module is the only reader.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fdn.camera import CalibrationError, FisheyeCamera
+from fdn.errors import UserError
+
+__all__ = ["FormatError", "MissingDataError", "load_calibration", "read_json", "SequenceFolder"]
+
+_RGB_DIRS = ("rgb", "rgb_images")
+_IMAGE_EXT = (".png", ".jpg", ".jpeg")
+_STEM = re.compile(r"^(\d+)")
+
+
+class FormatError(UserError, ValueError):
+    """A file of a sequence folder is malformed (message names the file and the field)."""
+
+
+class MissingDataError(UserError, FileNotFoundError):
+    """A file (or a frame's entry) of a sequence folder does not exist."""
+
+
+def read_json(path: str | os.PathLike) -> Any:
+    """Parse a JSON file; errors name the file (and line / column for syntax errors)."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise MissingDataError(f"{path}: file not found") from None
+    except OSError as e:
+        raise FormatError(f"{path}: cannot read ({e.strerror})") from None
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as e:
+        raise FormatError(f"{path}: invalid JSON at line {e.lineno} column {e.colno}: {e.msg}") from None
+
+
+def load_calibration(path: str | os.PathLike) -> FisheyeCamera:
+    """WoodScape calibration JSON -> FisheyeCamera (CalibrationError names file and field)."""
+    path = Path(path)
+    if not path.is_file():
+        raise MissingDataError(f"{path}: calibration file not found")
+    try:
+        data = read_json(path)
+    except FormatError as e:
+        raise CalibrationError(str(e)) from None
+    if not isinstance(data, dict):
+        raise CalibrationError(f"{path}: expected a JSON object with 'intrinsic' and 'extrinsic'")
+    try:
+        return FisheyeCamera.from_woodscape(path)
+    except CalibrationError:
+        raise
+    except (TypeError, ValueError, KeyError) as e:
+        raise CalibrationError(f"{path}: {e}") from None
+
+
+def _matrix(value: Any, where: str) -> np.ndarray:
+    try:
+        T = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise FormatError(f"{where}: not a 4x4 matrix of numbers") from None
+    if T.shape != (4, 4) or not np.isfinite(T).all():
+        raise FormatError(f"{where}: expected a finite 4x4 matrix, got shape {T.shape}")
+    return T
+
+
+class SequenceFolder:
+    """One sequence folder (see the module docstring).
+
+    ``frames``: sorted frame indices (from the rgb file names); ``camera``: the
+    calibration (FisheyeCamera, at the stored image size). Readers by frame
+    index: ``rgb(i) -> uint8 [H, W, 3]``, ``distance(i) -> float32 [H, W]``,
+    ``dynamic(i) -> bool [H, W]``, ``vehicle(i) -> dict``, ``T_world_camera(i)
+    -> float64 [4, 4]``, ``T_world_vehicle(i)``; ``has_distance``, ``has_poses``.
+    """
+
+    def __init__(self, path: str | os.PathLike) -> None:
+        self.path = Path(path)
+        if not self.path.is_dir():
+            raise MissingDataError(f"{self.path}: sequence folder not found")
+        rgb_dir = next((self.path / d for d in _RGB_DIRS if (self.path / d).is_dir()), None)
+        if rgb_dir is None:
+            raise MissingDataError(f"{self.path}: no rgb/ (or rgb_images/) folder")
+        self._rgb: dict[int, Path] = {}
+        for p in sorted(rgb_dir.iterdir()):
+            m = _STEM.match(p.name)
+            if m and p.suffix.lower() in _IMAGE_EXT and not p.name.startswith("."):
+                i = int(m.group(1))
+                if i in self._rgb:
+                    raise FormatError(f"{p}: two images for frame {i} ({self._rgb[i].name})")
+                self._rgb[i] = p
+        if not self._rgb:
+            raise MissingDataError(f"{rgb_dir}: no images")
+        self.frames: list[int] = sorted(self._rgb)
+        self._camera: FisheyeCamera | None = None
+        self._poses: dict[int, dict] | None = None
+
+    # ------------------------------------------------------------------ calibration
+    @property
+    def calibration_path(self) -> Path:
+        p = self.path / "calibration.json"
+        if p.is_file():
+            return p
+        d = self.path / "calibration"
+        if d.is_dir():
+            files = sorted(d.glob("*.json"))
+            if len(files) == 1:
+                return files[0]
+            if len(files) > 1:
+                raise FormatError(f"{d}: {len(files)} calibration files, expected one")
+        raise MissingDataError(f"{self.path}: calibration.json not found")
+
+    @property
+    def camera(self) -> FisheyeCamera:
+        if self._camera is None:
+            self._camera = load_calibration(self.calibration_path)
+        return self._camera
+
+    # ------------------------------------------------------------------ per frame
+    def _stem(self, i: int) -> str:
+        try:
+            return self._rgb[int(i)].stem
+        except KeyError:
+            raise MissingDataError(f"{self.path}: no frame {i}") from None
+
+    def _find(self, folder: str, i: int, ext: str) -> Path:
+        p = self.path / folder / f"{self._stem(i)}{ext}"
+        if not p.is_file():
+            raise MissingDataError(f"{p}: file not found")
+        return p
+
+    def rgb(self, i: int) -> np.ndarray:
+        """uint8 [H, W, 3] RGB of frame i."""
+        import cv2
+
+        p = self._rgb.get(int(i))
+        if p is None:
+            raise MissingDataError(f"{self.path}: no frame {i}")
+        img = cv2.imread(str(p), cv2.IMREAD_COLOR)
+        if img is None:
+            raise FormatError(f"{p}: not a readable image")
+        return np.ascontiguousarray(img[:, :, ::-1])
+
+    def distance(self, i: int) -> np.ndarray:
+        """float32 [H, W] metres of frame i, 0 = no surface (MissingDataError if absent)."""
+        p = self._find("distance", i, ".npy")
+        try:
+            d = np.load(p, allow_pickle=False)
+        except (ValueError, OSError) as e:
+            raise FormatError(f"{p}: not a readable .npy array ({e})") from None
+        if d.ndim == 3 and d.shape[-1] == 1:
+            d = d[..., 0]
+        if d.ndim != 2 or d.dtype.kind != "f":
+            raise FormatError(f"{p}: expected a float [H, W] array, got {d.dtype} {d.shape}")
+        return d.astype(np.float32, copy=False)
+
+    def dynamic(self, i: int) -> np.ndarray:
+        """bool [H, W] of frame i: a moving object is seen (MissingDataError if absent)."""
+        import cv2
+
+        p = self._find("dynamic", i, ".png")
+        m = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+        if m is None or m.ndim != 2:
+            raise FormatError(f"{p}: expected a single-channel PNG mask")
+        return m > 127
+
+    def vehicle(self, i: int) -> dict:
+        """vehicle_data of frame i: {"timestamp": us, "ego_speed": km/h, "yaw_rate": deg/s, ...}."""
+        p = self.path / "vehicle_data" / f"{self._stem(i)}.json"
+        data = read_json(p)
+        if not isinstance(data, dict):
+            raise FormatError(f"{p}: expected a JSON object")
+        for key in ("timestamp", "ego_speed"):
+            if key not in data:
+                raise FormatError(f"{p}: missing field '{key}'")
+            if not isinstance(data[key], (int, float)) or isinstance(data[key], bool):
+                raise FormatError(f"{p}: field '{key}' must be a number, got {data[key]!r}")
+        if "yaw_rate" in data and (not isinstance(data["yaw_rate"], (int, float)) or isinstance(data["yaw_rate"], bool)):
+            raise FormatError(f"{p}: field 'yaw_rate' must be a number, got {data['yaw_rate']!r}")
+        return data
+
+    # ------------------------------------------------------------------ poses
+    @property
+    def has_poses(self) -> bool:
+        return (self.path / "poses.json").is_file()
+
+    @property
+    def has_distance(self) -> bool:
+        return (self.path / "distance").is_dir()
+
+    def _pose_table(self) -> dict[int, dict]:
+        if self._poses is None:
+            p = self.path / "poses.json"
+            data = read_json(p)
+            if not isinstance(data, list):
+                raise FormatError(f"{p}: expected a list of per-frame objects")
+            table = {}
+            for k, entry in enumerate(data):
+                if not isinstance(entry, dict) or "frame" not in entry:
+                    raise FormatError(f"{p}: entry {k} has no field 'frame'")
+                table[int(entry["frame"])] = entry
+            self._poses = table
+        return self._poses
+
+    def _pose(self, i: int, key: str) -> np.ndarray:
+        table = self._pose_table()
+        if int(i) not in table:
+            raise MissingDataError(f"{self.path / 'poses.json'}: no entry for frame {i}")
+        entry = table[int(i)]
+        if key not in entry:
+            raise FormatError(f"{self.path / 'poses.json'}: frame {i}: missing field '{key}'")
+        return _matrix(entry[key], f"{self.path / 'poses.json'}: frame {i}: field '{key}'")
+
+    def T_world_camera(self, i: int) -> np.ndarray:
+        """float64 [4, 4] camera -> world of frame i (MissingDataError without poses.json)."""
+        return self._pose(i, "T_world_camera")
+
+    def T_world_vehicle(self, i: int) -> np.ndarray:
+        """float64 [4, 4] vehicle -> world of frame i."""
+        return self._pose(i, "T_world_vehicle")
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __repr__(self) -> str:
+        return f"SequenceFolder({str(self.path)!r}, {len(self.frames)} frames)"

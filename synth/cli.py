@@ -1,0 +1,107 @@
+"""``fdn synth``: render synthetic fisheye sequences and datasets (Mitsuba 3).
+
+    fdn synth render --preset city --seed 3 --frames 60 --size 640x483 [--spp N]
+                     [--shading path|albedo] [--calib FILE] [--fps 30] --out DIR
+    fdn synth dataset --config FILE --out DIR
+
+Bad input (preset, size, calibration, output path) is reported in one line
+without a traceback; the exit status is 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from fdn.errors import UserError
+
+__all__ = ["main"]
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return value
+
+
+def _size(text: str) -> tuple[int, int]:
+    from synth.sequence import SequenceError, parse_size
+
+    try:
+        return parse_size(text)
+    except SequenceError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def _parser(prog: str) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=prog, description="Render synthetic fisheye sequences (WoodScape schema) with Mitsuba 3.")
+    sub = p.add_subparsers(dest="command", required=True, metavar="{render,dataset}")
+    r = sub.add_parser("render", help="render one sequence folder (resumable)")
+    r.add_argument("--preset", required=True, help="scene preset: city, residential, suburban, or a preset TOML file")
+    r.add_argument("--seed", type=int, default=0, help="scene seed (also seeds the sampler)")
+    r.add_argument("--frames", type=_positive_int, default=60)
+    r.add_argument("--size", type=_size, default=(640, 483), help="WIDTHxHEIGHT, default 640x483")
+    r.add_argument("--fps", type=float, default=30.0)
+    r.add_argument("--spp", type=_positive_int, default=None, help="samples per pixel of path shading")
+    r.add_argument("--shading", choices=("path", "albedo"), default="path")
+    r.add_argument("--calib", default=None, help="WoodScape calibration JSON (default: shared/woodscape/front.json)")
+    r.add_argument("--start-time", type=float, default=0.0, help="time of frame 0 on the trajectory, seconds")
+    r.add_argument("--no-progress", action="store_true")
+    r.add_argument("--out", required=True, help="output sequence folder")
+    d = sub.add_parser("dataset", help="render a train/val/test set from a TOML config (resumable)")
+    d.add_argument("--config", required=True, help="dataset TOML (see synth/configs/small.toml)")
+    d.add_argument("--out", required=True)
+    d.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def main(argv: list[str] | None = None, prog: str = "fdn synth") -> int:
+    """Entry point; returns the exit status."""
+    args = _parser(prog).parse_args(sys.argv[1:] if argv is None else argv)
+    try:
+        if args.command == "render":
+            from synth.sequence import render_sequence
+
+            if args.calib is not None and not Path(args.calib).is_file():
+                raise UserError(f"calibration file {args.calib} does not exist")
+            if not args.fps > 0:
+                raise UserError(f"--fps must be > 0, got {args.fps}")
+            res = render_sequence(
+                args.out,
+                args.preset,
+                args.seed,
+                frames=args.frames,
+                size=args.size,
+                fps=args.fps,
+                spp=args.spp,
+                shading=args.shading,
+                calib=args.calib,
+                start_time=args.start_time,
+                progress=not args.no_progress,
+            )
+            print(
+                f"{res['out_dir']}: {len(res['rendered'])} frames rendered, {len(res['skipped'])} kept "
+                f"({res['seconds']:.1f} s)"
+            )
+        else:
+            from synth.dataset import render_dataset
+
+            manifest = render_dataset(args.config, args.out, progress=not args.no_progress)
+            counts = ", ".join(f"{k}: {len(v)}" for k, v in manifest["splits"].items())
+            print(f"{Path(args.out) / 'manifest.json'}: {counts} sequences")
+    except UserError as e:
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        return 2
+    except PermissionError as e:
+        print(f"{prog}: error: {e.filename or args.out}: not writable ({e.strerror})", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,394 @@
+"""Render one sequence folder in the WoodScape schema (atomic, resumable).
+
+Layout (docs/ARCHITECTURE.md, "Data on disk")::
+
+    calibration.json          WoodScape intrinsic + extrinsic + name, for the rendered size
+    rgb/000000.png            8-bit RGB
+    distance/000000.npy       float32 metres, 0 = no surface
+    dynamic/000000.png        uint8, 255 where a moving object is seen
+    vehicle_data/000000.json  {"timestamp": us, "ego_speed": km/h, "yaw_rate": deg/s}
+    poses.json                [{"frame", "timestamp", "T_world_camera", "T_world_vehicle"}, ...]
+    scene.ply                 static geometry, world frame, metres (binary PLY, double xyz)
+    meta.json                 preset, seed, options, software versions
+    .complete/000000.json     per-frame completion marker: byte size of each of its files
+
+Every file is written atomically (temp + os.replace). A frame is complete when
+its marker exists and every file it lists exists with the recorded size; a
+re-run skips complete frames and re-renders the others. A re-run with
+different options (anything in meta.json "options"; ``frames`` is not one)
+raises :class:`SequenceError`; a larger ``frames`` extends the sequence (the
+world is built with the duration recorded in meta.json, so it is the same
+world), a smaller one leaves the extra frames in place.
+
+Frame i is rendered at t_i = timestamp_i / 1e6 s with timestamp_i =
+round((start_time + i / fps) * 1e6) us, so the pose, the vehicle data and the
+picture refer to exactly the recorded timestamp.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import platform
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fdn.errors import UserError
+from synth.io import write_json, write_npy, write_ply, write_png
+
+__all__ = [
+    "SequenceError",
+    "render_sequence",
+    "default_calibration_path",
+    "shared_folder",
+    "parse_size",
+    "frame_timestamps_us",
+    "frame_complete",
+    "sequence_poses",
+    "SEQUENCE_FORMAT_VERSION",
+]
+
+SEQUENCE_FORMAT_VERSION = 1
+_MARKERS = ".complete"
+
+
+class SequenceError(UserError):
+    """Bad options for a sequence or an output folder that cannot be used (message names it)."""
+
+
+def shared_folder() -> Path:
+    """The project's shared folder: env FDN_SHARED, else the sibling ``shared`` of the repository root."""
+    env = os.environ.get("FDN_SHARED")
+    if env:
+        return Path(env)
+    return Path(__file__).resolve().parents[2] / "shared"
+
+
+def default_calibration_path() -> Path:
+    """The default camera: shared/woodscape/front.json, else the copy shipped in synth/data/front.json."""
+    p = shared_folder() / "woodscape" / "front.json"
+    if p.is_file():
+        return p
+    return Path(__file__).resolve().parent / "data" / "front.json"
+
+
+def parse_size(text: str | tuple[int, int] | list[int]) -> tuple[int, int]:
+    """'640x483' or (640, 483) -> (width, height), both positive integers."""
+    if isinstance(text, (tuple, list)):
+        if len(text) != 2:
+            raise SequenceError(f"size must be (width, height), got {text!r}")
+        w, h = text
+    else:
+        parts = str(text).lower().split("x")
+        if len(parts) != 2:
+            raise SequenceError(f"size {text!r}: expected WIDTHxHEIGHT, e.g. 640x483")
+        try:
+            w, h = int(parts[0]), int(parts[1])
+        except ValueError:
+            raise SequenceError(f"size {text!r}: expected WIDTHxHEIGHT with integers, e.g. 640x483") from None
+    if not (isinstance(w, (int, np.integer)) and isinstance(h, (int, np.integer))) or w < 1 or h < 1:
+        raise SequenceError(f"size {text!r}: width and height must be positive integers")
+    return int(w), int(h)
+
+
+def frame_timestamps_us(frames: int, fps: float, start_time: float = 0.0) -> np.ndarray:
+    """Timestamps [frames] int64 microseconds: round((start_time + i / fps) * 1e6)."""
+    return np.round((float(start_time) + np.arange(frames) / float(fps)) * 1e6).astype(np.int64)
+
+
+def sequence_poses(
+    world: Any, T_vehicle_camera: np.ndarray, frames: int, fps: float, start_time: float = 0.0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """What poses.json and vehicle_data hold, for frames 0..frames-1.
+
+    Returns timestamps [N] int64 us, T_world_vehicle [N, 4, 4], T_world_camera
+    [N, 4, 4] (= T_world_vehicle @ T_vehicle_camera), ego speed [N] m/s (of the
+    vehicle origin, the rear axle), yaw rate [N] deg/s, all at t = timestamp / 1e6.
+    """
+    timestamps = frame_timestamps_us(frames, fps, start_time)
+    times = timestamps / 1e6
+    T_wv = np.asarray(world.ego.T_world_vehicle(times), dtype=np.float64).reshape(frames, 4, 4)
+    T_wc = T_wv @ np.asarray(T_vehicle_camera, dtype=np.float64)
+    speeds = np.atleast_1d(np.asarray(world.ego.speed_mps(times), dtype=np.float64))
+    yaw_rates = np.atleast_1d(np.asarray(world.ego.yaw_rate_dps(times), dtype=np.float64))
+    return timestamps, T_wv, T_wc, speeds, yaw_rates
+
+
+def _read_meta(meta_path: Path) -> dict[str, Any]:
+    try:
+        meta = json.loads(meta_path.read_text())
+        if not isinstance(meta, dict) or not isinstance(meta["options"], dict):
+            raise TypeError("'options' is not an object")
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise SequenceError(f"{meta_path}: unreadable meta.json in the output folder ({e}); remove it or choose another folder") from None
+    return meta
+
+
+def _software_versions() -> dict[str, str]:
+    import drjit
+    import mitsuba
+    import torch
+
+    try:
+        from importlib.metadata import version
+
+        fdn_version = version("fdn")
+    except Exception:
+        fdn_version = "unknown"
+    return {
+        "mitsuba": mitsuba.__version__,
+        "drjit": drjit.__version__,
+        "numpy": np.__version__,
+        "torch": torch.__version__,
+        "fdn": fdn_version,
+        "python": platform.python_version(),
+    }
+
+
+def _prepare_out_dir(out_dir: Path) -> None:
+    if out_dir.exists() and not out_dir.is_dir():
+        raise SequenceError(f"output path {out_dir} exists and is not a folder")
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise SequenceError(f"output folder {out_dir}: cannot create it ({e.strerror})") from None
+    if not os.access(out_dir, os.W_OK | os.X_OK):
+        raise SequenceError(f"output folder {out_dir} is not writable")
+
+
+def _frame_files(i: int) -> dict[str, str]:
+    n = f"{i:06d}"
+    return {
+        "rgb": f"rgb/{n}.png",
+        "distance": f"distance/{n}.npy",
+        "dynamic": f"dynamic/{n}.png",
+        "vehicle_data": f"vehicle_data/{n}.json",
+    }
+
+
+def frame_complete(out_dir: str | os.PathLike, i: int) -> bool:
+    """True when frame i's marker exists and all its files exist with the recorded byte sizes."""
+    out_dir = Path(out_dir)
+    marker = out_dir / _MARKERS / f"{i:06d}.json"
+    try:
+        sizes = json.loads(marker.read_text())["files"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return False
+    if set(sizes) != set(_frame_files(i).values()):
+        return False
+    for rel, size in sizes.items():
+        try:
+            if (out_dir / rel).stat().st_size != size:
+                return False
+        except OSError:
+            return False
+    return True
+
+
+def _load_camera(calib: str | os.PathLike | None, size: tuple[int, int]):
+    from fdn.camera import CalibrationError, FisheyeCamera
+
+    path = Path(calib) if calib is not None else default_calibration_path()
+    if not path.is_file():
+        raise SequenceError(f"calibration file {path} does not exist")
+    try:
+        camera = FisheyeCamera.from_woodscape(path)
+    except CalibrationError:
+        raise
+    except (OSError, ValueError) as e:
+        raise CalibrationError(f"{path}: cannot read calibration ({e})") from None
+    if not camera.has_extrinsic:
+        raise CalibrationError(f"{path}: missing field 'extrinsic' (needed to place the camera on the vehicle)")
+    return path, camera.resized(*size)
+
+
+def _build_world(preset: Any, seed: int, duration_s: float):
+    if not isinstance(preset, str):
+        return preset  # a synth.world.World (tests, custom scenes)
+    from synth import scene as scene_module
+
+    try:
+        return scene_module.build_world(preset, seed, duration_s=duration_s)
+    except scene_module.PresetError as e:
+        raise SequenceError(f"scene preset {preset!r}: {e}") from None
+
+
+def render_sequence(
+    out_dir: str | os.PathLike,
+    preset: Any,
+    seed: int,
+    frames: int = 60,
+    size: tuple[int, int] | str = (640, 483),
+    fps: float = 30.0,
+    spp: int | None = None,
+    shading: str = "path",
+    calib: str | os.PathLike | None = None,
+    start_time: float = 0.0,
+    progress: bool = True,
+    max_depth: int = 3,
+    denoise: bool = True,
+    sensor: Any = None,
+) -> dict[str, Any]:
+    """Render (or resume) one sequence folder; see the module docstring for the layout.
+
+    preset: scene preset name (synth.scene.build_world(preset, seed)) or a World.
+    size: (width, height) or 'WxH'; the calibration is resized exactly.
+    sensor: optional synth.render.SensorEffects (noise, JPEG, vignetting; off by default).
+    Returns {"out_dir", "frames", "rendered": [indices], "skipped": [indices], "seconds"}.
+    """
+    from synth.render import DEFAULT_SPP, Renderer, select_variant
+
+    out_dir = Path(out_dir)
+    width, height = parse_size(size)
+    frames = int(frames)
+    if frames < 1:
+        raise SequenceError(f"frames must be >= 1, got {frames}")
+    if not float(fps) > 0:
+        raise SequenceError(f"fps must be > 0, got {fps}")
+    if shading not in ("path", "albedo"):
+        raise SequenceError(f"shading must be 'path' or 'albedo', got {shading!r}")
+    spp_resolved = int(DEFAULT_SPP if spp is None else spp)
+    if spp_resolved < 1:
+        raise SequenceError(f"spp must be >= 1, got {spp}")
+    calib_path, camera = _load_camera(calib, (width, height))
+    if out_dir.exists() and not out_dir.is_dir():
+        raise SequenceError(f"output path {out_dir} exists and is not a folder")
+    # The world's layout may depend on its duration: keep the builder's default (10 s)
+    # unless the sequence is longer, and on resume the duration the folder was
+    # rendered with, so that a re-run (more or fewer frames) sees the same world.
+    meta_path = out_dir / "meta.json"
+    old_meta = _read_meta(meta_path) if meta_path.is_file() else None
+    duration_s = max(10.0, float(start_time) + frames / float(fps))
+    if old_meta is not None:
+        old_duration = float(old_meta.get("world_duration_s", duration_s))
+        if duration_s > old_duration + 1e-9:
+            raise SequenceError(
+                f"{meta_path}: {frames} frames need a {duration_s:.2f} s world but the folder was rendered "
+                f"with a {old_duration:.2f} s one; render into another folder"
+            )
+        duration_s = old_duration
+    world = _build_world(preset, seed, duration_s)  # a bad preset fails before anything is written
+    _prepare_out_dir(out_dir)
+
+    preset_name = preset if isinstance(preset, str) else getattr(preset, "preset", "custom")
+    seed_value = int(seed) if isinstance(preset, str) else int(getattr(preset, "seed", seed))
+    calibration = camera.to_woodscape()
+    options = {
+        "preset": preset_name,
+        "seed": seed_value,
+        "size": [width, height],
+        "fps": float(fps),
+        "spp": spp_resolved if shading == "path" else None,
+        "shading": shading,
+        "start_time": float(start_time),
+        "max_depth": int(max_depth) if shading == "path" else None,
+        "denoise": bool(denoise) if shading == "path" else None,
+        "calibration": calibration,
+        "sensor": None if sensor is None or not sensor.active() else dataclasses.asdict(sensor),
+        "format_version": SEQUENCE_FORMAT_VERSION,
+    }
+    if old_meta is not None:
+        old_options = old_meta["options"]
+        # frames beyond this run's count that the folder already holds stay listed
+        frames_total = max(frames, int(old_meta.get("frames", frames)))
+        # compare through JSON so tuples / lists and int / float spellings agree
+        new_options = json.loads(json.dumps(options))
+        diff = sorted(k for k in set(old_options) | set(new_options) if old_options.get(k) != new_options.get(k))
+        if diff:
+            raise SequenceError(
+                f"{meta_path}: the folder holds a sequence rendered with different options ({', '.join(diff)}); "
+                "use another output folder or the same options"
+            )
+    elif any(out_dir.iterdir()):
+        raise SequenceError(f"output folder {out_dir} is not empty and holds no sequence (no meta.json)")
+    else:
+        frames_total = frames
+
+    mi = select_variant()
+    timestamps, T_wv, T_wc, speeds, yaw_rates = sequence_poses(world, camera.T_vehicle_camera, frames_total, fps, start_time)
+    times = timestamps / 1e6
+
+    meta = {
+        "preset": preset_name,
+        "seed": seed_value,
+        "frames": frames_total,
+        "world_duration_s": duration_s,
+        "options": options,
+        "calibration_source": str(calib_path),
+        "software": {**_software_versions(), "mitsuba_variant": mi.variant()},
+        "world_stats": getattr(world, "stats", {}),
+        "created_unix": time.time() if old_meta is None else old_meta.get("created_unix"),
+    }
+    write_json(meta_path, meta)
+    write_json(out_dir / "calibration.json", calibration)
+    write_json(
+        out_dir / "poses.json",
+        [
+            {
+                "frame": i,
+                "timestamp": int(timestamps[i]),
+                "T_world_camera": T_wc[i].tolist(),
+                "T_world_vehicle": T_wv[i].tolist(),
+            }
+            for i in range(frames_total)
+        ],
+    )
+    if not (out_dir / "scene.ply").exists():
+        _write_scene_ply(out_dir / "scene.ply", world)
+
+    todo = [i for i in range(frames) if not frame_complete(out_dir, i)]
+    skipped = [i for i in range(frames) if i not in set(todo)]
+    t0 = time.perf_counter()
+    if todo:
+        renderer = Renderer(
+            world, camera, shading=shading, spp=spp_resolved, seed=seed_value, max_depth=max_depth, denoise=denoise, sensor=sensor
+        )
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=len(todo), unit="frame", desc=f"render {out_dir.name}", dynamic_ncols=True)
+        try:
+            for i in todo:
+                _render_frame(out_dir, renderer, i, float(times[i]), int(timestamps[i]), speeds[i], yaw_rates[i])
+                if bar is not None:
+                    bar.update(1)
+        finally:
+            if bar is not None:
+                bar.close()
+    return {"out_dir": str(out_dir), "frames": frames, "rendered": todo, "skipped": skipped, "seconds": time.perf_counter() - t0}
+
+
+def _write_scene_ply(path: Path, world: Any) -> None:
+    vertices, faces, uvs, offset = [], [], [], 0
+    for s in world.static:
+        vertices.append(s.vertices)
+        faces.append(s.faces + offset)
+        uvs.append(s.uv)
+        offset += len(s.vertices)
+    if vertices:
+        write_ply(path, np.concatenate(vertices), np.concatenate(faces), np.concatenate(uvs))
+    else:
+        write_ply(path, np.zeros((0, 3)), np.zeros((0, 3), np.int64))
+
+
+def _render_frame(out_dir: Path, renderer: Any, i: int, time_s: float, timestamp_us: int, speed_mps: float, yaw_rate_dps: float) -> None:
+    # stale marker first: a crash below leaves the frame incomplete, never half-marked
+    marker = out_dir / _MARKERS / f"{i:06d}.json"
+    if marker.exists():
+        marker.unlink()
+    f = renderer.frame(time_s, i)
+    files = _frame_files(i)
+    write_png(out_dir / files["rgb"], f["rgb8"])
+    write_npy(out_dir / files["distance"], f["distance"].astype(np.float32))
+    write_png(out_dir / files["dynamic"], np.where(f["dynamic"], 255, 0).astype(np.uint8))
+    write_json(
+        out_dir / files["vehicle_data"],
+        {"timestamp": int(timestamp_us), "ego_speed": float(speed_mps) * 3.6, "yaw_rate": float(yaw_rate_dps)},
+    )
+    sizes = {rel: (out_dir / rel).stat().st_size for rel in files.values()}
+    write_json(marker, {"frame": i, "files": sizes}, indent=None)
