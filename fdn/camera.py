@@ -473,8 +473,10 @@ class FisheyeCamera(CameraModel):
         theta = torch.atan2(chi, z)
         scale = self.rho(theta) / chi  # -> k1 / z on the optical axis
         uv = torch.stack([scale * x + self.cx, scale * y * self.aspect_ratio + self.cy], dim=-1)
+        # On the axis behind the camera the azimuth is undefined and the clamped chi
+        # would place the point near the principal point: such points are invalid.
         valid = (
-            (chi2 + z * z > 0)
+            ((chi2 > _TINY) | (z > 0))
             & (theta <= self.theta_max)
             & self.in_image(uv)
             & torch.isfinite(uv).all(dim=-1)

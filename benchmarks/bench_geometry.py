@@ -1,0 +1,225 @@
+"""Geometry benchmark on CPU: the unprojection lookup table against per-pixel
+numpy.roots, project / unproject throughput, and inverse_warp forward+backward.
+
+Run: .venv/bin/python -m benchmarks.bench_geometry [--repeats N] [--out PATH]
+
+Writes benchmarks/results/geometry.json atomically:
+{"commit": git HEAD or "uncommitted", "machine": {...}, "results": {...}}
+with medians over repeats (after warm-up), and prints a markdown table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import statistics
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+
+from fdn.camera import FisheyeCamera
+from fdn.pose import pose_to_transform
+from fdn.warp import inverse_warp
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results" / "geometry.json"
+
+
+def shared_root() -> Path:
+    override = os.environ.get("FDN_SHARED")
+    return Path(override).expanduser().resolve() if override else ROOT.parent / "shared"
+
+
+def _commit() -> str:
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return "uncommitted"
+    commit = out.stdout.strip()
+    return commit if out.returncode == 0 and len(commit) == 40 else "uncommitted"
+
+
+def _machine() -> dict[str, Any]:
+    cpu = platform.processor() or "unknown"
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    info: dict[str, Any] = {
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "torch": torch.__version__,
+        "torch_threads": torch.get_num_threads(),
+        "numpy": np.__version__,
+        "python": platform.python_version(),
+    }
+    try:
+        info["loadavg_at_start"] = round(os.getloadavg()[0], 2)
+    except OSError:
+        pass
+    return info
+
+
+def _median_seconds(fn: Callable[[], Any], repeats: int, warmup: int = 1) -> dict[str, float]:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return {"median_s": statistics.median(times), "min_s": min(times), "repeats": repeats}
+
+
+def bench_lookup_table(calibration: dict, repeats: int, n_roots: int = 2000) -> dict[str, Any]:
+    """Per-camera lookup table + pixel_rays (1280x966) vs numpy.roots per pixel."""
+    cam = FisheyeCamera.from_woodscape(calibration)
+    width, height = cam.width, cam.height
+
+    def build() -> None:
+        fresh = FisheyeCamera.from_woodscape(calibration)  # no cache: LUT and rays from scratch
+        fresh.pixel_rays(dtype=torch.float32)
+
+    lut = _median_seconds(build, repeats)
+    rng = np.random.default_rng(0)
+    u = rng.uniform(-0.5, width - 0.5, n_roots)
+    v = rng.uniform(-0.5, height - 0.5, n_roots)
+    radius = np.hypot(u - cam.cx, (v - cam.cy) / cam.aspect_ratio)
+    k1, k2, k3, k4 = cam.k
+
+    def roots() -> None:
+        # the brute-force reference: one numpy.roots call per pixel (what the LUT replaces)
+        for r in radius:
+            z = np.roots([k4, k3, k2, k1, -r])
+            real = z[np.abs(z.imag) < 1e-9].real
+            real[real >= 0].min()
+
+    per_sample = _median_seconds(roots, max(1, repeats // 2))
+    pixels = width * height
+    extrapolated = per_sample["median_s"] / n_roots * pixels
+    return {
+        "image": f"{width}x{height}",
+        "lut_and_pixel_rays": lut,
+        "numpy_roots_sample": {"pixels": n_roots, **per_sample},
+        "numpy_roots_all_pixels_extrapolated_s": extrapolated,
+        "speedup_vs_numpy_roots": extrapolated / lut["median_s"],
+    }
+
+
+def bench_project_unproject(calibration: dict, repeats: int, n: int = 1_000_000) -> dict[str, Any]:
+    cam = FisheyeCamera.from_woodscape(calibration)
+    g = torch.Generator().manual_seed(0)
+    theta = torch.rand(n, generator=g) * math.pi
+    phi = (torch.rand(n, generator=g) * 2 - 1) * math.pi
+    dist = 0.5 + 50 * torch.rand(n, generator=g)
+    points = torch.stack([torch.sin(theta) * torch.cos(phi), torch.sin(theta) * torch.sin(phi), torch.cos(theta)], -1)
+    points = (points * dist[:, None]).float()
+    uv = torch.stack([torch.rand(n, generator=g) * cam.width - 0.5, torch.rand(n, generator=g) * cam.height - 0.5], -1)
+    uv, dist = uv.float(), dist.float()
+    with torch.no_grad():
+        project = _median_seconds(lambda: cam.project(points), repeats)
+        unproject = _median_seconds(lambda: cam.unproject(uv, dist), repeats)
+    return {
+        "points": n,
+        "dtype": "float32",
+        "project": {**project, "points_per_s": n / project["median_s"]},
+        "unproject": {**unproject, "points_per_s": n / unproject["median_s"]},
+    }
+
+
+def bench_inverse_warp(calibration: dict, repeats: int, batch: int = 8) -> dict[str, Any]:
+    """inverse_warp at the paper's 512x256 (crop 1024x512 of 1280x966, then half size)."""
+    cam = FisheyeCamera.from_woodscape(calibration).cropped(128, 227, 1024, 512).resized(512, 256)
+    g = torch.Generator().manual_seed(1)
+    source = torch.rand(batch, 3, 256, 512, generator=g).requires_grad_(True)
+    distance = (1.0 + 30.0 * torch.rand(batch, 1, 256, 512, generator=g)).requires_grad_(True)
+    euler = (0.02 * torch.randn(batch, 3, generator=g)).requires_grad_(True)
+    translation = (0.3 * torch.randn(batch, 3, generator=g)).requires_grad_(True)
+    cam.pixel_rays(dtype=torch.float32)  # cached once per camera, as in training
+
+    def forward_backward() -> None:
+        for p in (source, distance, euler, translation):
+            p.grad = None
+        warped, valid = inverse_warp(source, distance, pose_to_transform(euler, translation), cam)
+        (warped * valid).abs().mean().backward()
+
+    def forward() -> None:
+        with torch.no_grad():
+            inverse_warp(source, distance, pose_to_transform(euler, translation), cam)
+
+    return {
+        "image": "512x256",
+        "batch": batch,
+        "dtype": "float32",
+        "forward_backward": _median_seconds(forward_backward, repeats, warmup=2),
+        "forward": _median_seconds(forward, repeats, warmup=1),
+    }
+
+
+def markdown_table(results: dict[str, Any], machine: dict[str, Any]) -> str:
+    lut, pu, warp = results["lookup_table"], results["project_unproject"], results["inverse_warp"]
+    rows = [
+        ("LUT + pixel_rays, 1280x966 (float32)", f"{lut['lut_and_pixel_rays']['median_s'] * 1e3:.1f} ms"),
+        ("numpy.roots per pixel, 1280x966 (extrapolated from 2000 px)",
+         f"{lut['numpy_roots_all_pixels_extrapolated_s']:.1f} s ({lut['speedup_vs_numpy_roots']:.0f}x slower)"),
+        ("project, 1e6 points float32", f"{pu['project']['points_per_s'] / 1e6:.1f} M points/s"),
+        ("unproject, 1e6 points float32", f"{pu['unproject']['points_per_s'] / 1e6:.1f} M points/s"),
+        ("inverse_warp 512x256 x8, forward", f"{warp['forward']['median_s'] * 1e3:.0f} ms"),
+        ("inverse_warp 512x256 x8, forward+backward", f"{warp['forward_backward']['median_s'] * 1e3:.0f} ms"),
+    ]
+    head = f"Geometry on CPU ({machine['cpu']}, {machine['cores']} cores, torch {machine['torch']}), medians:\n\n"
+    lines = ["| operation | median |", "|---|---|"] + [f"| {a} | {b} |" for a, b in rows]
+    return head + "\n".join(lines)
+
+
+def write_json_atomic(path: Path, payload: dict[str, Any]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            json.dump(payload, f, indent=2)
+            f.write("\n")
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def main(argv: list[str] | None = None, prog: str = "bench_geometry") -> int:
+    parser = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=5, help="timed repeats per measurement (median)")
+    parser.add_argument("--out", type=Path, default=RESULTS, help="JSON output path")
+    parser.add_argument("--calibration", type=Path, default=None,
+                        help="WoodScape calibration (default: ../shared/woodscape/front.json)")
+    args = parser.parse_args(argv)
+    calib_path = args.calibration or shared_root() / "woodscape" / "front.json"
+    with open(calib_path, encoding="utf-8") as f:
+        calibration = json.load(f)
+    machine = _machine()
+    results = {
+        "calibration": str(calib_path),
+        "lookup_table": bench_lookup_table(calibration, args.repeats),
+        "project_unproject": bench_project_unproject(calibration, args.repeats),
+        "inverse_warp": bench_inverse_warp(calibration, args.repeats),
+    }
+    write_json_atomic(args.out, {"commit": _commit(), "machine": machine, "results": results})
+    print(markdown_table(results, machine))
+    print(f"\nwrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
