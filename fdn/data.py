@@ -1,0 +1,544 @@
+"""Training snippets from WoodScape-schema sequence folders.
+
+A snippet is N consecutive frames (paper: N = 3) of one sequence; the centre
+frame is the target of the forward sequence. Snippets with a frame slower than
+``data.static_speed_kmh`` (paper: 2 km/h) are dropped: no ego-motion, no
+distance signal (paper, Sec. "Datasets").
+
+Every image is cropped (``data.crop``, to remove the bumper) and resized to
+the network size; the camera goes through exactly the same two steps with
+``camera.cropped(...).resized(...)``, so projection and unprojection at the
+network resolution are exact (pixel-centre convention of CONVENTIONS.md).
+
+A sample is a dict:
+
+=================  ==========================  ===========================================
+key                shape / type                meaning
+=================  ==========================  ===========================================
+images             float32 [N, 3, h, w]        un-augmented RGB in [0, 1] (the loss uses these)
+images_aug         float32 [N, 3, h, w]        colour-jittered copy (network input); the same
+                                               jitter for every frame of the snippet
+dx                 float32 [N, N]              vehicle displacement in metres between frames i
+                                               and j, 0.5 (v_i + v_j) |t_j - t_i| (symmetric)
+dx_consecutive     float32 [N - 1]             dx[i, i + 1]
+speed_kmh          float32 [N]                 ego speed of each frame
+distance           float32 [N, 1, h, w]        ground-truth distance (0 = none), nearest
+                                               resampled; evaluation / pictures only
+has_distance       bool                        whether ``distance`` holds ground truth (zeros when
+                                               the folder has none or load_distance=False)
+T_gt               float32 [N, N, 4, 4]        ground truth T_gt[a, b] = T_{a}_{b} (camera b -> a),
+                                               diagnostics only (identity when unknown)
+has_pose           bool
+camera             CameraModel                 the cropped + resized camera
+sequence           str                         sequence folder
+frames             int64 [N]                   frame ids
+index              int                         snippet index in the dataset
+=================  ==========================  ===========================================
+
+:func:`collate_snippets` stacks samples into a batch; ``camera`` becomes one
+camera when every sample has the same calibration, else a list of B cameras
+(``fdn.warp`` accepts either).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import cv2
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from fdn.config import Config, DataConfig
+from fdn.errors import UserError
+
+__all__ = [
+    "DataError",
+    "CropBox",
+    "scaled_crop",
+    "network_camera",
+    "resize_image",
+    "resample_nearest",
+    "preprocess_image",
+    "color_jitter",
+    "sample_jitter_params",
+    "displacement_matrix",
+    "SnippetDataset",
+    "FrameDataset",
+    "collate_snippets",
+    "same_camera",
+    "sequences_for_split",
+]
+
+
+class DataError(UserError, ValueError):
+    """Bad dataset input; the message names the folder/file and the field."""
+
+
+@dataclass(frozen=True)
+class CropBox:
+    x0: int
+    y0: int
+    width: int
+    height: int
+
+
+def scaled_crop(cfg: DataConfig, width: int, height: int, where: str = "data.crop") -> CropBox:
+    """The crop for a recording of ``width x height`` pixels (the whole image when no crop).
+
+    ``data.crop`` is in pixels of ``data.crop_reference`` when that is set, and is
+    scaled to this recording (rounded to whole pixels, then clipped into the image).
+    """
+    if not cfg.crop:
+        return CropBox(0, 0, width, height)
+    x0, y0, cw, ch = cfg.crop
+    if cfg.crop_reference:
+        sx = width / cfg.crop_reference[0]
+        sy = height / cfg.crop_reference[1]
+        x0, cw = int(round(x0 * sx)), int(round(cw * sx))
+        y0, ch = int(round(y0 * sy)), int(round(ch * sy))
+        cw, ch = min(cw, width - x0), min(ch, height - y0)
+    if x0 < 0 or y0 < 0 or cw <= 0 or ch <= 0 or x0 + cw > width or y0 + ch > height:
+        raise DataError(
+            f"{where}: crop {list(cfg.crop)} -> ({x0}, {y0}, {cw}, {ch}) does not fit a {width}x{height} image"
+        )
+    return CropBox(x0, y0, cw, ch)
+
+
+def network_camera(camera: Any, crop: CropBox, width: int, height: int) -> Any:
+    """The camera of the network input: exactly ``camera.cropped(crop).resized(width, height)``."""
+    if (crop.x0, crop.y0, crop.width, crop.height) != (0, 0, camera.width, camera.height):
+        camera = camera.cropped(crop.x0, crop.y0, crop.width, crop.height)
+    if (camera.width, camera.height) != (width, height):
+        camera = camera.resized(width, height)
+    return camera
+
+
+def resize_image(image: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Resize an [H, W, C] image; area averaging when shrinking, bilinear when enlarging.
+
+    OpenCV samples pixel centres (u' = s (u + 0.5) - 0.5), the project's convention.
+    """
+    h, w = image.shape[:2]
+    if (w, h) == (width, height):
+        return image
+    interp = cv2.INTER_AREA if (width <= w and height <= h) else cv2.INTER_LINEAR
+    return cv2.resize(image, (width, height), interpolation=interp)
+
+
+def resample_nearest(array: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Nearest-neighbour resample of [H, W, ...] with centre-consistent indexing.
+
+    Output pixel u samples source pixel floor((u + 0.5) W / w) (the source pixel whose
+    area contains the output pixel's centre); no blending, so sparse ground truth and
+    0 = no measurement survive. (cv2's INTER_NEAREST is offset by half a pixel.)
+    """
+    h_in, w_in = array.shape[:2]
+    if (w_in, h_in) == (width, height):
+        return array
+    cols = np.minimum(np.floor((np.arange(width) + 0.5) * w_in / width).astype(np.int64), w_in - 1)
+    rows = np.minimum(np.floor((np.arange(height) + 0.5) * h_in / height).astype(np.int64), h_in - 1)
+    return array[rows[:, None], cols[None, :]]
+
+
+def preprocess_image(rgb: np.ndarray, crop: CropBox, width: int, height: int) -> torch.Tensor:
+    """uint8/float [H, W, 3] RGB -> float32 [3, height, width] in [0, 1] (crop, then resize)."""
+    if rgb.ndim != 3 or rgb.shape[2] < 3:
+        raise DataError(f"expected an [H, W, 3] RGB image, got shape {rgb.shape}")
+    rgb = rgb[crop.y0 : crop.y0 + crop.height, crop.x0 : crop.x0 + crop.width, :3]
+    if rgb.dtype == np.uint8:
+        img = rgb.astype(np.float32) / 255.0
+    elif rgb.dtype == np.uint16:
+        img = rgb.astype(np.float32) / 65535.0
+    else:
+        img = rgb.astype(np.float32)
+    img = resize_image(np.ascontiguousarray(img), width, height)
+    return torch.from_numpy(np.clip(img, 0.0, 1.0)).permute(2, 0, 1).contiguous()
+
+
+# ----------------------------------------------------------------------------- colour augmentation
+
+_GRAY = (0.299, 0.587, 0.114)
+
+
+def _gray(x: torch.Tensor) -> torch.Tensor:
+    return (_GRAY[0] * x[:, 0:1] + _GRAY[1] * x[:, 1:2] + _GRAY[2] * x[:, 2:3])
+
+
+def _rgb_to_hsv(x: torch.Tensor) -> torch.Tensor:
+    r, g, b = x.unbind(1)
+    maxc, _ = x.max(1)
+    minc, _ = x.min(1)
+    delta = maxc - minc
+    v = maxc
+    s = torch.where(maxc > 0, delta / maxc.clamp_min(1e-12), torch.zeros_like(maxc))
+    dz = delta.clamp_min(1e-12)
+    h = torch.where(maxc == r, ((g - b) / dz) % 6, torch.where(maxc == g, (b - r) / dz + 2, (r - g) / dz + 4))
+    h = torch.where(delta > 0, h / 6.0, torch.zeros_like(h)) % 1.0
+    return torch.stack([h, s, v], 1)
+
+
+def _hsv_to_rgb(x: torch.Tensor) -> torch.Tensor:
+    h, s, v = x.unbind(1)
+    k = lambda n: (n + h * 6.0) % 6.0  # noqa: E731
+    f = lambda n: v - v * s * torch.clamp(torch.minimum(k(n), 4.0 - k(n)), 0.0, 1.0)  # noqa: E731
+    return torch.stack([f(5.0), f(3.0), f(1.0)], 1)
+
+
+def sample_jitter_params(rng: np.random.Generator, cfg: DataConfig) -> dict[str, Any]:
+    """Draw one colour jitter (brightness/contrast/saturation factors, hue shift, order)."""
+    return {
+        "brightness": float(rng.uniform(1 - cfg.brightness, 1 + cfg.brightness)),
+        "contrast": float(rng.uniform(1 - cfg.contrast, 1 + cfg.contrast)),
+        "saturation": float(rng.uniform(1 - cfg.saturation, 1 + cfg.saturation)),
+        "hue": float(rng.uniform(-cfg.hue, cfg.hue)),
+        "order": [int(i) for i in rng.permutation(4)],
+    }
+
+
+def color_jitter(images: torch.Tensor, params: dict[str, Any]) -> torch.Tensor:
+    """Apply one colour jitter to every frame: images [N, 3, H, W] in [0, 1] -> same shape.
+
+    Semantics of torchvision's ColorJitter (brightness scales, contrast blends with the
+    frame's mean grey, saturation blends with the grey image, hue rotates H in HSV),
+    in the drawn order, clamped to [0, 1] after each step. The parameters are the same
+    for all frames so that the photometric constancy between frames is kept.
+    """
+    x = images
+    for op in params["order"]:
+        if op == 0:
+            x = (x * params["brightness"]).clamp(0, 1)
+        elif op == 1:
+            mean = _gray(x).mean(dim=(1, 2, 3), keepdim=True)
+            x = ((x - mean) * params["contrast"] + mean).clamp(0, 1)
+        elif op == 2:
+            g = _gray(x)
+            x = ((x - g) * params["saturation"] + g).clamp(0, 1)
+        elif op == 3 and params["hue"] != 0.0:
+            hsv = _rgb_to_hsv(x)
+            hsv = torch.stack([(hsv[:, 0] + params["hue"]) % 1.0, hsv[:, 1], hsv[:, 2]], 1)
+            x = _hsv_to_rgb(hsv).clamp(0, 1)
+    return x
+
+
+# ----------------------------------------------------------------------------- sequences
+
+
+def displacement_matrix(speeds_kmh: Sequence[float], timestamps_us: Sequence[float]) -> torch.Tensor:
+    """[N, N] vehicle displacement (metres) between every pair of frames, via fdn.pose.
+
+    dx[i, j] = 0.5 (v_i + v_j) |t_j - t_i| (speeds km/h -> m/s, times us -> s); the
+    paper's Delta x for the pose of frame i relative to frame j.
+    """
+    from fdn.pose import vehicle_displacement
+
+    v = torch.as_tensor(np.asarray(speeds_kmh, dtype=np.float64))
+    t = torch.as_tensor(np.asarray(timestamps_us, dtype=np.float64))
+    dx = vehicle_displacement(v[:, None], v[None, :], t[:, None], t[None, :])
+    return torch.as_tensor(dx, dtype=torch.float64).to(torch.float32)
+
+
+def sequences_for_split(cfg: DataConfig, split: str) -> list[Path]:
+    """Sequence folders of ``split``: data.sequences if given, else the dataset manifest's split."""
+    if cfg.sequences:
+        seqs = [Path(s) for s in cfg.sequences]
+    else:
+        if not cfg.dataset:
+            raise DataError("data.dataset: no dataset folder (or data.sequences) configured")
+        root = Path(cfg.dataset)
+        manifest = root / "manifest.json"
+        if not manifest.is_file():
+            # A single sequence folder works as a dataset of one.
+            if (root / "calibration.json").is_file():
+                return [root]
+            raise DataError(f"{manifest}: no manifest.json (data.dataset = {cfg.dataset})")
+        try:
+            with open(manifest) as f:
+                meta = json.load(f)
+            splits = meta["splits"]
+        except (json.JSONDecodeError, KeyError, TypeError) as exc:
+            raise DataError(f"{manifest}: cannot read 'splits': {exc}") from exc
+        if split not in splits:
+            raise DataError(f"{manifest}: no split '{split}' in 'splits' (have {sorted(splits)})")
+        seqs = [Path(s) if os.path.isabs(s) else root / s for s in splits[split]]
+    missing = [str(s) for s in seqs if not s.is_dir()]
+    if missing:
+        raise DataError(f"data: sequence folder(s) missing: {', '.join(missing[:5])}")
+    return seqs
+
+
+def _camera_key(camera: Any) -> str:
+    if hasattr(camera, "to_woodscape"):
+        try:
+            return type(camera).__name__ + json.dumps(camera.to_woodscape(), sort_keys=True, default=_jsonable)
+        except TypeError:
+            pass
+    return f"{type(camera).__name__}:{id(camera)}"
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, (np.floating, np.integer)):
+        return obj.item()
+    raise TypeError(type(obj).__name__)
+
+
+def same_camera(a: Any, b: Any) -> bool:
+    """Whether two cameras have the same calibration (identity, or equal WoodScape dicts)."""
+    if a is b:
+        return True
+    if type(a) is not type(b) or (a.width, a.height) != (b.width, b.height):
+        return False
+    return _camera_key(a) == _camera_key(b)
+
+
+class _Sequence:
+    """One opened sequence folder plus what the datasets need from it, read once."""
+
+    def __init__(self, path: Path, cfg: DataConfig, camera_cache: dict[str, Any]):
+        from fdn.io_woodscape import SequenceFolder
+
+        self.path = path
+        self.folder = SequenceFolder(path)
+        self.frames = [int(f) for f in self.folder.frames]
+        cam = self.folder.camera
+        self.crop = scaled_crop(cfg, cam.width, cam.height, where=f"{path}: data.crop")
+        net_cam = network_camera(cam, self.crop, cfg.width, cfg.height)
+        # Sequences with the same calibration share one camera object (cheap batching,
+        # one pixel-ray cache).
+        self.camera = camera_cache.setdefault(_camera_key(net_cam), net_cam)
+        speeds, stamps = [], []
+        for f in self.frames:
+            vd = self.folder.vehicle(f)
+            try:
+                speeds.append(float(vd["ego_speed"]))
+                stamps.append(float(vd["timestamp"]))
+            except (KeyError, TypeError, ValueError) as exc:
+                raise DataError(f"{path}/vehicle_data/{f:06d}.json: needs 'ego_speed' and 'timestamp' ({exc})") from exc
+        self.speed_kmh = np.asarray(speeds, dtype=np.float64)
+        self.timestamp_us = np.asarray(stamps, dtype=np.float64)
+
+    def image(self, frame: int, width: int, height: int) -> torch.Tensor:
+        return preprocess_image(np.asarray(self.folder.rgb(frame)), self.crop, width, height)
+
+    def _cropped(self, array: np.ndarray) -> np.ndarray:
+        c = self.crop
+        return array[c.y0 : c.y0 + c.height, c.x0 : c.x0 + c.width]
+
+    def distance(self, frame: int, width: int, height: int) -> torch.Tensor | None:
+        d = self._read_optional(self.folder.distance, frame)
+        if d is None:
+            return None
+        d = np.asarray(d, dtype=np.float32)
+        if d.ndim == 3:
+            d = d[..., 0]
+        d = resample_nearest(self._cropped(d), width, height)
+        d = np.where(np.isfinite(d) & (d > 0), d, 0.0).astype(np.float32)
+        return torch.from_numpy(np.ascontiguousarray(d))[None]
+
+    def distance_full(self, frame: int) -> np.ndarray | None:
+        """Ground truth at the recorded resolution, cropped (for evaluation at GT resolution)."""
+        d = self._read_optional(self.folder.distance, frame)
+        if d is None:
+            return None
+        d = np.asarray(d, dtype=np.float32)
+        if d.ndim == 3:
+            d = d[..., 0]
+        d = self._cropped(d)
+        return np.where(np.isfinite(d) & (d > 0), d, 0.0).astype(np.float32)
+
+    def pose(self, frame: int) -> np.ndarray | None:
+        T = self._read_optional(self.folder.T_world_camera, frame)
+        return None if T is None else np.asarray(T, dtype=np.float64).reshape(4, 4)
+
+    @staticmethod
+    def _read_optional(reader: Any, frame: int) -> Any:
+        try:
+            return reader(frame)
+        except (FileNotFoundError, KeyError):
+            return None
+
+
+class SnippetDataset(Dataset):
+    """N-frame training snippets over sequence folders (see the module docstring for a sample).
+
+    ``augment`` turns on the colour jitter (``data.color_augmentation`` must be on too).
+    The jitter of snippet ``index`` in epoch ``e`` is drawn from a generator seeded
+    with (seed, e, index), so it does not depend on worker processes or on how
+    many batches were drawn before: resuming mid-epoch reproduces the same batches.
+    Call :meth:`set_epoch` before each epoch.
+    """
+
+    def __init__(
+        self,
+        sequences: Sequence[str | os.PathLike[str]],
+        cfg: DataConfig,
+        augment: bool = False,
+        seed: int = 0,
+        load_distance: bool = True,
+    ):
+        if not sequences:
+            raise DataError("data: no sequence folders given")
+        self.cfg = cfg
+        self.augment = bool(augment and cfg.color_augmentation)
+        self.seed = int(seed)
+        self.epoch = 0
+        self.load_distance = load_distance
+        cams: dict[str, Any] = {}
+        self.sequences = [_Sequence(Path(s), cfg, cams) for s in sequences]
+        n, stride = cfg.snippet_length, cfg.frame_stride
+        span = (n - 1) * stride
+        self.snippets: list[tuple[int, list[int]]] = []
+        self.num_static_dropped = 0
+        for si, seq in enumerate(self.sequences):
+            for start in range(0, len(seq.frames) - span):
+                pos = list(range(start, start + span + 1, stride))
+                if np.any(seq.speed_kmh[pos] < cfg.static_speed_kmh):
+                    self.num_static_dropped += 1
+                    continue
+                self.snippets.append((si, pos))
+        if cfg.max_snippets and len(self.snippets) > cfg.max_snippets:
+            keep = np.linspace(0, len(self.snippets) - 1, cfg.max_snippets).round().astype(int)
+            self.snippets = [self.snippets[i] for i in keep]
+        if not self.snippets:
+            raise DataError(
+                f"data: no moving {n}-frame snippets in {len(self.sequences)} sequence(s) "
+                f"({self.num_static_dropped} dropped as static, < {cfg.static_speed_kmh} km/h)"
+            )
+
+    @classmethod
+    def from_config(
+        cls, cfg: Config, split: str | None = None, augment: bool | None = None, load_distance: bool = True
+    ) -> "SnippetDataset":
+        """The snippets of ``split`` (default data.split); jitter on for the training split by default."""
+        split = split or cfg.data.split
+        if augment is None:
+            augment = split == cfg.data.split
+        return cls(sequences_for_split(cfg.data, split), cfg.data, augment=augment, seed=cfg.train.seed,
+                   load_distance=load_distance)  # fmt: skip
+
+    @property
+    def cameras(self) -> list[Any]:
+        return [s.camera for s in self.sequences]
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def __len__(self) -> int:
+        return len(self.snippets)
+
+    def describe(self, index: int) -> str:
+        si, pos = self.snippets[index]
+        seq = self.sequences[si]
+        return f"{seq.path} frames {[seq.frames[p] for p in pos]}"
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        cfg = self.cfg
+        si, pos = self.snippets[index]
+        seq = self.sequences[si]
+        frames = [seq.frames[p] for p in pos]
+        images = torch.stack([seq.image(f, cfg.width, cfg.height) for f in frames])
+        images_aug = images
+        if self.augment:
+            rng = np.random.default_rng([self.seed, self.epoch, index])
+            if rng.random() < cfg.augmentation_probability:
+                images_aug = color_jitter(images, sample_jitter_params(rng, cfg))
+        n = len(frames)
+        dx = displacement_matrix(seq.speed_kmh[pos], seq.timestamp_us[pos])
+        sample: dict[str, Any] = {
+            "images": images,
+            "images_aug": images_aug,
+            "dx": dx,
+            "dx_consecutive": torch.stack([dx[i, i + 1] for i in range(n - 1)]),
+            "speed_kmh": torch.as_tensor(seq.speed_kmh[pos], dtype=torch.float32),
+            "camera": seq.camera,
+            "sequence": str(seq.path),
+            "frames": torch.as_tensor(frames, dtype=torch.int64),
+            "index": index,
+        }
+        dists = [seq.distance(f, cfg.width, cfg.height) for f in frames] if self.load_distance else [None]
+        if all(d is not None for d in dists):
+            sample["distance"] = torch.stack(dists)
+            sample["has_distance"] = True
+        else:
+            sample["distance"] = torch.zeros(n, 1, cfg.height, cfg.width)
+            sample["has_distance"] = False
+        poses = [seq.pose(f) for f in frames]
+        if all(p is not None for p in poses):
+            T = np.stack(poses)  # T_world_camera [N, 4, 4]
+            # T_gt[a, b] = T_{a}_{b} = inv(T_world_a) @ T_world_b: camera b -> camera a.
+            rel = np.einsum("aij,bjk->abik", np.linalg.inv(T), T)
+            sample["T_gt"] = torch.as_tensor(rel, dtype=torch.float32)
+            sample["has_pose"] = True
+        else:
+            sample["T_gt"] = torch.eye(4).expand(n, n, 4, 4).clone()
+            sample["has_pose"] = False
+        return sample
+
+
+class FrameDataset(Dataset):
+    """Every frame of some sequences (static ones included), for evaluation.
+
+    A sample: image [3, h, w], camera, distance [1, h, w] at the network size
+    (nearest), ``distance_full`` [H_crop, W_crop] numpy at the recorded resolution
+    (cropped), has_distance, sequence, frame.
+    """
+
+    def __init__(self, sequences: Sequence[str | os.PathLike[str]], cfg: DataConfig):
+        if not sequences:
+            raise DataError("data: no sequence folders given")
+        self.cfg = cfg
+        cams: dict[str, Any] = {}
+        self.sequences = [_Sequence(Path(s), cfg, cams) for s in sequences]
+        self.items = [(si, f) for si, s in enumerate(self.sequences) for f in s.frames]
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        si, frame = self.items[index]
+        seq = self.sequences[si]
+        cfg = self.cfg
+        d = seq.distance(frame, cfg.width, cfg.height)
+        return {
+            "image": seq.image(frame, cfg.width, cfg.height),
+            "camera": seq.camera,
+            "distance": d if d is not None else torch.zeros(1, cfg.height, cfg.width),
+            "distance_full": seq.distance_full(frame),
+            "has_distance": d is not None,
+            "sequence": str(seq.path),
+            "frame": frame,
+            "crop": seq.crop,
+        }
+
+
+def collate_snippets(samples: list[dict[str, Any]]) -> dict[str, Any]:
+    """Stack snippet samples into a batch.
+
+    Tensors are stacked along a new batch dimension; ``camera`` is one camera when all
+    samples share a calibration and a list of B cameras otherwise; strings/flags
+    become lists.
+    """
+    if not samples:
+        raise ValueError("collate_snippets: empty batch")
+    batch: dict[str, Any] = {}
+    for key in samples[0]:
+        values = [s[key] for s in samples]
+        if key == "camera":
+            first = values[0]
+            batch[key] = first if all(same_camera(first, c) for c in values[1:]) else list(values)
+        elif isinstance(values[0], torch.Tensor):
+            batch[key] = torch.stack(values)
+        elif isinstance(values[0], bool):
+            batch[key] = torch.as_tensor(values)
+        elif isinstance(values[0], int):
+            batch[key] = torch.as_tensor(values, dtype=torch.int64)
+        else:
+            batch[key] = values
+    return batch
+

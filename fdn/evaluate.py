@@ -1,0 +1,260 @@
+"""Evaluation of a checkpoint against ground-truth distance (paper Table 1, WoodScape rows).
+
+``fdn eval --checkpoint CKPT --data DIR [--split test] [--out DIR]``
+
+Every frame of the split (static frames included) goes through the training
+preprocessing: the crop of ``data.crop`` (scaled to the recording) and the resize
+to the network size; the camera goes through exactly the same steps. The
+distance network's full-resolution output is compared with the ground truth
+in one of two ways (``--compare-at``):
+
+* ``gt`` (default): the prediction is upsampled bilinearly (pixel centres,
+  align_corners=False) to the cropped ground truth's own resolution, so the
+  ground truth is never resampled; the evaluated pixels are those of the crop
+  with ground truth and inside the recorded camera's field of view.
+* ``network``: the ground truth is resampled nearest-neighbour to the network
+  size (fdn.data.resample_nearest) and compared there.
+
+Metrics (fdn.metrics, Eigen et al.) for caps 80, 40 and 30 m, predictions
+clamped to [1e-3, cap], no median scaling (fisheye distance is metric; the
+check is ``scale_ratio`` = median over images of median(gt / pred)). Per-image
+metrics and two aggregates: ``mean`` over images (the paper's protocol) and
+``pooled`` over all pixels. ``--median-scaling`` applies the pinhole/KITTI
+protocol (per-image median scaling). A depth network (``model.output =
+depth``) is converted to Euclidean distance with its camera before comparing.
+
+Writes ``metrics.json``, ``metrics.md`` (a table next to the paper's WoodScape
+rows) and ``pictures/`` (input, prediction, ground truth, relative error).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from fdn import viz
+from fdn.config import Config
+from fdn.data import FrameDataset, sequences_for_split
+from fdn.errors import UserError
+from fdn.metrics import METRIC_NAMES, MetricAccumulator
+
+__all__ = ["PAPER_WOODSCAPE", "evaluate", "predict_frame", "metrics_markdown", "main"]
+
+#: FisheyeDistanceNet on WoodScape, paper Table 1 (for reference in reports).
+PAPER_WOODSCAPE: dict[str, dict[str, float]] = {
+    "80": {"abs_rel": 0.167, "sq_rel": 1.108, "rmse": 3.814, "rmse_log": 0.216, "a1": 0.794, "a2": 0.953, "a3": 0.972},
+    "40": {"abs_rel": 0.152, "sq_rel": 0.768, "rmse": 2.723, "rmse_log": 0.210, "a1": 0.812, "a2": 0.954, "a3": 0.974},
+    "30": {"abs_rel": 0.149, "sq_rel": 0.613, "rmse": 2.402, "rmse_log": 0.204, "a1": 0.810, "a2": 0.957, "a3": 0.976},
+}
+_TITLES = ("Abs Rel", "Sq Rel", "RMSE", "RMSE log", "δ<1.25", "δ<1.25²", "δ<1.25³")
+
+
+def _cap_key(cap: float) -> str:
+    return f"{cap:g}"
+
+
+@torch.no_grad()
+def predict_frame(distance_net: torch.nn.Module, image: torch.Tensor, camera: Any, cfg: Config) -> torch.Tensor:
+    """image [3, h, w] (network size, [0, 1]) -> distance [h, w] in metres (full-resolution output).
+
+    A depth network's output is converted to Euclidean distance with ``camera``.
+    """
+    device = next(distance_net.parameters()).device
+    out = distance_net(image[None].to(device))
+    pred = out[min(out)][:, :1]
+    if cfg.model.output == "depth":
+        from fdn.camera import depth_to_distance
+
+        pred = depth_to_distance(pred, camera)
+    return pred[0, 0].float().cpu()
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def metrics_markdown(results: dict[str, Any], title: str = "This checkpoint") -> str:
+    """A Markdown table in the paper's column order: our rows per cap beside the paper's WoodScape rows."""
+    lines = [
+        "| Method | Cap | Images | " + " | ".join(_TITLES) + " |",
+        "|---|---|---|" + "---|" * len(_TITLES),
+    ]
+    for cap, entry in results["caps"].items():
+        m = entry.get("mean")
+        values = ["–"] * len(METRIC_NAMES) if m is None else [f"{m[k]:.3f}" for k in METRIC_NAMES]
+        lines.append(f"| {title} | {cap} m | {entry['images']} | " + " | ".join(values) + " |")
+    for cap, m in PAPER_WOODSCAPE.items():
+        lines.append(f"| Paper (WoodScape) | {cap} m | 697 | " + " | ".join(f"{m[k]:.3f}" for k in METRIC_NAMES) + " |")
+    extra = (f"\nScale check median(gt / pred): {results['scale_ratio']:.3f} "
+             f"(1 = metric); {results['frames']} frames, compared at {results['compare_at']} resolution"
+             f"{', median scaling' if results['median_scaling'] else ', no median scaling'}.\n")  # fmt: skip
+    return "\n".join(lines) + "\n" + extra
+
+
+def evaluate(
+    checkpoint: str | os.PathLike[str],
+    data: str | os.PathLike[str],
+    split: str = "test",
+    out_dir: str | os.PathLike[str] | None = None,
+    caps: Sequence[float] = (80.0, 40.0, 30.0),
+    compare_at: str = "gt",
+    median_scaling: bool = False,
+    pictures: int = 8,
+    device: str = "auto",
+    save_predictions: bool = False,
+    max_frames: int = 0,
+) -> dict[str, Any]:
+    """Evaluate ``checkpoint`` on the ``split`` of the dataset (or sequence folder) ``data``.
+
+    Returns the dict written to ``out_dir/metrics.json`` (when ``out_dir`` is given).
+    ``save_predictions`` also writes ``predictions/<sequence>_<frame>.npy`` (the
+    prediction at the comparison resolution, float32 metres).
+    """
+    from fdn.train import load_distance_net, resolve_device
+
+    if compare_at not in ("gt", "network"):
+        raise UserError(f"--compare-at must be 'gt' or 'network', got {compare_at!r}")
+    dev = resolve_device(device)
+    net, cfg, state = load_distance_net(checkpoint, dev)
+    data_cfg = cfg.data
+    data_cfg.dataset, data_cfg.sequences = str(data), []
+    seqs = sequences_for_split(data_cfg, split)
+    frames = FrameDataset(seqs, data_cfg)
+    if len(frames) == 0:
+        raise UserError(f"{data}: split '{split}' has no frames")
+    order = list(range(len(frames)))
+    if max_frames and len(order) > max_frames:
+        order = [int(i) for i in np.linspace(0, len(order) - 1, max_frames).round()]
+    out = Path(out_dir) if out_dir is not None else None
+    picture_ids = set(int(i) for i in np.linspace(0, len(order) - 1, min(pictures, len(order))).round()) if pictures else set()
+    acc = MetricAccumulator(caps=caps, median_scaling=median_scaling)
+    valid_cache: dict[tuple[int, str], np.ndarray] = {}
+    ratios: list[float] = []
+    evaluated = 0
+    for k, idx in enumerate(order):
+        item = frames[idx]
+        si, frame = frames.items[idx]
+        seq = frames.sequences[si]
+        name = f"{seq.path.name}/{frame:06d}"
+        pred = predict_frame(net, item["image"], item["camera"], cfg)
+        if not item["has_distance"]:
+            continue
+        if compare_at == "gt":
+            gt = item["distance_full"]
+            key = (si, "gt")
+            if key not in valid_cache:
+                c = seq.crop
+                cam = seq.folder.camera.cropped(c.x0, c.y0, c.width, c.height) if (c.width, c.height) != (
+                    seq.folder.camera.width, seq.folder.camera.height) else seq.folder.camera  # fmt: skip
+                valid_cache[key] = cam.pixel_rays("cpu")[1].numpy()
+            p = F.interpolate(pred[None, None], size=gt.shape, mode="bilinear", align_corners=False)[0, 0].numpy()
+        else:
+            gt = item["distance"][0].numpy()
+            key = (si, "net")
+            if key not in valid_cache:
+                valid_cache[key] = item["camera"].pixel_rays("cpu")[1].numpy()
+            p = pred.numpy()
+        valid = valid_cache[key]
+        record = acc.add(p, gt, valid=valid, name=name)
+        evaluated += 1
+        cap0 = max(acc.caps)
+        if record.get(cap0) is not None and math.isfinite(record[cap0]["scale"]):
+            ratios.append(record[cap0]["scale"])
+        if out is not None and save_predictions:
+            (out / "predictions").mkdir(parents=True, exist_ok=True)
+            np.save(out / "predictions" / f"{seq.path.name}_{frame:06d}.npy", p.astype(np.float32))
+        if out is not None and k in picture_ids:
+            img = viz.to_uint8_rgb(item["image"])
+            vmax = min(float(max(caps)), cfg.model.max_distance)
+            gt_net = item["distance"][0].numpy()
+            pred_net = pred.numpy()
+            panel = viz.side_by_side(
+                [img, viz.colorize_distance(pred_net, vmax, 0.5), viz.colorize_distance(gt_net, vmax, 0.5),
+                 viz.colorize_error(np.where(gt_net > 0, pred_net, 0), gt_net)],
+                ["input", "prediction", "ground truth", "rel. error"],
+            )  # fmt: skip
+            viz.save_png(out / "pictures" / f"{seq.path.name}_{frame:06d}.png", panel)
+    if evaluated == 0:
+        raise UserError(f"{data}: split '{split}' has no frame with ground truth (distance/*.npy)")
+    res = acc.results()
+    caps_json = {
+        _cap_key(cap): {
+            "mean": entry["mean"], "pooled": entry["pooled"], "images": entry["images"],
+            "skipped": entry["skipped"], "scale_median": entry["scale_median"], "scale_std": entry["scale_std"],
+        }  # fmt: skip
+        for cap, entry in res.items()
+    }
+    result: dict[str, Any] = {
+        "checkpoint": str(checkpoint),
+        "step": state.get("step"),
+        "data": str(data),
+        "split": split,
+        "frames": evaluated,
+        "compare_at": compare_at,
+        "median_scaling": median_scaling,
+        "network_size": [cfg.data.width, cfg.data.height],
+        "metrics": {cap: entry["mean"] for cap, entry in caps_json.items()},
+        "caps": caps_json,
+        "scale_ratio": float(np.median(ratios)) if ratios else float("nan"),
+        "per_image": [
+            {"name": r["name"], "metrics": {_cap_key(c): m for c, m in r["metrics"].items()}} for r in acc.per_image
+        ],
+        "paper_woodscape": PAPER_WOODSCAPE,
+    }
+    if out is not None:
+        _atomic_write_text(out / "metrics.json", json.dumps(result, indent=2, default=_json_default) + "\n")
+        _atomic_write_text(out / "metrics.md", metrics_markdown(result))
+    return result
+
+
+def _json_default(obj: Any) -> Any:
+    if isinstance(obj, (np.floating, np.integer)):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    raise TypeError(type(obj).__name__)
+
+
+def main(argv: Sequence[str] | None = None, prog: str = "fdn eval") -> int:
+    parser = argparse.ArgumentParser(prog=prog, description="Evaluate a checkpoint against ground-truth distance.")
+    parser.add_argument("--checkpoint", required=True, help="checkpoint written by fdn train (.pt)")
+    parser.add_argument("--data", required=True, help="dataset folder with manifest.json, or one sequence folder")
+    parser.add_argument("--split", default="test", help="split of the manifest (default: test)")
+    parser.add_argument("--out", default="runs/eval", help="output folder (metrics.json, metrics.md, pictures/)")
+    parser.add_argument("--caps", type=float, nargs="+", default=[80.0, 40.0, 30.0], help="distance caps in metres")
+    parser.add_argument("--compare-at", choices=("gt", "network"), default="gt",
+                        help="gt: upsample the prediction to the ground truth (default); network: resample GT (nearest)")
+    parser.add_argument("--median-scaling", action="store_true", help="per-image median scaling (pinhole/KITTI protocol)")
+    parser.add_argument("--pictures", type=int, default=8, help="number of frames drawn to pictures/")
+    parser.add_argument("--save-predictions", action="store_true", help="write predictions/*.npy")
+    parser.add_argument("--max-frames", type=int, default=0, help="evaluate an evenly spaced subset (0 = all)")
+    parser.add_argument("--device", default="auto", help="auto, cpu, cuda")
+    args = parser.parse_args(list(argv) if argv is not None else None)
+    result = evaluate(args.checkpoint, args.data, args.split, args.out, args.caps, args.compare_at,
+                      args.median_scaling, args.pictures, args.device, args.save_predictions, args.max_frames)  # fmt: skip
+    print(metrics_markdown(result))
+    print(f"{prog}: wrote {Path(args.out) / 'metrics.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

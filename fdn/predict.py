@@ -1,0 +1,181 @@
+"""Inference: distance maps for images, folders of images and videos.
+
+``fdn predict --checkpoint CKPT --calib FILE --input IMAGE|FOLDER|VIDEO --out DIR``
+
+Each image is cropped and resized as in training (``data.crop`` of the
+checkpoint's configuration, scaled to this image's size; ``--crop none`` or
+``--crop x0,y0,w,h`` override it), the distance network runs at the network
+size, and its full-resolution output is upsampled bilinearly (pixel centres) back
+to the crop and placed into a map of the **input** resolution. Pixels outside
+the crop or outside the camera's field of view are 0 (no prediction).
+
+Per input frame: ``<name>.npy`` (float32 metres, [H, W] of the input) and
+``<name>.png`` (the colour-mapped distance, near = warm, 0 = black); with
+``--panel`` also ``<name>_panel.png`` (input | distance). Videos are read with
+cv2.VideoCapture; frame k becomes ``<video>_<k:06d>``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+from typing import Any, Iterator, Sequence
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from fdn import viz
+from fdn.config import Config
+from fdn.data import CropBox, network_camera, preprocess_image, scaled_crop
+from fdn.errors import UserError
+
+__all__ = ["IMAGE_EXTENSIONS", "VIDEO_EXTENSIONS", "Predictor", "iter_inputs", "main"]
+
+IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
+VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".webm", ".mpg", ".mpeg")
+
+
+class Predictor:
+    """A distance network plus the preprocessing of its checkpoint.
+
+    ``predict(rgb [H, W, 3] uint8)`` -> distance [H, W] float32 metres at the input size.
+    """
+
+    def __init__(self, checkpoint: str | os.PathLike[str], camera: Any, crop: str = "auto", device: str = "auto"):
+        from fdn.train import load_distance_net, resolve_device
+
+        self.device = resolve_device(device)
+        self.net, self.cfg, _ = load_distance_net(checkpoint, self.device)
+        self.camera = camera
+        self.crop = self._crop(crop, self.cfg, camera.width, camera.height)
+        self.net_camera = network_camera(camera, self.crop, self.cfg.data.width, self.cfg.data.height)
+        self.valid = camera.pixel_rays("cpu")[1].numpy()
+
+    @staticmethod
+    def _crop(spec: str, cfg: Config, width: int, height: int) -> CropBox:
+        if spec == "auto":
+            return scaled_crop(cfg.data, width, height, where="checkpoint config data.crop (use --crop none to skip)")
+        if spec == "none":
+            return CropBox(0, 0, width, height)
+        try:
+            x0, y0, w, h = (int(v) for v in spec.split(","))
+        except ValueError:
+            raise UserError(f"--crop: expected auto, none or x0,y0,width,height, got {spec!r}") from None
+        if x0 < 0 or y0 < 0 or w <= 0 or h <= 0 or x0 + w > width or y0 + h > height:
+            raise UserError(f"--crop {spec}: does not fit the {width}x{height} image")
+        return CropBox(x0, y0, w, h)
+
+    @torch.no_grad()
+    def predict(self, rgb: np.ndarray, where: str = "input") -> np.ndarray:
+        h, w = rgb.shape[:2]
+        if (w, h) != (self.camera.width, self.camera.height):
+            raise UserError(
+                f"{where}: image is {w}x{h} but the calibration is {self.camera.width}x{self.camera.height}"
+            )
+        c, cfg = self.crop, self.cfg
+        image = preprocess_image(rgb, c, cfg.data.width, cfg.data.height)
+        out = self.net(image[None].to(self.device))
+        pred = out[min(out)][:, :1]
+        if cfg.model.output == "depth":
+            from fdn.camera import depth_to_distance
+
+            pred = depth_to_distance(pred, self.net_camera)
+        pred = F.interpolate(pred.float(), size=(c.height, c.width), mode="bilinear", align_corners=False)
+        full = np.zeros((h, w), np.float32)
+        full[c.y0 : c.y0 + c.height, c.x0 : c.x0 + c.width] = pred[0, 0].cpu().numpy()
+        full[~self.valid] = 0.0
+        return full
+
+
+def _read_rgb(path: Path) -> np.ndarray:
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise UserError(f"{path}: not a readable image")
+    return np.ascontiguousarray(img[:, :, ::-1])
+
+
+def iter_inputs(path: str | os.PathLike[str], every: int = 1, max_frames: int = 0) -> Iterator[tuple[str, np.ndarray]]:
+    """(name, RGB uint8 [H, W, 3]) for an image, every image of a folder (sorted) or a video's frames."""
+    path = Path(path)
+    if path.is_dir():
+        files = sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_EXTENSIONS and not p.name.startswith("."))
+        if not files:
+            raise UserError(f"{path}: no images ({', '.join(IMAGE_EXTENSIONS)})")
+        for k, p in enumerate(files[::every]):
+            if max_frames and k >= max_frames:
+                return
+            yield p.stem, _read_rgb(p)
+        return
+    if not path.is_file():
+        raise UserError(f"--input {path}: no such file or folder")
+    if path.suffix.lower() in IMAGE_EXTENSIONS:
+        yield path.stem, _read_rgb(path)
+        return
+    cap = cv2.VideoCapture(str(path))
+    if not cap.isOpened():
+        raise UserError(f"{path}: neither an image ({', '.join(IMAGE_EXTENSIONS)}) nor a video OpenCV can open")
+    try:
+        k = emitted = 0
+        while True:
+            ok, frame = cap.read()
+            if not ok:
+                break
+            if k % every == 0:
+                yield f"{path.stem}_{k:06d}", np.ascontiguousarray(frame[:, :, ::-1])
+                emitted += 1
+                if max_frames and emitted >= max_frames:
+                    break
+            k += 1
+        if emitted == 0:
+            raise UserError(f"{path}: the video has no readable frames")
+    finally:
+        cap.release()
+
+
+def main(argv: Sequence[str] | None = None, prog: str = "fdn predict") -> int:
+    parser = argparse.ArgumentParser(prog=prog, description="Distance maps from a checkpoint for images, folders or videos.")
+    parser.add_argument("--checkpoint", required=True, help="checkpoint written by fdn train (.pt)")
+    parser.add_argument("--calib", required=True, help="WoodScape calibration JSON of the input camera")
+    parser.add_argument("--input", required=True, help="an image, a folder of images or a video")
+    parser.add_argument("--out", required=True, help="output folder")
+    parser.add_argument("--crop", default="auto", help="auto (the checkpoint's data.crop), none, or x0,y0,w,h")
+    parser.add_argument("--every", type=int, default=1, help="use every k-th frame/image")
+    parser.add_argument("--max-frames", type=int, default=0, help="stop after this many frames (0 = all)")
+    parser.add_argument("--max-distance", type=float, default=40.0, help="colour map range in metres")
+    parser.add_argument("--panel", action="store_true", help="also write input | distance panels")
+    parser.add_argument("--no-png", action="store_true", help="only the .npy distance maps")
+    parser.add_argument("--device", default="auto", help="auto, cpu, cuda")
+    args = parser.parse_args(list(argv) if argv is not None else None)
+    if args.every < 1:
+        raise UserError(f"--every must be >= 1, got {args.every}")
+    from fdn.io_woodscape import load_calibration
+
+    camera = load_calibration(args.calib)
+    predictor = Predictor(args.checkpoint, camera, crop=args.crop, device=args.device)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    count = 0
+    for name, rgb in iter_inputs(args.input, args.every, args.max_frames):
+        distance = predictor.predict(rgb, where=f"{args.input} ({name})")
+        tmp = out / f".{name}.npy.tmp"
+        with open(tmp, "wb") as f:
+            np.save(f, distance)
+        os.replace(tmp, out / f"{name}.npy")
+        if not args.no_png:
+            colour = viz.colorize_distance(distance, args.max_distance, 0.5)
+            viz.save_png(out / f"{name}.png", colour)
+            if args.panel:
+                viz.save_png(out / f"{name}_panel.png", viz.side_by_side([rgb, colour], ["input", "distance"]))
+        count += 1
+    c = predictor.crop
+    print(f"{prog}: {count} distance map(s) in {out} (crop {c.x0},{c.y0},{c.width}x{c.height} -> "
+          f"{predictor.cfg.data.width}x{predictor.cfg.data.height} network input)")  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

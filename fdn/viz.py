@@ -1,0 +1,246 @@
+"""Pictures: colour maps, distance and error colourisation, panels, fisheye isolines.
+
+All functions take and return numpy arrays; colour images are uint8 RGB [H, W, 3].
+Distances are in metres with 0 (or non-finite) = no value, drawn black.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import cv2
+import numpy as np
+import torch
+
+__all__ = [
+    "apply_colormap",
+    "colorize_distance",
+    "colorize_error",
+    "to_uint8_rgb",
+    "side_by_side",
+    "stack_rows",
+    "label",
+    "theta_map",
+    "draw_theta_isolines",
+    "valid_boundary_mask",
+    "draw_valid_boundary",
+    "save_png",
+]
+
+_CV2_MAPS = {"turbo": cv2.COLORMAP_TURBO, "magma": cv2.COLORMAP_MAGMA, "viridis": cv2.COLORMAP_VIRIDIS,
+             "inferno": cv2.COLORMAP_INFERNO, "jet": cv2.COLORMAP_JET}  # fmt: skip
+
+
+def apply_colormap(values: np.ndarray, cmap: str = "turbo") -> np.ndarray:
+    """values [H, W] in [0, 1] (clipped; NaN -> 0) -> uint8 RGB [H, W, 3] via OpenCV's colour maps."""
+    if cmap not in _CV2_MAPS:
+        raise ValueError(f"fdn.viz: unknown colour map {cmap!r} (have {sorted(_CV2_MAPS)})")
+    v = np.nan_to_num(np.asarray(values, dtype=np.float64), nan=0.0)
+    v8 = np.round(np.clip(v, 0.0, 1.0) * 255.0).astype(np.uint8)
+    return cv2.cvtColor(cv2.applyColorMap(v8, _CV2_MAPS[cmap]), cv2.COLOR_BGR2RGB)
+
+
+def colorize_distance(
+    distance: Any,
+    max_distance: float | None = None,
+    min_distance: float | None = None,
+    cmap: str = "turbo",
+) -> np.ndarray:
+    """Distance [H, W] (metres) -> uint8 RGB: near is warm, far is cool, 0 / non-finite black.
+
+    Log scale between ``min_distance`` (default: 1st percentile of the valid values,
+    at least 0.1 m) and ``max_distance`` (default: their 99th percentile), so that
+    near and far structure are both visible. Pass the same limits to compare maps.
+    """
+    d = np.asarray(_numpy(distance), dtype=np.float64)
+    if d.ndim == 3 and d.shape[0] == 1:
+        d = d[0]
+    if d.ndim != 2:
+        raise ValueError(f"fdn.viz.colorize_distance: expected [H, W], got shape {d.shape}")
+    valid = np.isfinite(d) & (d > 0)
+    if not valid.any():
+        return np.zeros((*d.shape, 3), np.uint8)
+    lo = min_distance if min_distance is not None else max(float(np.percentile(d[valid], 1)), 0.1)
+    hi = max_distance if max_distance is not None else float(np.percentile(d[valid], 99))
+    hi = max(hi, lo * 1.0001)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        v = 1.0 - (np.log(np.clip(d, lo, hi)) - np.log(lo)) / (np.log(hi) - np.log(lo))
+    rgb = apply_colormap(np.where(valid, v, 0.0), cmap)
+    rgb[~valid] = 0
+    return rgb
+
+
+def colorize_error(pred: Any, gt: Any, max_relative_error: float = 0.5, cmap: str = "magma") -> np.ndarray:
+    """Relative error |pred - gt| / gt -> uint8 RGB (bright = large), black where gt has no value."""
+    p = np.asarray(_numpy(pred), dtype=np.float64).squeeze()
+    g = np.asarray(_numpy(gt), dtype=np.float64).squeeze()
+    if p.shape != g.shape:
+        raise ValueError(f"fdn.viz.colorize_error: pred {p.shape} and gt {g.shape} differ")
+    valid = np.isfinite(g) & (g > 0) & np.isfinite(p)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rel = np.where(valid, np.abs(p - g) / np.where(valid, g, 1.0), 0.0)
+    rgb = apply_colormap(rel / max_relative_error, cmap)
+    rgb[~valid] = 0
+    return rgb
+
+
+def _numpy(x: Any) -> np.ndarray:
+    if hasattr(x, "detach"):
+        x = x.detach().cpu().numpy()
+    return np.asarray(x)
+
+
+def to_uint8_rgb(image: Any) -> np.ndarray:
+    """[H, W], [H, W, 1|3], [3, H, W] (float in [0, 1] or uint8) -> uint8 RGB [H, W, 3]."""
+    a = _numpy(image)
+    if a.ndim == 3 and a.shape[0] in (1, 3) and a.shape[-1] not in (1, 3):
+        a = np.transpose(a, (1, 2, 0))
+    if a.ndim == 2:
+        a = a[..., None]
+    if a.shape[-1] == 1:
+        a = np.repeat(a, 3, axis=-1)
+    if a.dtype != np.uint8:
+        a = np.round(np.clip(np.nan_to_num(a.astype(np.float64)), 0.0, 1.0) * 255.0).astype(np.uint8)
+    return np.ascontiguousarray(a[..., :3])
+
+
+def label(image: np.ndarray, text: str, scale: float | None = None) -> np.ndarray:
+    """A copy of ``image`` with ``text`` in the upper-left corner (white on a dark box)."""
+    img = to_uint8_rgb(image).copy()
+    h = img.shape[0]
+    scale = scale if scale is not None else max(0.3, min(1.0, h / 400.0))
+    thickness = 1 if scale < 0.8 else 2
+    (tw, th), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, thickness)
+    cv2.rectangle(img, (0, 0), (tw + 6, th + base + 6), (0, 0, 0), -1)
+    cv2.putText(img, text, (3, th + 3), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), thickness, cv2.LINE_AA)
+    return img
+
+
+def side_by_side(images: Sequence[Any], labels: Sequence[str] | None = None, gap: int = 2) -> np.ndarray:
+    """Panels next to each other at the first one's height (others resized, aspect kept)."""
+    if not images:
+        raise ValueError("fdn.viz.side_by_side: no images")
+    tiles = [to_uint8_rgb(im) for im in images]
+    h = tiles[0].shape[0]
+    out = []
+    for k, tile in enumerate(tiles):
+        if tile.shape[0] != h:
+            w = max(1, int(round(tile.shape[1] * h / tile.shape[0])))
+            tile = cv2.resize(tile, (w, h), interpolation=cv2.INTER_NEAREST)
+        if labels is not None and k < len(labels) and labels[k]:
+            tile = label(tile, labels[k])
+        out.append(tile)
+        if gap and k < len(tiles) - 1:
+            out.append(np.zeros((h, gap, 3), np.uint8))
+    return np.concatenate(out, axis=1)
+
+
+def stack_rows(rows: Sequence[np.ndarray], gap: int = 2) -> np.ndarray:
+    """Rows on top of each other, padded with black to the widest."""
+    width = max(r.shape[1] for r in rows)
+    out = []
+    for k, r in enumerate(rows):
+        r = to_uint8_rgb(r)
+        if r.shape[1] < width:
+            r = np.concatenate([r, np.zeros((r.shape[0], width - r.shape[1], 3), np.uint8)], axis=1)
+        out.append(r)
+        if gap and k < len(rows) - 1:
+            out.append(np.zeros((gap, width, 3), np.uint8))
+    return np.concatenate(out, axis=0)
+
+
+def _camera_for(image: np.ndarray, camera: Any) -> Any:
+    h, w = image.shape[:2]
+    if (camera.width, camera.height) != (w, h):
+        camera = camera.resized(w, h)
+    return camera
+
+
+def theta_map(camera: Any) -> tuple[np.ndarray, np.ndarray]:
+    """Angle of incidence [H, W] in degrees of every pixel centre, and the valid mask [H, W]."""
+    rays, valid = camera.pixel_rays("cpu", dtype=torch.float64)
+    z = np.clip(rays[..., 2].numpy(), -1.0, 1.0)
+    return np.degrees(np.arccos(z)), valid.numpy().astype(bool)
+
+
+def draw_theta_isolines(
+    image: Any,
+    camera: Any,
+    step_deg: float = 15.0,
+    color: tuple[int, int, int] = (255, 255, 255),
+    thickness: int = 1,
+    labels: bool = True,
+) -> np.ndarray:
+    """Isolines of the incidence angle theta every ``step_deg`` degrees over an image.
+
+    A pixel is on the isoline k * step when theta crosses it between the pixel and its
+    right or lower neighbour (both valid). ``camera`` is resized to the image if their
+    sizes differ. Labels (degrees) go where each isoline crosses the principal row.
+    """
+    if step_deg <= 0:
+        raise ValueError(f"fdn.viz.draw_theta_isolines: step_deg must be > 0, got {step_deg}")
+    img = to_uint8_rgb(image).copy()
+    cam = _camera_for(img, camera)
+    theta, valid = theta_map(cam)
+    band = np.floor(theta / step_deg)
+    line = np.zeros(theta.shape, bool)
+    du = (band[:, 1:] != band[:, :-1]) & valid[:, 1:] & valid[:, :-1]
+    dv = (band[1:, :] != band[:-1, :]) & valid[1:, :] & valid[:-1, :]
+    line[:, 1:] |= du
+    line[1:, :] |= dv
+    if thickness > 1:
+        line = cv2.dilate(line.astype(np.uint8), np.ones((thickness, thickness), np.uint8)) > 0
+    img[line] = color
+    if labels:
+        row = int(np.clip(round(getattr(cam, "cy", img.shape[0] / 2)), 0, img.shape[0] - 1))
+        cols = np.nonzero(du[row])[0]
+        scale = max(0.3, min(0.8, img.shape[0] / 800.0))
+        for col in cols:
+            value = band[row, col + 1] if band[row, col + 1] > band[row, col] else band[row, col]
+            if col > getattr(cam, "cx", img.shape[1] / 2):
+                cv2.putText(img, f"{value * step_deg:g}", (int(col) + 2, row - 3), cv2.FONT_HERSHEY_SIMPLEX,
+                            scale, color, 1, cv2.LINE_AA)  # fmt: skip
+    return img
+
+
+def valid_boundary_mask(camera: Any) -> np.ndarray:
+    """Bool [H, W]: valid pixels with an invalid (or out-of-image) 4-neighbour."""
+    _, valid = camera.pixel_rays("cpu")
+    v = valid.numpy().astype(bool)
+    padded = np.pad(v, 1, constant_values=False)
+    interior = padded[:-2, 1:-1] & padded[2:, 1:-1] & padded[1:-1, :-2] & padded[1:-1, 2:]
+    return v & ~interior
+
+
+def draw_valid_boundary(
+    image: Any, camera: Any, color: tuple[int, int, int] = (255, 64, 64), thickness: int = 1
+) -> np.ndarray:
+    """Draw the boundary of the camera's valid pixels (field of view / image circle) over an image."""
+    img = to_uint8_rgb(image).copy()
+    edge = valid_boundary_mask(_camera_for(img, camera))
+    if thickness > 1:
+        edge = cv2.dilate(edge.astype(np.uint8), np.ones((thickness, thickness), np.uint8)) > 0
+    img[edge] = color
+    return img
+
+
+def save_png(path: Any, image: Any) -> None:
+    """Write an RGB image as PNG atomically."""
+    import os
+    import tempfile
+
+    path = os.fspath(path)
+    folder = os.path.dirname(path) or "."
+    os.makedirs(folder, exist_ok=True)
+    ok, data = cv2.imencode(".png", cv2.cvtColor(to_uint8_rgb(image), cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise OSError(f"cannot encode {path} as PNG")
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=os.path.basename(path) + ".", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data.tobytes())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise

@@ -1,0 +1,113 @@
+"""fdn.evaluate: metrics.json equals fdn.metrics on the same arrays (prediction re-read from
+disk, ground truth read and cropped here by hand), the prediction equals an independent
+crop -> resize -> network -> upsample, and the report files are written."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from fdn.camera import FisheyeCamera
+from fdn.config import load_config
+from fdn.evaluate import main
+from fdn.metrics import METRIC_NAMES, distance_metrics
+from fdn.train import build_networks, save_model_checkpoint
+from test_data import write_sequence
+
+W, H = 160, 120
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory, front_json_path):
+    root = tmp_path_factory.mktemp("eval")
+    calib = FisheyeCamera.from_woodscape(front_json_path).resized(W, H).to_woodscape()
+    rng = np.random.default_rng(0)
+    for name in ("seq_a", "seq_b"):
+        seq = write_sequence(root / "ds" / name, calib, [20.0, 0.0, 20.0], seed=len(name))  # static frame kept
+        for f in range(3):
+            d = rng.uniform(1.0, 90.0, (H, W)).astype(np.float32)
+            d[rng.random((H, W)) < 0.2] = 0.0  # pixels without ground truth
+            np.save(seq / "distance" / f"{f:06d}.npy", d)
+    (root / "ds" / "manifest.json").write_text(json.dumps({"splits": {"test": ["seq_a", "seq_b"], "train": []}}))
+    cfg = load_config("smoke", ["model.deformable=false"])
+    torch.manual_seed(1)
+    net, _ = build_networks(cfg)
+    ckpt = root / "ckpt.pt"
+    save_model_checkpoint(ckpt, cfg, net)
+    return root, ckpt, net.eval(), calib
+
+
+def test_metrics_json_matches_fdn_metrics(setup, tmp_path):
+    root, ckpt, net, calib = setup
+    out = tmp_path / "eval"
+    assert main(["--checkpoint", str(ckpt), "--data", str(root / "ds"), "--out", str(out),
+                 "--save-predictions", "--pictures", "2", "--device", "cpu"]) == 0  # fmt: skip
+    result = json.loads((out / "metrics.json").read_text())
+    assert result["frames"] == 6 and len(result["per_image"]) == 6
+    assert set(result["metrics"]) == {"80", "40", "30"}
+    # the crop of the preset, by hand, for a 160x120 recording
+    x0, y0, cw, ch = round(128 * W / 1280), round(64 * H / 966), round(1024 * W / 1280), round(512 * H / 966)
+    valid = FisheyeCamera.from_woodscape(calib).cropped(x0, y0, cw, ch).pixel_rays("cpu")[1].numpy()
+    per_cap = {cap: [] for cap in (80.0, 40.0, 30.0)}
+    ratios = []
+    for record in result["per_image"]:
+        seq, frame = record["name"].split("/")
+        pred = np.load(out / "predictions" / f"{seq}_{frame}.npy")
+        gt = np.load(root / "ds" / seq / "distance" / f"{frame}.npy")[y0 : y0 + ch, x0 : x0 + cw]
+        assert pred.shape == gt.shape
+        if record is result["per_image"][0]:
+            # independent pipeline for the first frame
+            rgb = cv2.imread(str(root / "ds" / seq / "rgb" / f"{frame}.png"))[:, :, ::-1]
+            small = cv2.resize(rgb[y0 : y0 + ch, x0 : x0 + cw].astype(np.float32) / 255, (96, 64),
+                               interpolation=cv2.INTER_AREA)  # fmt: skip
+            with torch.no_grad():
+                p = net(torch.from_numpy(small).permute(2, 0, 1)[None])[0]
+            up = F.interpolate(p, size=gt.shape, mode="bilinear", align_corners=False)[0, 0].numpy()
+            np.testing.assert_allclose(pred, up, rtol=1e-5, atol=1e-4)
+        for cap in per_cap:
+            expected = distance_metrics(pred, gt, cap, valid=valid)
+            got = record["metrics"][f"{cap:g}"]
+            for key in (*METRIC_NAMES, "count"):
+                assert got[key] == pytest.approx(expected[key], rel=1e-5, abs=1e-9), (record["name"], cap, key)
+            per_cap[cap].append(expected)
+        sel = valid & (gt > 1e-3) & (gt <= 80)
+        ratios.append(np.median(gt[sel] / pred[sel]))
+    for cap, images in per_cap.items():
+        for key in METRIC_NAMES:
+            mean = np.mean([m[key] for m in images])
+            assert result["metrics"][f"{cap:g}"][key] == pytest.approx(mean, rel=1e-5)
+    assert result["scale_ratio"] == pytest.approx(np.median(ratios), rel=1e-5)
+    md = (out / "metrics.md").read_text()
+    assert "Paper (WoodScape)" in md and "0.152" in md and "40 m" in md
+    assert len(list((out / "pictures").glob("*.png"))) == 2
+
+
+def test_compare_at_network_resolution_and_median_scaling(setup, tmp_path):
+    root, ckpt, _, _ = setup
+    out = tmp_path / "eval"
+    assert main(["--checkpoint", str(ckpt), "--data", str(root / "ds" / "seq_a"), "--out", str(out),
+                 "--compare-at", "network", "--median-scaling", "--save-predictions", "--pictures", "0",
+                 "--device", "cpu"]) == 0  # fmt: skip
+    result = json.loads((out / "metrics.json").read_text())
+    assert result["frames"] == 3 and result["median_scaling"]
+    assert np.load(out / "predictions" / "seq_a_000000.npy").shape == (64, 96)
+    # recompute the first image by hand: GT resampled nearest at pixel centres, per-image median scaling
+    x0, y0, cw, ch = round(128 * W / 1280), round(64 * H / 966), round(1024 * W / 1280), round(512 * H / 966)
+    cols = np.floor((np.arange(96) + 0.5) * cw / 96).astype(int) + x0
+    rows = np.floor((np.arange(64) + 0.5) * ch / 64).astype(int) + y0
+    gt = np.load(root / "ds" / "seq_a" / "distance" / "000000.npy")[rows[:, None], cols[None, :]]
+    pred = np.load(out / "predictions" / "seq_a_000000.npy")
+    cam = FisheyeCamera.from_woodscape(setup[3]).cropped(x0, y0, cw, ch).resized(96, 64)
+    valid = cam.pixel_rays("cpu")[1].numpy()
+    sel = valid & (gt > 1e-3) & (gt <= 40.0)
+    scaled = pred * np.median(gt[sel] / pred[sel])
+    expected = distance_metrics(scaled, gt, 40.0, valid=valid)
+    got = result["per_image"][0]["metrics"]["40"]
+    assert result["per_image"][0]["name"] == "seq_a/000000"
+    for key in METRIC_NAMES:
+        assert got[key] == pytest.approx(expected[key], rel=1e-5)

@@ -1,0 +1,160 @@
+"""fdn.config and fdn.train: configuration errors, the training loop on a tiny rendered
+sequence (the loss goes down), exact resume, finite losses at zero speed, a clear stop on NaN."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from fdn.config import ConfigError, available_presets, config_from_dict, config_to_dict, load_config, save_config
+from fdn.data import SnippetDataset, collate_snippets
+from fdn.train import NonFiniteLossError, Trainer, load_checkpoint, main
+
+
+# ----------------------------------------------------------------------------- configuration
+
+
+def test_presets_load_and_have_the_paper_settings():
+    assert {"paper", "cpu", "smoke"} <= set(available_presets())
+    paper = load_config("paper")
+    assert (paper.data.width, paper.data.height) == (512, 256)
+    assert paper.data.crop == [128, 64, 1024, 512] and paper.data.snippet_length == 3
+    assert (paper.loss.alpha, paper.loss.beta, paper.loss.gamma, paper.loss.percentile) == (0.85, 0.001, 0.001, 95.0)
+    assert (paper.optim.lr, paper.optim.lr_final, paper.train.epochs, paper.train.batch_size) == (1e-4, 1e-5, 25, 20)
+    assert paper.model.num_layers == 18 and paper.model.norm == "group" and paper.model.deformable
+    assert paper.model.upsample == "pixelshuffle" and paper.data.static_speed_kmh == 2.0
+    for name in ("cpu", "smoke"):
+        load_config(name)
+
+
+def test_config_errors_name_file_and_key(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[loss]\nbackward_sequense = false\n")
+    with pytest.raises(ConfigError, match=r"bad\.toml.*loss\.backward_sequense"):
+        load_config(bad)
+    bad.write_text("[train]\nbatch_size = 'four'\n")
+    with pytest.raises(ConfigError, match=r"bad\.toml.*train\.batch_size.*integer"):
+        load_config(bad)
+    bad.write_text("[modle]\nnorm = 'group'\n")
+    with pytest.raises(ConfigError, match=r"bad\.toml.*unknown section 'modle'"):
+        load_config(bad)
+    with pytest.raises(ConfigError, match=r"model\.upsample.*bilinear"):
+        load_config("smoke", ["model.upsample=bilinear"])
+    with pytest.raises(ConfigError, match=r"unknown preset 'nope'"):
+        load_config("nope")
+    with pytest.raises(ConfigError, match=r"data\.width/height.*multiples of 32"):
+        load_config("smoke", ["data.width=100"])
+
+
+def test_ablation_overrides_and_round_trip(tmp_path):
+    cfg = load_config("paper", ["loss.backward_sequence=false", "model.upsample=nearest",
+                                "loss.csdcl=false", "model.deformable=false", "train.time_budget_s=60"])  # fmt: skip
+    assert not cfg.loss.backward_sequence and cfg.model.upsample == "nearest"
+    assert not cfg.loss.csdcl and not cfg.model.deformable and cfg.train.time_budget_s == 60.0
+    assert config_from_dict(config_to_dict(cfg)) == cfg
+    save_config(cfg, tmp_path / "c.toml")
+    again = load_config(tmp_path / "c.toml")
+    again.source = cfg.source
+    assert again == cfg
+
+
+# ----------------------------------------------------------------------------- training
+
+
+@pytest.fixture(scope="session")
+def tiny_sequence(tmp_path_factory) -> Path:
+    """A tiny rendered sequence (albedo shading), 5 frames at 128x96."""
+    from synth.sequence import render_sequence
+
+    out = tmp_path_factory.mktemp("tiny_render") / "seq"
+    render_sequence(out, "city", seed=3, frames=5, size=(128, 96), shading="albedo", spp=1)
+    return out
+
+
+def _cfg(seq: Path, *overrides: str):
+    return load_config(
+        "smoke",
+        [f"data.sequences={json.dumps([str(seq)])}", "data.static_speed_kmh=0.5", *overrides],
+    )
+
+
+@pytest.mark.slow
+def test_training_lowers_the_loss(tiny_sequence, tmp_path):
+    # one fixed batch (2 snippets, no jitter) so that the loss values are comparable
+    cfg = _cfg(tiny_sequence, "data.max_snippets=2", "data.color_augmentation=false", "model.deformable=false",
+               "optim.lr=5e-4", "train.max_steps=6", "train.epochs=100")  # fmt: skip
+    trainer = Trainer(cfg, tmp_path / "run")
+    summary = trainer.train()
+    losses = [h["loss"] for h in trainer.history]
+    assert summary["step"] == 6 and len(losses) == 6
+    assert all(torch.isfinite(torch.tensor(losses)))
+    assert sum(losses[-2:]) / 2 < 0.97 * sum(losses[:2]) / 2, losses
+    # every term of Eq. (13) was computed
+    for key in ("photometric_forward", "photometric_backward", "distance_consistency", "smoothness"):
+        assert key in trainer.history[0]
+    assert (tmp_path / "run" / "checkpoints" / "last.pt").is_file()
+    assert list((tmp_path / "run" / "tensorboard").glob("events.out.tfevents.*"))
+
+
+@pytest.mark.slow
+def test_resume_gives_the_identical_next_step(tiny_sequence, tmp_path):
+    overrides = [f"data.sequences={json.dumps([str(tiny_sequence)])}", "data.static_speed_kmh=0.5",
+                 "train.epochs=5", "train.progress=false", "model.deformable=false",
+                 "data.width=64", "data.height=32", "train.batch_size=1"]  # 3 snippets: 3 steps/epoch
+    out = tmp_path / "cli"
+    # interrupted run through the command line: 1 step (mid-epoch), then resume for 3 more (into epoch 1)
+    assert main(["--config", "smoke", *overrides, "train.max_steps=1", "--out", str(out)]) == 0
+    first = load_checkpoint(out / "checkpoints" / "last.pt")
+    assert first["step"] == 1 and first["step_in_epoch"] == 1 and first["epoch"] == 0
+    assert main(["--resume", "--out", str(out), "train.max_steps=4"]) == 0
+    resumed = load_checkpoint(out / "checkpoints" / "last.pt")
+    assert resumed["step"] == 4 and resumed["epoch"] == 1 and resumed["step_in_epoch"] == 1
+    # uninterrupted reference
+    ref = Trainer(load_config("smoke", [*overrides, "train.max_steps=4"]), tmp_path / "ref")
+    ref.train()
+    assert [h["loss"] for h in resumed["history_tail"]] == [h["loss"] for h in ref.history[1:]]
+    for name in ("distance_net", "pose_net"):
+        ref_state = getattr(ref, name).state_dict()
+        for key, value in resumed[name].items():
+            assert torch.equal(value, ref_state[key]), f"{name}.{key} differs after resume"
+
+
+@pytest.mark.slow
+def test_zero_speed_snippet_gives_finite_loss_and_gradients(tiny_sequence, tmp_path):
+    cfg = _cfg(tiny_sequence)
+    trainer = Trainer(cfg, tmp_path / "run")
+    batch = collate_snippets([trainer.dataset[0], trainer.dataset[1]])
+    batch["dx"] = torch.zeros_like(batch["dx"])  # the vehicle stands still
+    total, logs = trainer.compute_losses(batch)
+    assert torch.isfinite(total)
+    total.backward()
+    grads = [p.grad for p in trainer.parameters if p.grad is not None]
+    assert grads and all(torch.isfinite(g).all() for g in grads)
+    assert logs["photometric_forward"] >= 0
+
+
+def test_nan_stops_with_a_clear_message(tiny_sequence, tmp_path, monkeypatch):
+    cfg = _cfg(tiny_sequence, "model.deformable=false", "train.max_steps=3")
+    trainer = Trainer(cfg, tmp_path / "run")
+    forward = trainer.distance_net.forward
+
+    def poisoned(image):
+        return {s: d * float("nan") for s, d in forward(image).items()}
+
+    monkeypatch.setattr(trainer.distance_net, "forward", poisoned)
+    with pytest.raises(NonFiniteLossError) as info:
+        trainer.train()
+    message = str(info.value)
+    assert "non-finite loss" in message and "epoch 0" in message and "global step 0" in message
+    assert str(tiny_sequence) in message and "frames [" in message
+    assert trainer.step == 0 and not (tmp_path / "run" / "checkpoints" / "last.pt").exists()
+
+
+def test_dataset_of_the_config(tiny_sequence):
+    ds = SnippetDataset.from_config(_cfg(tiny_sequence))
+    s = ds[0]
+    assert s["images"].shape == (3, 3, 64, 96) and s["has_distance"]
+    assert s["dx"][0, 1] > 0
