@@ -68,6 +68,9 @@ class ModelConfig:
     min_distance: float = 0.1  # D = a sigma + b constrained to [min, max]
     max_distance: float = 100.0
     output: str = "distance"  # "distance" (fisheye) | "depth" (pinhole, D = 1/(a sigma + b))
+    # > 0: initial output of the distance heads in metres (bias init); 0 = zero biases
+    # (sigmoid 0.5: 50 m on 0.1-100 m), the paper's implicit choice
+    init_distance: float = 0.0
 
 
 @dataclass
@@ -259,6 +262,8 @@ def validate(cfg: Config, origin: str = "config") -> None:
     need(m.num_layers in (18, 34, 50), "model.num_layers", f"must be 18, 34 or 50, got {m.num_layers}")
     need(0 < m.min_distance < m.max_distance, "model.min_distance/max_distance",
          f"need 0 < min < max, got {m.min_distance}, {m.max_distance}")
+    need(m.init_distance == 0 or m.min_distance < m.init_distance < m.max_distance, "model.init_distance",
+         f"must be 0 or inside (min_distance, max_distance), got {m.init_distance}")
     need(d.snippet_length >= 2, "data.snippet_length", f"must be >= 2, got {d.snippet_length}")
     need(d.frame_stride >= 1, "data.frame_stride", f"must be >= 1, got {d.frame_stride}")
     need(len(d.crop) in (0, 4), "data.crop", f"must be [] or [x0, y0, width, height], got {d.crop}")

@@ -93,6 +93,7 @@ def build_networks(cfg: Config) -> tuple[DistanceNet, PoseNet]:
         num_layers=m.num_layers, norm=m.norm, deformable=m.deformable, upsample=m.upsample,
         output=m.output, min_value=m.min_distance, max_value=m.max_distance,
         scales=tuple(range(cfg.loss.num_scales)),
+        init_value=m.init_distance if m.init_distance > 0 else None,
     )  # fmt: skip
     pose_net = PoseNet(num_layers=m.num_layers, norm=m.norm, deformable=m.deformable)
     return distance_net, pose_net

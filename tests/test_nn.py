@@ -367,3 +367,17 @@ def test_gradients_reach_every_parameter(net_kind):
     # offset branches included, so the deformation can be learned from init.
     zero = [name for name, p in net.named_parameters() if p.grad.abs().sum() == 0]
     assert not zero, zero
+
+
+@pytest.mark.parametrize("output,value", [("distance", 10.0), ("distance", 0.5), ("depth", 10.0), ("depth", 2.0)])
+def test_initial_output_value(output, value):
+    # The head biases map a zero pre-activation to `value`; with the heads' weights
+    # zeroed too, every output pixel at every scale must equal it exactly.
+    net = DistanceNet(deformable=False, output=output, init_value=value)
+    for head in net.decoder.heads.values():
+        torch.nn.init.zeros_(head.weight)
+    out = net(torch.rand(1, 3, 64, 64))
+    for scale, d in out.items():
+        torch.testing.assert_close(d, torch.full_like(d, value), rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="init_value"):
+        DistanceNet(deformable=False, output=output, init_value=200.0)

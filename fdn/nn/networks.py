@@ -13,6 +13,8 @@
 
 from __future__ import annotations
 
+import math
+
 from typing import Literal
 
 import torch
@@ -66,6 +68,11 @@ class DistanceNet(nn.Module):
         output: "distance" (fisheye, linear map) or "depth" (pinhole, inverse map).
         min_value, max_value: range of the output, metres.
         scales: output scales (default 0..3).
+        init_value: optional initial output (metres) of every head at initialisation:
+            the heads' biases are set so that sigmoid(bias) maps to it. None keeps
+            zero biases (sigmoid 0.5, i.e. 50 m on 0.1-100 m), as the paper implies;
+            a value near the scenes' typical distance shortens short training runs,
+            because Adam moves each parameter by about lr per step.
 
     forward(image [B, 3, H, W] in [0, 1], H and W multiples of 32)
         -> {scale: distance_or_depth [B, 1, H/2^scale, W/2^scale]}.
@@ -84,6 +91,7 @@ class DistanceNet(nn.Module):
         min_value: float = 0.1,
         max_value: float = 100.0,
         scales: tuple[int, ...] = (0, 1, 2, 3),
+        init_value: float | None = None,
     ) -> None:
         super().__init__()
         if output not in ("distance", "depth"):
@@ -96,6 +104,22 @@ class DistanceNet(nn.Module):
         self.encoder = ResNetEncoder(num_layers, in_channels=3, norm=norm, deformable=deformable)
         self.decoder = DistanceDecoder(self.encoder.num_ch_enc, scales=self.scales, upsample=upsample,
                                        deformable=deformable, norm=norm)
+        if init_value is not None:
+            self.set_initial_output(init_value)
+
+    def set_initial_output(self, value: float) -> None:
+        """Set the heads' biases so that a zero pre-activation maps to ``value`` metres."""
+        if not self.min_value < value < self.max_value:
+            raise ValueError(f"{_WHERE}: DistanceNet: 'init_value' must lie in ({self.min_value}, "
+                             f"{self.max_value}), got {value!r}")
+        if self.output == "distance":
+            sigma = (value - self.min_value) / (self.max_value - self.min_value)
+        else:  # depth = 1 / (a sigma + b), a = 1/min - 1/max, b = 1/max
+            sigma = (1.0 / value - 1.0 / self.max_value) / (1.0 / self.min_value - 1.0 / self.max_value)
+        logit = math.log(sigma / (1.0 - sigma))
+        with torch.no_grad():
+            for head in self.decoder.heads.values():
+                head.bias.fill_(logit)
 
     def to_output(self, sigma: Tensor) -> Tensor:
         """Sigmoid -> distance (linear) or depth (inverse), in [min_value, max_value]."""
