@@ -12,7 +12,7 @@ from pathlib import Path
 
 from fdn.errors import UserError
 
-PACKAGE_DATA = Path(__file__).resolve().parent / "data"
+PACKAGE_DATA = Path(__file__).resolve().parent / "resources"
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
