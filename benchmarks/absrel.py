@@ -21,20 +21,15 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
-import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
-import torch
+from benchmarks.common import RESULTS, commit, machine, write_json
+from fdn.atomic import atomic_write_text
 
-ROOT = Path(__file__).resolve().parent
-WORK = ROOT / "work"
-RESULTS = ROOT / "results"
+WORK = Path(__file__).resolve().parent / "work"
 
 #: The fixed synthetic sets: train scenes and held-out test scenes (other seeds).
 DATASETS = {
@@ -83,53 +78,6 @@ _KEYS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
 _TITLES = ("Abs Rel", "Sq Rel", "RMSE", "RMSE log", "δ<1.25", "δ<1.25²", "δ<1.25³")
 
 
-def commit() -> str:
-    try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True, timeout=10)
-    except (OSError, subprocess.SubprocessError):
-        return "uncommitted"
-    value = out.stdout.strip()
-    if out.returncode != 0 or len(value) != 40:
-        return "uncommitted"
-    dirty = subprocess.run(["git", "status", "--porcelain"], cwd=ROOT,
-                           capture_output=True, text=True, timeout=10).stdout.strip()  # fmt: skip
-    return value + ("+dirty" if dirty else "")
-
-
-def machine() -> dict[str, Any]:
-    cpu = platform.processor() or ""
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    info: dict[str, Any] = {"platform": platform.platform(), "cpu": cpu, "cores": os.cpu_count(),
-                            "torch": torch.__version__, "torch_threads": torch.get_num_threads(),
-                            "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None}  # fmt: skip
-    try:
-        info["loadavg_at_start"] = os.getloadavg()[0]
-    except OSError:
-        pass
-    return info
-
-
-def write_json(path: Path, obj: Any) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(obj, f, indent=2)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def render(kind: str) -> Path:
     """Render (or resume) the fixed dataset; returns its folder (with manifest.json)."""
     from synth.dataset import render_dataset
@@ -137,7 +85,7 @@ def render(kind: str) -> Path:
     WORK.mkdir(parents=True, exist_ok=True)
     config = WORK / f"dataset_{kind}.toml"
     if not config.exists() or config.read_text() != DATASETS[kind]:
-        config.write_text(DATASETS[kind])
+        atomic_write_text(config, DATASETS[kind])
     out = WORK / f"data_{kind}"
     render_dataset(config, out, progress=sys.stderr.isatty())
     return out

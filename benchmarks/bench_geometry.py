@@ -4,7 +4,7 @@ numpy.roots, project / unproject throughput, and inverse_warp forward+backward.
 Run: .venv/bin/python -m benchmarks.bench_geometry [--repeats N] [--out PATH]
 
 Writes benchmarks/results/geometry.json atomically:
-{"commit": git HEAD or "uncommitted", "machine": {...}, "results": {...}}
+{"commit": git HEAD (+dirty) or "unknown", "machine": {...}, "results": {...}}
 with medians over repeats (after warm-up), and prints a markdown table.
 """
 
@@ -14,73 +14,23 @@ import argparse
 import json
 import math
 import os
-import platform
-import statistics
-import subprocess
-import tempfile
-import time
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import torch
 
+from benchmarks.common import ROOT, RESULTS, commit, machine, time_repeats, write_json
 from fdn.camera import FisheyeCamera
 from fdn.pose import pose_to_transform
 from fdn.warp import inverse_warp
 
-ROOT = Path(__file__).resolve().parents[1]
-RESULTS = ROOT / "benchmarks" / "results" / "geometry.json"
+OUT = RESULTS / "geometry.json"
 
 
 def shared_root() -> Path:
     override = os.environ.get("FDN_SHARED")
     return Path(override).expanduser().resolve() if override else ROOT.parent / "shared"
-
-
-def _commit() -> str:
-    try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True, timeout=10)
-    except (OSError, subprocess.SubprocessError):
-        return "uncommitted"
-    commit = out.stdout.strip()
-    return commit if out.returncode == 0 and len(commit) == 40 else "uncommitted"
-
-
-def _machine() -> dict[str, Any]:
-    cpu = platform.processor() or "unknown"
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    info: dict[str, Any] = {
-        "cpu": cpu,
-        "cores": os.cpu_count(),
-        "torch": torch.__version__,
-        "torch_threads": torch.get_num_threads(),
-        "numpy": np.__version__,
-        "python": platform.python_version(),
-    }
-    try:
-        info["loadavg_at_start"] = round(os.getloadavg()[0], 2)
-    except OSError:
-        pass
-    return info
-
-
-def _median_seconds(fn: Callable[[], Any], repeats: int, warmup: int = 1) -> dict[str, float]:
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return {"median_s": statistics.median(times), "min_s": min(times), "repeats": repeats}
 
 
 def bench_lookup_table(calibration: dict, repeats: int, n_roots: int = 2000) -> dict[str, Any]:
@@ -92,7 +42,7 @@ def bench_lookup_table(calibration: dict, repeats: int, n_roots: int = 2000) -> 
         fresh = FisheyeCamera.from_woodscape(calibration)  # no cache: LUT and rays from scratch
         fresh.pixel_rays(dtype=torch.float32)
 
-    lut = _median_seconds(build, repeats)
+    lut = time_repeats(build, repeats)
     rng = np.random.default_rng(0)
     u = rng.uniform(-0.5, width - 0.5, n_roots)
     v = rng.uniform(-0.5, height - 0.5, n_roots)
@@ -106,7 +56,7 @@ def bench_lookup_table(calibration: dict, repeats: int, n_roots: int = 2000) -> 
             real = z[np.abs(z.imag) < 1e-9].real
             real[real >= 0].min()
 
-    per_sample = _median_seconds(roots, max(1, repeats // 2))
+    per_sample = time_repeats(roots, max(1, repeats // 2))
     pixels = width * height
     extrapolated = per_sample["median_s"] / n_roots * pixels
     return {
@@ -129,8 +79,8 @@ def bench_project_unproject(calibration: dict, repeats: int, n: int = 1_000_000)
     uv = torch.stack([torch.rand(n, generator=g) * cam.width - 0.5, torch.rand(n, generator=g) * cam.height - 0.5], -1)
     uv, dist = uv.float(), dist.float()
     with torch.no_grad():
-        project = _median_seconds(lambda: cam.project(points), repeats)
-        unproject = _median_seconds(lambda: cam.unproject(uv, dist), repeats)
+        project = time_repeats(lambda: cam.project(points), repeats)
+        unproject = time_repeats(lambda: cam.unproject(uv, dist), repeats)
     return {
         "points": n,
         "dtype": "float32",
@@ -163,8 +113,8 @@ def bench_inverse_warp(calibration: dict, repeats: int, batch: int = 8) -> dict[
         "image": "512x256",
         "batch": batch,
         "dtype": "float32",
-        "forward_backward": _median_seconds(forward_backward, repeats, warmup=2),
-        "forward": _median_seconds(forward, repeats, warmup=1),
+        "forward_backward": time_repeats(forward_backward, repeats, warmup=2),
+        "forward": time_repeats(forward, repeats, warmup=1),
     }
 
 
@@ -184,39 +134,25 @@ def markdown_table(results: dict[str, Any], machine: dict[str, Any]) -> str:
     return head + "\n".join(lines)
 
 
-def write_json_atomic(path: Path, payload: dict[str, Any]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            json.dump(payload, f, indent=2)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def main(argv: list[str] | None = None, prog: str = "bench_geometry") -> int:
     parser = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=5, help="timed repeats per measurement (median)")
-    parser.add_argument("--out", type=Path, default=RESULTS, help="JSON output path")
+    parser.add_argument("--out", type=Path, default=OUT, help="JSON output path")
     parser.add_argument("--calibration", type=Path, default=None,
                         help="WoodScape calibration (default: ../shared/woodscape/front.json)")
     args = parser.parse_args(argv)
     calib_path = args.calibration or shared_root() / "woodscape" / "front.json"
     with open(calib_path, encoding="utf-8") as f:
         calibration = json.load(f)
-    machine = _machine()
+    machine_info = machine()
     results = {
         "calibration": str(calib_path),
         "lookup_table": bench_lookup_table(calibration, args.repeats),
         "project_unproject": bench_project_unproject(calibration, args.repeats),
         "inverse_warp": bench_inverse_warp(calibration, args.repeats),
     }
-    write_json_atomic(args.out, {"commit": _commit(), "machine": machine, "results": results})
-    print(markdown_table(results, machine))
+    write_json(args.out, {"commit": commit(), "machine": machine_info, "results": results})
+    print(markdown_table(results, machine_info))
     print(f"\nwrote {args.out}")
     return 0
 

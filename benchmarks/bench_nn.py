@@ -10,65 +10,16 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
-import statistics
-import subprocess
-import tempfile
 import time
 from pathlib import Path
-from typing import Callable
 
 import torch
 import torch.nn.functional as F
 
+from benchmarks.common import RESULTS, commit, machine, time_repeats, write_json
 from fdn.nn import DistanceNet, deform_conv2d
 
-RESULTS = Path(__file__).resolve().parent / "results" / "nn.json"
-
-
-def _commit() -> str:
-    try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent,
-                             capture_output=True, text=True, timeout=10)
-    except (OSError, subprocess.SubprocessError):
-        return "uncommitted"
-    commit = out.stdout.strip()
-    return commit if out.returncode == 0 and len(commit) == 40 else "uncommitted"
-
-
-def _machine() -> dict:
-    cpu = platform.processor() or ""
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as handle:
-            for line in handle:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    info = {"platform": platform.platform(), "cpu": cpu, "cores": os.cpu_count(),
-            "torch_threads": torch.get_num_threads(), "python": platform.python_version()}
-    try:
-        info["loadavg_at_start"] = os.getloadavg()[0]
-    except OSError:
-        pass
-    return info
-
-
-def _median_time(fn: Callable[[], None], repeats: int, warmup: int = 1) -> dict:
-    for _ in range(warmup):
-        fn()
-    times, cpu_times = [], []
-    for _ in range(repeats):
-        start, cpu_start = time.perf_counter(), time.process_time()
-        fn()
-        times.append(time.perf_counter() - start)
-        cpu_times.append(time.process_time() - cpu_start)
-    # Wall time is what a user waits; process CPU time (all threads) is far
-    # less sensitive to other jobs sharing this 2-core box, so ratios use it too.
-    return {"median_s": statistics.median(times), "min_s": min(times),
-            "median_cpu_s": statistics.median(cpu_times), "repeats": repeats}
+OUT = RESULTS / "nn.json"
 
 
 def bench_distancenet(height: int, width: int, batch: int, repeats: int) -> dict:
@@ -84,7 +35,7 @@ def bench_distancenet(height: int, width: int, batch: int, repeats: int) -> dict
             loss = sum(o.mean() for o in net(image).values())
             loss.backward()
 
-        out["deformable" if deformable else "plain"] = _median_time(step, repeats)
+        out["deformable" if deformable else "plain"] = time_repeats(step, repeats)
     out["overhead_ratio"] = out["deformable"]["median_s"] / out["plain"]["median_s"]
     out["overhead_ratio_cpu"] = out["deformable"]["median_cpu_s"] / out["plain"]["median_cpu_s"]
     return out
@@ -115,7 +66,7 @@ def bench_layer(name: str, batch: int, in_ch: int, out_ch: int, height: int, wid
 
     for key, fn in (("deform_forward", deform_fwd), ("conv_forward", conv_fwd),
                     ("deform_forward_backward", deform_fb), ("conv_forward_backward", conv_fb)):
-        result[key] = _median_time(fn, repeats)
+        result[key] = time_repeats(fn, repeats)
     result["forward_ratio"] = result["deform_forward"]["median_s"] / result["conv_forward"]["median_s"]
     result["forward_backward_ratio"] = (result["deform_forward_backward"]["median_s"]
                                         / result["conv_forward_backward"]["median_s"])
@@ -125,24 +76,10 @@ def bench_layer(name: str, batch: int, in_ch: int, out_ch: int, height: int, wid
     return result
 
 
-def _write_atomic(path: Path, payload: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as handle:
-            json.dump(payload, handle, indent=2)
-            handle.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def main(argv: list[str] | None = None, prog: str = "bench_nn") -> int:
     parser = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=3, help="timed runs per case (median reported)")
-    parser.add_argument("--out", type=Path, default=RESULTS, help="output JSON path")
+    parser.add_argument("--out", type=Path, default=OUT, help="output JSON path")
     parser.add_argument("--threads", type=int, default=1,
                         help="torch intra-op threads (default 1: stable medians on a shared box; 0: torch default)")
     args = parser.parse_args(argv)
@@ -151,7 +88,7 @@ def main(argv: list[str] | None = None, prog: str = "bench_nn") -> int:
     if args.threads > 0:
         torch.set_num_threads(args.threads)
     started = time.perf_counter()
-    machine = _machine()
+    machine_info = machine()
     results: dict = {}
     for width, height in ((256, 128), (512, 256)):
         key = f"distancenet_fwd_bwd_{width}x{height}_b2"
@@ -163,9 +100,9 @@ def main(argv: list[str] | None = None, prog: str = "bench_nn") -> int:
                        ("layer_decoder_16ch_256x512", (2, 16, 16, 256, 512))):
         results[name] = bench_layer(name, *spec, repeats=args.repeats)
         print(name, json.dumps({k: v for k, v in results[name].items() if "ratio" in k}), flush=True)
-    payload = {"commit": _commit(), "machine": machine, "torch": torch.__version__,
+    payload = {"commit": commit(), "machine": machine_info, "torch": torch.__version__,
                "results": results, "total_wall_s": time.perf_counter() - started}
-    _write_atomic(args.out, payload)
+    write_json(args.out, payload)
     print(f"wrote {args.out} in {payload['total_wall_s']:.1f} s")
     return 0
 

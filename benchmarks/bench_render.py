@@ -20,56 +20,17 @@ Timings are medians over repeats after one warm-up render (JIT compilation).
 from __future__ import annotations
 
 import argparse
+import itertools
 import os
-import platform
 import resource
-import statistics
-import subprocess
 import time
-from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-RESULTS = ROOT / "benchmarks" / "results" / "render.json"
+from benchmarks.common import RESULTS, commit, machine, time_repeats, write_json
 
-
-def _commit() -> str:
-    try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True, timeout=10)
-    except (OSError, subprocess.SubprocessError):
-        return "uncommitted"
-    c = out.stdout.strip()
-    return c if out.returncode == 0 and len(c) == 40 else "uncommitted"
-
-
-def _machine(variant: str, load_at_start: list[float]) -> dict[str, Any]:
-    cpu = platform.processor() or ""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {
-        "platform": platform.platform(),
-        "python": platform.python_version(),
-        "cpu": cpu,
-        "cpu_count": os.cpu_count(),
-        "mitsuba_variant": variant,
-        "load_average_at_start": load_at_start,
-    }
-
-
-def _median_time(fn: Callable[[int], Any], repeats: int) -> tuple[float, list[float]]:
-    times = []
-    for r in range(repeats):
-        t0 = time.perf_counter()
-        fn(r)
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times), times
+OUT = RESULTS / "render.json"
 
 
 def _psnr(a: np.ndarray, b: np.ndarray) -> float:
@@ -80,20 +41,19 @@ def _psnr(a: np.ndarray, b: np.ndarray) -> float:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="bench_render", description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="small sizes only (smoke run)")
-    p.add_argument("--out", default=str(RESULTS))
+    p.add_argument("--out", default=str(OUT))
     args = p.parse_args(argv)
 
     import drjit as dr
 
     from fdn.camera import FisheyeCamera
-    from synth.io import write_json
     from synth.render import DEFAULT_SPP, Renderer, select_variant
     from synth.scene import build_world
     from synth.sequence import default_calibration_path
 
     mi = select_variant()
     t_start = time.perf_counter()
-    load_at_start = list(os.getloadavg())
+    machine_info = {**machine(), "mitsuba_variant": mi.variant(), "load_average_at_start": list(os.getloadavg())}
     world = build_world("city", 3)
     base = FisheyeCamera.from_woodscape(default_calibration_path())
     sizes = [(160, 120), (320, 240)] if args.quick else [(640, 483), (1280, 966)]
@@ -108,23 +68,24 @@ def main(argv: list[str] | None = None) -> int:
         # -- distance pass
         r = Renderer(world, cam, shading="albedo")
         origin, dirs, _ = r.world_rays(time_s)
-        r._trace_geometry(origin, dirs, want_albedo=False)  # warm-up (JIT)
-        med, times = _median_time(lambda i: r._trace_geometry(origin, dirs, want_albedo=False), 2 if big else 5)
-        res["distance_pass"] = {"seconds": med, "frames_per_s": 1 / med, "rays_per_s": n / med, "times": times}
+        # one warm-up call (JIT compilation) before every timed series
+        t = time_repeats(lambda: r._trace_geometry(origin, dirs, want_albedo=False), 2 if big else 5)
+        med = t["median_s"]
+        res["distance_pass"] = {"seconds": med, "frames_per_s": 1 / med, "rays_per_s": n / med, "times": t["times"]}
         # raw ray_intersect on the same rays (no id lookup, no numpy round trip)
         ray = r._make_ray(origin, dirs.reshape(-1, 3))
 
-        def raw(_):
+        def raw() -> None:
             si = r.scene.ray_intersect(ray)
             dr.eval(si.t)
             dr.sync_thread()
 
-        raw(0)
-        med, times = _median_time(raw, 3 if big else 10)
-        res["raw_ray_intersect"] = {"seconds": med, "rays_per_s": n / med, "times": times}
-        # albedo frame (complete frame() call)
-        r.frame(time_s, 0)
-        med, times = _median_time(lambda i: r.frame(time_s, i), 2 if big else 3)
+        t = time_repeats(raw, 3 if big else 10)
+        med = t["median_s"]
+        res["raw_ray_intersect"] = {"seconds": med, "rays_per_s": n / med, "times": t["times"]}
+        # albedo frame (complete frame() call): warm-up on frame 0, then frames 0, 1, ...
+        frame_index = itertools.chain([0], itertools.count())
+        med = time_repeats(lambda: r.frame(time_s, next(frame_index)), 2 if big else 3)["median_s"]
         res["albedo_frame"] = {"seconds": med, "frames_per_s": 1 / med}
         del r
         # -- colour (at the big size on the central quarter band of rows, to keep the
@@ -139,11 +100,13 @@ def main(argv: list[str] | None = None) -> int:
             frames_out: list[dict] = []
             raws: list[np.ndarray] = []
 
-            def render(i):
-                frames_out.append(rp.frame(time_s, i))
+            def render() -> None:
+                # frame index = sampler seed: 0, 1, ... in call order
+                frames_out.append(rp.frame(time_s, len(frames_out)))
                 raws.append(rp.last_raw_radiance)
 
-            med, times = _median_time(render, reps)
+            t = time_repeats(render, reps, warmup=0)
+            med, times = t["median_s"], t["times"]
             paths_per_s = n_colour * spp / med
             entry = {"spp": spp, "seconds": med * n / n_colour, "frames_per_s": paths_per_s / (n * spp), "paths_per_s": paths_per_s, "times": times}
             if big:
@@ -151,7 +114,7 @@ def main(argv: list[str] | None = None) -> int:
             if spp == DEFAULT_SPP and not big:
                 # noise floor: one more render with another seed when needed
                 while len(frames_out) < 2:
-                    render(len(frames_out))
+                    render()
                 a, b = frames_out[0]["rgb8"], frames_out[1]["rgb8"]
                 from synth.render import srgb_encode, tonemap
 
@@ -171,9 +134,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{key}: distance {res['distance_pass']['rays_per_s'] / 1e6:.2f} Mrays/s, raw {res['raw_ray_intersect']['rays_per_s'] / 1e6:.2f} Mrays/s", flush=True)
     results["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     results["total_seconds"] = time.perf_counter() - t_start
-    machine = _machine(mi.variant(), load_at_start)
-    machine["load_average_at_end"] = list(os.getloadavg())
-    out = {"commit": _commit(), "machine": machine, "results": results}
+    machine_info["load_average_at_end"] = list(os.getloadavg())
+    out = {"commit": commit(), "machine": machine_info, "results": results}
     write_json(args.out, out)
     # summary table
     print("| size | distance rays/s | raw intersect rays/s | 16 spp s/frame | 64 spp s/frame |")

@@ -16,27 +16,12 @@ sensitive to other jobs on a shared box).
 from __future__ import annotations
 
 import argparse
-import statistics
 import sys
-import time
-from typing import Any, Callable
+from typing import Any
 
 import torch
 
-from benchmarks.absrel import RESULTS, commit, machine, write_json
-
-
-def _median_time(fn: Callable[[], Any], repeats: int, warmup: int = 1) -> dict[str, float]:
-    for _ in range(warmup):
-        fn()
-    wall, cpu = [], []
-    for _ in range(repeats):
-        t0, c0 = time.perf_counter(), time.process_time()
-        fn()
-        wall.append(time.perf_counter() - t0)
-        cpu.append(time.process_time() - c0)
-    return {"median_s": statistics.median(wall), "min_s": min(wall), "median_cpu_s": statistics.median(cpu),
-            "repeats": repeats}  # fmt: skip
+from benchmarks.common import RESULTS, commit, machine, time_repeats, write_json
 
 
 def _batch(width: int, height: int, batch: int) -> dict[str, Any]:
@@ -75,7 +60,7 @@ def bench_train_step(width: int, height: int, batch: int, deformable: bool, repe
     ds.num_static_dropped = 0
     trainer = Trainer(cfg, out_dir=None, dataset=ds)  # type: ignore[arg-type]
     b = _batch(width, height, batch)
-    timing = _median_time(lambda: trainer.train_step(b), repeats)
+    timing = time_repeats(lambda: trainer.train_step(b), repeats)
     timing["samples_per_s"] = batch / timing["median_s"]
     timing["samples_per_cpu_s"] = batch / timing["median_cpu_s"]
     return timing
@@ -91,7 +76,7 @@ def bench_inference(width: int, height: int, deformable: bool, repeats: int) -> 
     net, _ = build_networks(cfg)
     net.eval()
     image = torch.rand(1, 3, height, width, generator=torch.Generator().manual_seed(0))
-    timing = _median_time(lambda: net(image), repeats)
+    timing = time_repeats(lambda: net(image), repeats)
     timing["frames_per_s"] = 1.0 / timing["median_s"]
     return timing
 

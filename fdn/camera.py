@@ -16,13 +16,13 @@ import json
 import math
 import os
 from abc import ABC, abstractmethod
-from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
 import torch
 from torch import Tensor
 
+from fdn.atomic import write_json
 from fdn.errors import UserError
 
 __all__ = [
@@ -323,10 +323,7 @@ class FisheyeCamera(CameraModel):
 
     def save(self, path: str | os.PathLike) -> None:
         """Write the WoodScape JSON atomically."""
-        path = Path(path)
-        tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-        tmp.write_text(json.dumps(self.to_woodscape(), indent=2) + "\n", encoding="utf-8")
-        os.replace(tmp, path)
+        write_json(path, self.to_woodscape())
 
     # -- intrinsic quantities -----------------------------------------------
     @property

@@ -2,14 +2,14 @@
 
 Prints the field of view and the image circle, and writes a picture: the image
 (the real one when given, else a grey canvas) with the incidence-angle isolines
-every ``--step`` degrees and the valid-pixel boundary.
+every ``--step`` degrees, the 90-degree line emphasised, and the valid-pixel
+boundary (drawn by :func:`fdn.viz.draw_theta_isolines`, re-exported here).
 """
 
 from __future__ import annotations
 
 import argparse
 import math
-import os
 from pathlib import Path
 
 import cv2
@@ -18,6 +18,7 @@ import numpy as np
 from fdn.camera import FisheyeCamera
 from fdn.errors import UserError
 from fdn.paths import default_calibration, default_image
+from fdn.viz import draw_theta_isolines, save_png
 
 __all__ = ["describe", "draw_theta_isolines", "main"]
 
@@ -42,56 +43,6 @@ def describe(camera: FisheyeCamera) -> dict[str, float]:
     }
 
 
-def draw_theta_isolines(
-    image: np.ndarray, camera: FisheyeCamera, step_deg: float = 15.0, thickness: int = 2
-) -> np.ndarray:
-    """Draw incidence-angle isolines every ``step_deg`` and the valid-pixel boundary.
-
-    image [H, W, 3] uint8 RGB at the camera's size -> a new image. Isolines are the
-    pixels where floor(theta / step) changes between neighbours (vectorised); the
-    90-degree line (the hemisphere) is drawn in white, the others in yellow, the
-    valid boundary in red.
-    """
-    if image.shape[:2] != (camera.height, camera.width):
-        raise ValueError(f"image is {image.shape[1]}x{image.shape[0]}, camera {camera.width}x{camera.height}")
-    out = image.copy()
-    theta_deg = np.degrees(camera.pixel_theta())
-    _, valid = camera._pixel_rays_numpy()
-    level = np.floor(theta_deg / step_deg).astype(np.int32)
-    edge = np.zeros(level.shape, dtype=bool)
-    edge[:, 1:] |= level[:, 1:] != level[:, :-1]
-    edge[1:, :] |= level[1:, :] != level[:-1, :]
-    kernel = np.ones((thickness, thickness), np.uint8)
-    edge = cv2.dilate(edge.astype(np.uint8), kernel).astype(bool)
-    hemisphere = np.zeros_like(edge)
-    band = np.abs(theta_deg - 90.0) < 0.5 * step_deg
-    hemisphere = edge & band & (np.abs(theta_deg - 90.0) <= np.abs(theta_deg - 90.0).min() + 2.0)
-    out[edge] = (255, 220, 0)
-    out[hemisphere] = (255, 255, 255)
-    boundary = valid.astype(np.uint8)
-    boundary = boundary - cv2.erode(boundary, kernel, borderType=cv2.BORDER_CONSTANT, borderValue=0)
-    out[boundary.astype(bool)] = (255, 40, 40)
-    # Label each isoline once, along the horizontal line through the principal point.
-    row = int(round(min(max(camera.cy, 0), camera.height - 1)))
-    for k in range(1, int(theta_deg.max() // step_deg) + 1):
-        cols = np.nonzero(level[row, int(camera.cx) :] == k)[0]
-        if cols.size:
-            x = int(camera.cx) + int(cols[0]) + 3
-            cv2.putText(out, f"{int(k * step_deg)}", (x, row - 6), cv2.FONT_HERSHEY_SIMPLEX,
-                        0.35 + camera.width / 2500, (255, 220, 0), 1, cv2.LINE_AA)  # fmt: skip
-    return out
-
-
-def write_png(path: str | os.PathLike, rgb: np.ndarray) -> None:
-    """Write an RGB uint8 image atomically."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}{path.suffix}")
-    if not cv2.imwrite(str(tmp), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
-        raise UserError(f"{path}: could not write the image")
-    os.replace(tmp, path)
-
-
 def main(argv: list[str], prog: str = "fdn camera") -> int:
     parser = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
     parser.add_argument("--calib", type=Path, default=None, help="WoodScape calibration JSON (default: the front camera)")
@@ -99,6 +50,8 @@ def main(argv: list[str], prog: str = "fdn camera") -> int:
     parser.add_argument("--step", type=float, default=15.0, help="isoline step in degrees (default 15)")
     parser.add_argument("--out", type=Path, default=Path("camera_isolines.png"), help="picture to write")
     args = parser.parse_args(argv)
+    if args.step <= 0:
+        parser.error(f"--step must be > 0, got {args.step}")
     calib = args.calib or default_calibration()
     camera = FisheyeCamera.from_woodscape(calib)
     image_path = args.image if args.image is not None else (default_image() if args.calib is None else None)
@@ -119,6 +72,6 @@ def main(argv: list[str], prog: str = "fdn camera") -> int:
           f"image corners at {info['image_corner_radius_px']:.1f} px; rho monotonic up to "
           f"{info['theta_max_deg']:.1f} deg ({info['model_circle_radius_px']:.1f} px)")  # fmt: skip
     print(f"  {100 * info['fraction_pixels_beyond_90deg']:.1f}% of the pixels see beyond 90 deg")
-    write_png(args.out, draw_theta_isolines(rgb, camera, args.step))
+    save_png(args.out, draw_theta_isolines(rgb, camera, args.step))
     print(f"  wrote {args.out}")
     return 0

@@ -30,11 +30,9 @@ rows) and ``pictures/`` (input, prediction, ground truth, relative error).
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import sys
-import tempfile
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -43,6 +41,7 @@ import torch
 import torch.nn.functional as F
 
 from fdn import viz
+from fdn.atomic import atomic_write_text, write_json, write_npy
 from fdn.config import Config
 from fdn.data import FrameDataset, sequences_for_split
 from fdn.errors import UserError
@@ -77,19 +76,6 @@ def predict_frame(distance_net: torch.nn.Module, image: torch.Tensor, camera: An
 
         pred = depth_to_distance(pred, camera)
     return pred[0, 0].float().cpu()
-
-
-def _atomic_write_text(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def metrics_markdown(results: dict[str, Any], title: str = "This checkpoint") -> str:
@@ -181,7 +167,7 @@ def evaluate(
             ratios.append(record[cap0]["scale"])
         if out is not None and save_predictions:
             (out / "predictions").mkdir(parents=True, exist_ok=True)
-            np.save(out / "predictions" / f"{seq.path.name}_{frame:06d}.npy", p.astype(np.float32))
+            write_npy(out / "predictions" / f"{seq.path.name}_{frame:06d}.npy", p.astype(np.float32))
         if out is not None and k in picture_ids:
             img = viz.to_uint8_rgb(item["image"])
             vmax = min(float(max(caps)), cfg.model.max_distance)
@@ -221,17 +207,9 @@ def evaluate(
         "paper_woodscape": PAPER_WOODSCAPE,
     }
     if out is not None:
-        _atomic_write_text(out / "metrics.json", json.dumps(result, indent=2, default=_json_default) + "\n")
-        _atomic_write_text(out / "metrics.md", metrics_markdown(result))
+        write_json(out / "metrics.json", result)
+        atomic_write_text(out / "metrics.md", metrics_markdown(result))
     return result
-
-
-def _json_default(obj: Any) -> Any:
-    if isinstance(obj, (np.floating, np.integer)):
-        return obj.item()
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    raise TypeError(type(obj).__name__)
 
 
 def main(argv: Sequence[str] | None = None, prog: str = "fdn eval") -> int:

@@ -29,6 +29,7 @@ import torch
 import torch.nn.functional as F
 
 from fdn import viz
+from fdn.atomic import write_npy
 from fdn.config import Config
 from fdn.data import CropBox, network_camera, preprocess_image, scaled_crop
 from fdn.errors import UserError
@@ -161,10 +162,7 @@ def main(argv: Sequence[str] | None = None, prog: str = "fdn predict") -> int:
     count = 0
     for name, rgb in iter_inputs(args.input, args.every, args.max_frames):
         distance = predictor.predict(rgb, where=f"{args.input} ({name})")
-        tmp = out / f".{name}.npy.tmp"
-        with open(tmp, "wb") as f:
-            np.save(f, distance)
-        os.replace(tmp, out / f"{name}.npy")
+        write_npy(out / f"{name}.npy", distance)
         if not args.no_png:
             colour = viz.colorize_distance(distance, args.max_distance, 0.5)
             viz.save_png(out / f"{name}.png", colour)

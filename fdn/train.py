@@ -38,7 +38,6 @@ import math
 import os
 import random
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any, Sequence
@@ -49,6 +48,7 @@ import torch.nn.functional as F
 from torch.utils.data import DataLoader
 
 from fdn import losses
+from fdn.atomic import torch_save
 from fdn.config import Config, ConfigError, apply_overrides, config_from_dict, config_to_dict, load_config, save_config
 from fdn.data import SnippetDataset, collate_snippets
 from fdn.errors import UserError
@@ -126,22 +126,9 @@ class StepDropSchedule:
         self.lr, self.lr_final, self.drop_step = float(state["lr"]), float(state["lr_final"]), state["drop_step"]
 
 
-def _atomic_torch_save(obj: Any, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    os.close(fd)
-    try:
-        torch.save(obj, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def save_checkpoint(state: dict[str, Any], path: str | os.PathLike[str]) -> None:
     """Write a checkpoint atomically (temp file in the same folder, then os.replace)."""
-    _atomic_torch_save(state, Path(path))
+    torch_save(state, path)
 
 
 def save_model_checkpoint(

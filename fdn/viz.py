@@ -12,6 +12,8 @@ import cv2
 import numpy as np
 import torch
 
+from fdn.atomic import write_png
+
 __all__ = [
     "apply_colormap",
     "colorize_distance",
@@ -163,19 +165,53 @@ def theta_map(camera: Any) -> tuple[np.ndarray, np.ndarray]:
     return np.degrees(np.arccos(z)), valid.numpy().astype(bool)
 
 
+def _crossings(level: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels where ``level`` [H, W] changes towards the right or lower neighbour, both valid.
+
+    Returns (line [H, W], du [H, W-1]): the crossing mask and its horizontal part
+    (du[v, u] is True where the level changes between columns u and u + 1).
+    """
+    line = np.zeros(level.shape, bool)
+    du = (level[:, 1:] != level[:, :-1]) & valid[:, 1:] & valid[:, :-1]
+    dv = (level[1:, :] != level[:-1, :]) & valid[1:, :] & valid[:-1, :]
+    line[:, 1:] |= du
+    line[1:, :] |= dv
+    return line, du
+
+
+def _thicken(mask: np.ndarray, thickness: int) -> np.ndarray:
+    if thickness <= 1:
+        return mask
+    return cv2.dilate(mask.astype(np.uint8), np.ones((thickness, thickness), np.uint8)) > 0
+
+
+def _boundary(valid: np.ndarray) -> np.ndarray:
+    """Bool [H, W]: valid pixels with an invalid (or out-of-image) 4-neighbour."""
+    padded = np.pad(valid, 1, constant_values=False)
+    interior = padded[:-2, 1:-1] & padded[2:, 1:-1] & padded[1:-1, :-2] & padded[1:-1, 2:]
+    return valid & ~interior
+
+
 def draw_theta_isolines(
     image: Any,
     camera: Any,
     step_deg: float = 15.0,
-    color: tuple[int, int, int] = (255, 255, 255),
-    thickness: int = 1,
+    color: tuple[int, int, int] = (255, 220, 0),
+    thickness: int = 2,
     labels: bool = True,
+    hemisphere_color: tuple[int, int, int] | None = (255, 255, 255),
+    boundary_color: tuple[int, int, int] | None = (255, 40, 40),
 ) -> np.ndarray:
     """Isolines of the incidence angle theta every ``step_deg`` degrees over an image.
 
-    A pixel is on the isoline k * step when theta crosses it between the pixel and its
-    right or lower neighbour (both valid). ``camera`` is resized to the image if their
-    sizes differ. Labels (degrees) go where each isoline crosses the principal row.
+    image: anything :func:`to_uint8_rgb` takes, [H, W] or [H, W, 3] -> a new uint8 RGB
+    [H, W, 3]. ``camera`` is resized to the image if their sizes differ. A pixel is on
+    the isoline k * step when theta crosses it between the pixel and its right or lower
+    neighbour (both valid); lines are ``thickness`` pixels wide, in ``color``. The
+    90-degree isoline (the hemisphere, whatever the step) is drawn one pixel wider in
+    ``hemisphere_color``, the valid-pixel boundary (field of view / image circle) in
+    ``boundary_color``; None leaves either out. Labels (degrees) go where each isoline
+    crosses the principal row, right of the principal point.
     """
     if step_deg <= 0:
         raise ValueError(f"fdn.viz.draw_theta_isolines: step_deg must be > 0, got {step_deg}")
@@ -183,33 +219,31 @@ def draw_theta_isolines(
     cam = _camera_for(img, camera)
     theta, valid = theta_map(cam)
     band = np.floor(theta / step_deg)
-    line = np.zeros(theta.shape, bool)
-    du = (band[:, 1:] != band[:, :-1]) & valid[:, 1:] & valid[:, :-1]
-    dv = (band[1:, :] != band[:-1, :]) & valid[1:, :] & valid[:-1, :]
-    line[:, 1:] |= du
-    line[1:, :] |= dv
-    if thickness > 1:
-        line = cv2.dilate(line.astype(np.uint8), np.ones((thickness, thickness), np.uint8)) > 0
-    img[line] = color
+    line, du = _crossings(band, valid)
+    img[_thicken(line, thickness)] = color
+    if hemisphere_color is not None:
+        hemisphere, _ = _crossings(theta >= 90.0, valid)
+        img[_thicken(hemisphere, thickness + 1)] = hemisphere_color
+    if boundary_color is not None:
+        img[_thicken(_boundary(valid), thickness)] = boundary_color
     if labels:
         row = int(np.clip(round(getattr(cam, "cy", img.shape[0] / 2)), 0, img.shape[0] - 1))
         cols = np.nonzero(du[row])[0]
         scale = max(0.3, min(0.8, img.shape[0] / 800.0))
         for col in cols:
-            value = band[row, col + 1] if band[row, col + 1] > band[row, col] else band[row, col]
-            if col > getattr(cam, "cx", img.shape[1] / 2):
-                cv2.putText(img, f"{value * step_deg:g}", (int(col) + 2, row - 3), cv2.FONT_HERSHEY_SIMPLEX,
-                            scale, color, 1, cv2.LINE_AA)  # fmt: skip
+            if col <= getattr(cam, "cx", img.shape[1] / 2):
+                continue
+            value = max(band[row, col], band[row, col + 1]) * step_deg  # the isoline crossed here
+            text_color = hemisphere_color if hemisphere_color is not None and value == 90.0 else color
+            cv2.putText(img, f"{value:g}", (int(col) + 2 + thickness, row - 3 - thickness), cv2.FONT_HERSHEY_SIMPLEX,
+                        scale, text_color, 1, cv2.LINE_AA)  # fmt: skip
     return img
 
 
 def valid_boundary_mask(camera: Any) -> np.ndarray:
     """Bool [H, W]: valid pixels with an invalid (or out-of-image) 4-neighbour."""
     _, valid = camera.pixel_rays("cpu")
-    v = valid.numpy().astype(bool)
-    padded = np.pad(v, 1, constant_values=False)
-    interior = padded[:-2, 1:-1] & padded[2:, 1:-1] & padded[1:-1, :-2] & padded[1:-1, 2:]
-    return v & ~interior
+    return _boundary(valid.numpy().astype(bool))
 
 
 def draw_valid_boundary(
@@ -217,30 +251,10 @@ def draw_valid_boundary(
 ) -> np.ndarray:
     """Draw the boundary of the camera's valid pixels (field of view / image circle) over an image."""
     img = to_uint8_rgb(image).copy()
-    edge = valid_boundary_mask(_camera_for(img, camera))
-    if thickness > 1:
-        edge = cv2.dilate(edge.astype(np.uint8), np.ones((thickness, thickness), np.uint8)) > 0
-    img[edge] = color
+    img[_thicken(valid_boundary_mask(_camera_for(img, camera)), thickness)] = color
     return img
 
 
 def save_png(path: Any, image: Any) -> None:
-    """Write an RGB image as PNG atomically."""
-    import os
-    import tempfile
-
-    path = os.fspath(path)
-    folder = os.path.dirname(path) or "."
-    os.makedirs(folder, exist_ok=True)
-    ok, data = cv2.imencode(".png", cv2.cvtColor(to_uint8_rgb(image), cv2.COLOR_RGB2BGR))
-    if not ok:
-        raise OSError(f"cannot encode {path} as PNG")
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=os.path.basename(path) + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data.tobytes())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """Write an image (anything :func:`to_uint8_rgb` takes) as an RGB PNG atomically."""
+    write_png(path, to_uint8_rgb(image))

@@ -3,20 +3,19 @@
 Every writer encodes the whole file in memory, writes it to a temporary file
 in the destination folder and renames it over the target with ``os.replace``
 (atomic on POSIX within one file system), so a reader or a resumed render
-never sees a half-written file. The readers live in :mod:`fdn.io_woodscape`
-(fdn must never import synth).
+never sees a half-written file. The generic writers live in :mod:`fdn.atomic`
+and are re-exported here under their synth names; only the PLY mesh writer is
+synth's own. The readers live in :mod:`fdn.io_woodscape` (fdn must never
+import synth).
 """
 
 from __future__ import annotations
 
-import io
-import json
 import os
-import tempfile
-from pathlib import Path
-from typing import Any
 
 import numpy as np
+
+from fdn.atomic import atomic_write_bytes, atomic_write_text, encode_png, write_json, write_npy, write_png
 
 __all__ = [
     "atomic_write_bytes",
@@ -27,80 +26,6 @@ __all__ = [
     "write_ply",
     "encode_png",
 ]
-
-
-def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    """Write ``data`` to ``path`` atomically (temp file in the same folder + os.replace)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-
-
-def atomic_write_text(path: str | os.PathLike, text: str) -> None:
-    """Write UTF-8 ``text`` atomically."""
-    atomic_write_bytes(path, text.encode("utf-8"))
-
-
-def _jsonable(obj: Any) -> Any:
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, (np.floating,)):
-        return float(obj)
-    if isinstance(obj, (np.integer,)):
-        return int(obj)
-    if isinstance(obj, (np.bool_,)):
-        return bool(obj)
-    if isinstance(obj, Path):
-        return str(obj)
-    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
-
-
-def write_json(path: str | os.PathLike, obj: Any, indent: int | None = 2) -> None:
-    """Write ``obj`` as JSON atomically (numpy arrays/scalars converted to lists/numbers)."""
-    atomic_write_text(path, json.dumps(obj, indent=indent, default=_jsonable) + "\n")
-
-
-def encode_png(image: np.ndarray) -> bytes:
-    """PNG bytes of a uint8 image: [H, W] grey or [H, W, 3] RGB (stored as RGB, not BGR)."""
-    import cv2
-
-    image = np.asarray(image)
-    if image.dtype != np.uint8:
-        raise TypeError(f"encode_png expects uint8, got {image.dtype}")
-    if image.ndim == 3:
-        if image.shape[2] != 3:
-            raise ValueError(f"encode_png expects [H, W, 3], got {image.shape}")
-        image = image[:, :, ::-1]  # OpenCV writes BGR
-    elif image.ndim != 2:
-        raise ValueError(f"encode_png expects [H, W] or [H, W, 3], got {image.shape}")
-    ok, buf = cv2.imencode(".png", np.ascontiguousarray(image), [cv2.IMWRITE_PNG_COMPRESSION, 3])
-    if not ok:
-        raise RuntimeError("PNG encoding failed")
-    return buf.tobytes()
-
-
-def write_png(path: str | os.PathLike, image: np.ndarray) -> None:
-    """Write a uint8 [H, W] or [H, W, 3] (RGB) image as PNG atomically."""
-    atomic_write_bytes(path, encode_png(image))
-
-
-def write_npy(path: str | os.PathLike, array: np.ndarray) -> None:
-    """Write a numpy array as .npy atomically (no pickle)."""
-    buf = io.BytesIO()
-    np.save(buf, np.ascontiguousarray(array), allow_pickle=False)
-    atomic_write_bytes(path, buf.getvalue())
 
 
 def write_ply(
