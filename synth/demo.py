@@ -1,0 +1,147 @@
+"""``fdn demo``: the main job on the built-in default, end to end on a CPU.
+
+1. camera    the real WoodScape front calibration: field of view, isolines picture;
+2. render    a small synthetic set (synth/configs/demo.toml): three training scenes
+             (city, residential, suburban) and a held-out test scene (another seed);
+3. train     FisheyeDistanceNet, self-supervised and scale-aware, for a few minutes;
+4. evaluate  against the rendered ground truth (caps 80/40/30 m, no median scaling);
+5. report    report.md with the metrics table beside the paper's and the pictures.
+
+Every stage resumes: a second run reuses the rendered frames and continues training
+from the checkpoint until the time budget is spent.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+from fdn.atomic import atomic_write_text, write_json
+from fdn.errors import UserError
+
+DEMO_DATASET = Path(__file__).resolve().parent / "configs" / "demo.toml"
+
+
+def _stage(number: int, title: str) -> float:
+    print(f"\n[demo {number}/5] {title}", flush=True)
+    return time.monotonic()
+
+
+def _done(t0: float) -> None:
+    print(f"           done in {time.monotonic() - t0:.0f} s", flush=True)
+
+
+def run_demo(
+    out_dir: Path,
+    train_minutes: float = 6.0,
+    dataset_config: Path = DEMO_DATASET,
+    preset: str = "cpu",
+    overrides: tuple[str, ...] = (),
+    progress: bool = True,
+) -> dict:
+    """Run the five stages into ``out_dir``; returns the evaluation results."""
+    from fdn.camera import FisheyeCamera
+    from fdn.camera_info import describe
+    from fdn.config import load_config
+    from fdn.evaluate import evaluate, metrics_markdown
+    from fdn.paths import default_calibration, default_image
+    from fdn.train import Trainer
+    from fdn.viz import draw_theta_isolines, save_png
+    from synth.dataset import render_dataset
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    started = time.monotonic()
+
+    t0 = _stage(1, "camera: the real WoodScape front calibration")
+    calib = default_calibration()
+    camera = FisheyeCamera.from_woodscape(calib)
+    info = describe(camera)
+    print(f"           {calib}: {camera.width}x{camera.height}, field of view "
+          f"{info['fov_horizontal_deg']:.1f} x {info['fov_vertical_deg']:.1f} deg, "
+          f"theta = 90 deg at {info['image_circle_90deg_radius_px']:.0f} px")  # fmt: skip
+    image_path = default_image()
+    if image_path is not None:
+        import cv2
+
+        rgb = cv2.cvtColor(cv2.imread(str(image_path)), cv2.COLOR_BGR2RGB)
+        save_png(out_dir / "camera_isolines.png", draw_theta_isolines(rgb, camera, 15.0))
+    _done(t0)
+
+    t0 = _stage(2, f"render: synthetic fisheye sequences ({dataset_config.name})")
+    data_dir = out_dir / "data"
+    render_dataset(dataset_config, data_dir, progress=progress)
+    _done(t0)
+
+    t0 = _stage(3, f"train: '{preset}' preset for {train_minutes:g} minutes of CPU time")
+    cfg = load_config(
+        preset,
+        [f"data.dataset={data_dir}", f"train.time_budget_s={60.0 * train_minutes}", "train.epochs=0", *overrides],
+    )
+    cfg.train.progress = progress
+    run_dir = out_dir / "train"
+    resume = (run_dir / "checkpoints" / "last.pt").is_file()
+    if resume:
+        print(f"           resuming from {run_dir / 'checkpoints' / 'last.pt'}")
+    summary = Trainer(cfg, run_dir, resume=resume).train()
+    print(f"           {summary['step']} steps over {summary['snippets']} snippets, "
+          f"final loss {summary['final_loss']:.4f} ({summary['reason']})")  # fmt: skip
+    _done(t0)
+
+    t0 = _stage(4, "evaluate: the held-out scene against exact rendered distance")
+    eval_dir = out_dir / "eval"
+    results = evaluate(summary["checkpoint"], data_dir, split="test", out_dir=eval_dir, pictures=4)
+    table = metrics_markdown(results)
+    print(table)
+    _done(t0)
+
+    t0 = _stage(5, "report")
+    pictures = sorted((eval_dir / "pictures").glob("*.png")) if (eval_dir / "pictures").is_dir() else []
+    lines = [
+        "# fdn demo report",
+        "",
+        f"Camera: {calib} ({camera.width}x{camera.height}), horizontal field of view "
+        f"{info['fov_horizontal_deg']:.1f} deg.",
+        f"Data: {data_dir} rendered from {dataset_config} (Mitsuba 3, exact distance).",
+        f"Training: preset '{preset}', {summary['step']} steps, {summary['elapsed_s']:.0f} s, "
+        f"{summary['snippets']} snippets; checkpoint {summary['checkpoint']}.",
+        "",
+        "## Distance metrics on the held-out scene (no median scaling)",
+        "",
+        table,
+        "",
+        "A few minutes on a CPU is far from the paper's 25 epochs on 39k frames: these",
+        "numbers show the pipeline working end to end, not the method's accuracy (see",
+        "benchmarks/results/absrel.json for the longer benchmark).",
+        "",
+        "## Pictures",
+        "",
+    ]
+    if (out_dir / "camera_isolines.png").is_file():
+        lines.append("![incidence-angle isolines every 15 degrees](camera_isolines.png)")
+    lines += [f"![{p.stem}]({p.relative_to(out_dir)})" for p in pictures]
+    report = out_dir / "report.md"
+    atomic_write_text(report, "\n".join(lines) + "\n")
+    print(f"           wrote {report}")
+    _done(t0)
+    print(f"\n[demo] finished in {(time.monotonic() - started) / 60:.1f} minutes: {report}")
+    return results
+
+
+def main(argv: list[str], prog: str = "fdn demo") -> int:
+    parser = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", type=Path, default=Path("demo_out"), help="output folder (default demo_out)")
+    parser.add_argument("--train-minutes", type=float, default=6.0, help="training time budget (default 6)")
+    parser.add_argument("--dataset-config", type=Path, default=DEMO_DATASET, help="synthetic dataset config (TOML)")
+    parser.add_argument("--preset", default="cpu", help="training preset or config file (default cpu)")
+    parser.add_argument("overrides", nargs="*", help="training config overrides, key=value")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    args = parser.parse_args(argv)
+    if args.train_minutes <= 0:
+        raise UserError("--train-minutes must be positive")
+    if args.out.exists() and not args.out.is_dir():
+        raise UserError(f"{args.out}: exists and is not a folder")
+    results = run_demo(args.out, args.train_minutes, args.dataset_config, args.preset, tuple(args.overrides),
+                       progress=not args.no_progress)  # fmt: skip
+    write_json(args.out / "summary.json", {"metrics": results.get("metrics", {})})
+    return 0
