@@ -49,6 +49,9 @@ def _parser(prog: str) -> argparse.ArgumentParser:
     r.add_argument("--fps", type=float, default=30.0)
     r.add_argument("--spp", type=_positive_int, default=None, help="samples per pixel of path shading")
     r.add_argument("--shading", choices=("path", "albedo"), default="path")
+    r.add_argument("--albedo-samples", type=_positive_int, default=None,
+                   help="albedo shading: sub-pixel rays averaged per pixel, a perfect square "
+                        "(default 16; 1 = the pixel-centre ray only)")
     r.add_argument("--calib", default=None, help="WoodScape calibration JSON (default: shared/woodscape/front.json)")
     r.add_argument("--start-time", type=float, default=0.0, help="time of frame 0 on the trajectory, seconds")
     r.add_argument("--no-progress", action="store_true")
@@ -80,6 +83,7 @@ def main(argv: list[str] | None = None, prog: str = "fdn synth") -> int:
                 fps=args.fps,
                 spp=args.spp,
                 shading=args.shading,
+                albedo_samples=args.albedo_samples,
                 calib=args.calib,
                 start_time=args.start_time,
                 progress=not args.no_progress,

@@ -12,8 +12,20 @@ centre. From those rays:
 * ``dynamic``: the pixel-centre ray hits a moving object (per-shape id lookup).
 * ``surface``: index of the hit surface (static surfaces first, then moving
   objects, in world order), -1 for none (used by tests to find markers).
-* ``rgb``: ``shading="albedo"``: the surface albedo (texture colour) under the
-  pixel-centre ray, noise-free, a constant sky colour for misses;
+* ``rgb``: ``shading="albedo"``: the surface albedo (texture colour), noise-free,
+  a constant sky colour for misses, averaged in linear RGB over
+  ``albedo_samples`` = K deterministic stratified sub-pixel rays (a sqrt(K) x
+  sqrt(K) grid of cell centres inside the pixel square, exact rays from
+  ``camera.rays``): a box-filtered pixel like a real sensor (and like path
+  shading). Default K = DEFAULT_ALBEDO_SAMPLES = 16: with one pixel-centre ray
+  the band-limited textures alias at small sizes and every frame samples them
+  differently, so a frame warped with the true distance and pose cannot match
+  the next one (measured: mean photometric error, Eq. 8, at the true distance
+  and pose on unoccluded static pixels, city seed 5, 128x96, 0.75 m baseline:
+  0.134 with one ray, 0.059 with 16, 0.044 for path shading; at 320x240 0.084
+  and 0.033). ``albedo_samples=1`` is the pixel-centre lookup (exactly the
+  texture at the centre ray's hit). Distance, dynamic mask and surface always
+  come from the pixel-centre ray;
   ``shading="path"``: path tracing (Mitsuba ``path`` integrator) under an
   analytic sun and sky (Mitsuba ``sunsky``), ``spp`` jittered samples per pixel
   (box filter), optional albedo-demodulated edge-aware denoising, a fixed
@@ -45,6 +57,7 @@ Mitsuba variant.
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass
 from typing import Any, Sequence
@@ -61,12 +74,16 @@ __all__ = [
     "srgb_decode",
     "tonemap",
     "DEFAULT_SPP",
+    "DEFAULT_ALBEDO_SAMPLES",
+    "subpixel_offsets",
     "SKY_ALBEDO_SRGB",
 ]
 
 #: Default samples per pixel of path shading (see benchmarks/results/render.json
 #: for the measured noise floor at 640x483 with the denoiser on).
 DEFAULT_SPP = 16
+#: Default sub-pixel rays per pixel of ``albedo`` shading (a 4 x 4 stratified grid).
+DEFAULT_ALBEDO_SAMPLES = 16
 #: Sky colour used for misses in ``albedo`` shading (sRGB, [0, 1]).
 SKY_ALBEDO_SRGB = (0.55, 0.70, 0.90)
 #: Largest wavefront handed to Mitsuba at once (rays); bounds the memory.
@@ -197,6 +214,22 @@ def world_T_world_vehicle(world: Any, time_s: float) -> np.ndarray:
 # ----------------------------------------------------------------------------- renderer
 
 
+def subpixel_offsets(samples: int) -> np.ndarray:
+    """Stratified sub-pixel offsets [K, 2] (du, dv) in pixels, in (-0.5, 0.5).
+
+    K = n^2 cell centres of an n x n grid over the pixel square
+    [-0.5, 0.5]^2 around the (integer) pixel centre, row-major (dv outer);
+    K = 1 is the pixel centre itself. Deterministic: no random jitter, so
+    albedo renders stay bit-identical and free of sampling noise.
+    """
+    n = int(round(math.sqrt(samples)))
+    if samples < 1 or n * n != samples:
+        raise ValueError(f"albedo_samples must be a perfect square >= 1 (1, 4, 9, 16, ...), got {samples}")
+    c = (np.arange(n) + 0.5) / n - 0.5
+    dv, du = np.meshgrid(c, c, indexing="ij")
+    return np.stack([du.ravel(), dv.ravel()], -1)
+
+
 def _seed32(*parts: int) -> int:
     return int(np.random.SeedSequence([int(p) & 0xFFFFFFFF for p in parts]).generate_state(1)[0])
 
@@ -211,6 +244,8 @@ class Renderer:
             rays and T_vehicle_camera) at the rendered size.
         shading: "path" (default) or "albedo".
         spp: samples per pixel of path shading (default DEFAULT_SPP).
+        albedo_samples: stratified sub-pixel rays per pixel of albedo shading
+            (a perfect square; default DEFAULT_ALBEDO_SAMPLES; 1 = pixel centre).
         seed: base seed of the sampler and the sub-pixel jitter.
         max_depth: path length of the path tracer (3 = direct + one indirect bounce).
         denoise: albedo-demodulated cross-bilateral filter on path shading.
@@ -231,12 +266,16 @@ class Renderer:
         sensor: SensorEffects | None = None,
         variant: str | None = None,
         spheres: Sequence[AnalyticSphere] = (),
+        albedo_samples: int | None = None,
     ) -> None:
         if shading not in ("path", "albedo"):
             raise ValueError(f"shading must be 'path' or 'albedo', got {shading!r}")
         spp = DEFAULT_SPP if spp is None else int(spp)
         if spp < 1:
             raise ValueError(f"spp must be >= 1, got {spp}")
+        albedo_samples = DEFAULT_ALBEDO_SAMPLES if albedo_samples is None else int(albedo_samples)
+        self._subpixel = subpixel_offsets(albedo_samples)  # validates
+        self.albedo_samples = albedo_samples
         self.mi = select_variant(variant)
         import drjit as dr
 
@@ -257,6 +296,7 @@ class Renderer:
         self._rays_cam = rays.detach().cpu().numpy().astype(np.float64)  # [H, W, 3]
         self.valid = valid.detach().cpu().numpy().astype(bool)  # [H, W]
         self._corner_rays: np.ndarray | None = None
+        self._subpixel_rays: tuple[np.ndarray, np.ndarray] | None = None
         self._build_scene()
 
     # ------------------------------------------------------------------ scene
@@ -496,7 +536,7 @@ class Renderer:
         self.set_time(time_s)
         origin, dirs, valid = self.world_rays(time_s)
         flat_valid = valid.reshape(-1)
-        want_albedo = self.shading == "albedo"
+        want_albedo = self.shading == "albedo" and self.albedo_samples == 1
         t, idx, alb, _ = self._trace_geometry(origin, dirs, want_albedo=want_albedo)
         t = np.where(flat_valid, t, 0.0).astype(np.float32)
         idx = np.where(flat_valid & (t > 0), idx, -1).astype(np.int32)
@@ -504,7 +544,10 @@ class Renderer:
         surface = idx.reshape(H, W)
         dynamic = self._is_moving[surface]  # index -1 -> the trailing False
         if self.shading == "albedo":
-            lin = np.where((surface >= 0)[..., None], alb.reshape(H, W, 3), srgb_decode(np.asarray(SKY_ALBEDO_SRGB)))
+            if self.albedo_samples == 1:
+                lin = np.where((surface >= 0)[..., None], alb.reshape(H, W, 3), srgb_decode(np.asarray(SKY_ALBEDO_SRGB)))
+            else:
+                lin = self._albedo_supersampled(time_s, origin)
             enc = srgb_encode(lin)
         else:
             enc = srgb_encode(tonemap(self._path_radiance(time_s, index, origin, distance, surface) * self._exposure))
@@ -521,6 +564,33 @@ class Renderer:
             "object_id": np.where(valid, self._object_ids[surface], 0).astype(np.int32),
             "T_world_camera": self.T_world_camera(time_s),
         }
+
+    def _albedo_supersampled(self, time_s: float, origin: np.ndarray) -> np.ndarray:
+        """Linear albedo [H, W, 3]: mean over the K sub-pixel rays (sky colour for misses).
+
+        Sub-pixel rays outside the field of view do not count; a valid pixel
+        keeps at least its samples inside (pixels whose centre is invalid are
+        blanked by the caller).
+        """
+        H, W = self.height, self.width
+        if self._subpixel_rays is None:
+            uv = np.stack(np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64), indexing="xy"), -1)
+            uv = uv[None] + self._subpixel[:, None, None, :]  # [K, H, W, 2]
+            r, ok = self.camera.rays(torch.from_numpy(uv))
+            r = r.detach().cpu().numpy().astype(np.float64)
+            ok = ok.detach().cpu().numpy().astype(bool) & np.isfinite(r).all(-1)
+            # float32 is ample: these rays only place the anti-aliasing samples (distance uses the centre ray)
+            self._subpixel_rays = (np.where(ok[..., None], r, 0.0).reshape(-1, 3).astype(np.float32), ok.reshape(-1))
+        rays_cam, ok = self._subpixel_rays
+        R = self.T_world_camera(time_s)[:3, :3]
+        dirs = (rays_cam @ R.T).astype(np.float32)
+        t, idx, alb, _ = self._trace_geometry(origin, dirs, want_albedo=True)
+        sky = srgb_decode(np.asarray(SKY_ALBEDO_SRGB))
+        lin = np.where((ok & (t > 0))[:, None], alb.astype(np.float64), sky)
+        w = ok.astype(np.float64).reshape(-1, H * W, 1)
+        total = (lin.reshape(-1, H * W, 3) * w).sum(0)
+        count = w.sum(0)
+        return (total / np.maximum(count, 1.0)).reshape(H, W, 3)
 
     def _corner_setup(self) -> None:
         """Exact camera rays at the (H+1) x (W+1) pixel corners (camera.rays, once)."""

@@ -38,13 +38,13 @@ from typing import Any
 import numpy as np
 
 from fdn.errors import UserError
+from fdn.paths import default_calibration
 from synth.io import write_json, write_npy, write_ply, write_png
 
 __all__ = [
     "SequenceError",
     "render_sequence",
     "default_calibration_path",
-    "shared_folder",
     "parse_size",
     "frame_timestamps_us",
     "frame_complete",
@@ -60,20 +60,9 @@ class SequenceError(UserError):
     """Bad options for a sequence or an output folder that cannot be used (message names it)."""
 
 
-def shared_folder() -> Path:
-    """The project's shared folder: env FDN_SHARED, else the sibling ``shared`` of the repository root."""
-    env = os.environ.get("FDN_SHARED")
-    if env:
-        return Path(env)
-    return Path(__file__).resolve().parents[2] / "shared"
-
-
 def default_calibration_path() -> Path:
-    """The default camera: shared/woodscape/front.json, else the copy shipped in synth/data/front.json."""
-    p = shared_folder() / "woodscape" / "front.json"
-    if p.is_file():
-        return p
-    return Path(__file__).resolve().parent / "data" / "front.json"
+    """The default camera: the real WoodScape front calibration (fdn.paths.default_calibration)."""
+    return default_calibration()
 
 
 def parse_size(text: str | tuple[int, int] | list[int]) -> tuple[int, int]:
@@ -232,15 +221,18 @@ def render_sequence(
     max_depth: int = 3,
     denoise: bool = True,
     sensor: Any = None,
+    albedo_samples: int | None = None,
 ) -> dict[str, Any]:
     """Render (or resume) one sequence folder; see the module docstring for the layout.
 
     preset: scene preset name (synth.scene.build_world(preset, seed)) or a World.
     size: (width, height) or 'WxH'; the calibration is resized exactly.
     sensor: optional synth.render.SensorEffects (noise, JPEG, vignetting; off by default).
+    albedo_samples: stratified sub-pixel rays per pixel of albedo shading (a perfect
+        square, default synth.render.DEFAULT_ALBEDO_SAMPLES; 1 = pixel-centre lookup).
     Returns {"out_dir", "frames", "rendered": [indices], "skipped": [indices], "seconds"}.
     """
-    from synth.render import DEFAULT_SPP, Renderer, select_variant
+    from synth.render import DEFAULT_ALBEDO_SAMPLES, DEFAULT_SPP, Renderer, select_variant, subpixel_offsets
 
     out_dir = Path(out_dir)
     width, height = parse_size(size)
@@ -254,6 +246,11 @@ def render_sequence(
     spp_resolved = int(DEFAULT_SPP if spp is None else spp)
     if spp_resolved < 1:
         raise SequenceError(f"spp must be >= 1, got {spp}")
+    albedo_samples_resolved = int(DEFAULT_ALBEDO_SAMPLES if albedo_samples is None else albedo_samples)
+    try:
+        subpixel_offsets(albedo_samples_resolved)
+    except ValueError as e:
+        raise SequenceError(str(e)) from None
     calib_path, camera = _load_camera(calib, (width, height))
     if out_dir.exists() and not out_dir.is_dir():
         raise SequenceError(f"output path {out_dir} exists and is not a folder")
@@ -283,6 +280,7 @@ def render_sequence(
         "size": [width, height],
         "fps": float(fps),
         "spp": spp_resolved if shading == "path" else None,
+        "albedo_samples": albedo_samples_resolved if shading == "albedo" else None,
         "shading": shading,
         "start_time": float(start_time),
         "max_depth": int(max_depth) if shading == "path" else None,
@@ -345,7 +343,8 @@ def render_sequence(
     t0 = time.perf_counter()
     if todo:
         renderer = Renderer(
-            world, camera, shading=shading, spp=spp_resolved, seed=seed_value, max_depth=max_depth, denoise=denoise, sensor=sensor
+            world, camera, shading=shading, spp=spp_resolved, seed=seed_value, max_depth=max_depth, denoise=denoise, sensor=sensor,
+            albedo_samples=albedo_samples_resolved,
         )
         bar = None
         if progress:

@@ -7,11 +7,13 @@ fdn.losses exactly as training does:
 1. the photometric loss is lowest at the true distance and the true pose:
    scaling the distance by 1.2 or 0.8, rotating the pose by 1 degree about any
    axis, or scaling its translation by 1.1 or 0.9 all raise it;
-2. a free per-pixel log-distance map, initialised to a constant and optimised
-   with the true poses through the photometric loss (+ smoothness), should
-   approach the ground truth. See the xfail reason: on the current renders
-   the photometric objective alone does not recover the (nearly textureless)
-   road from a constant start.
+2. a free log-distance map, initialised to the median of the ground truth and
+   optimised with the true poses through the photometric loss (+ smoothness),
+   halves Abs Rel against the ground truth (and does not with inverted poses).
+   This needs anti-aliased albedo renders (synth.render, albedo_samples): with
+   a single pixel-centre ray the band-limited textures alias and every frame
+   samples them differently, so even the true geometry leaves a large
+   photometric error (0.060 vs 0.019 at the truth, residential 160x120).
 """
 
 from __future__ import annotations
@@ -101,51 +103,107 @@ def test_true_distance_and_pose_minimise_the_photometric_loss(snippet):
         assert float(value) > 1.05 * true, f"{shading}: {name} gives {float(value):.4f} <= true {true:.4f}"
 
 
-@pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    reason="measured 04:45-04:55 UTC on city seed 5, 128x96: a free log-distance map (4-level pyramid "
-    "parameterisation, photometric loss at 4 image scales + edge-aware smoothness, 300 Adam steps) does "
-    "not reduce Abs Rel from the constant start (0.76 -> 0.8-1.0, albedo and path). The objective is "
-    "degenerate per pixel on these renders: started AT the truth, the same optimiser lowers the loss "
-    "from 0.090 to 0.035 while drifting to Abs Rel 0.14, and the road (most of the view) is nearly "
-    "textureless, so far distances match it about as well as the truth. The true geometry is still the "
-    "minimum against global perturbations (test above)",
-)
-def test_free_distance_map_recovers_the_ground_truth(snippet):
-    shading, s, dynamic = snippet
-    if shading == "path":
-        pytest.skip("the known failure is recorded once, on the albedo render (keeps the suite fast)")
-    gt = s["distance"][1, 0].numpy()
+ORACLE_SIZE = (160, 128)  # multiples of 32 (data config); the calibration is resized exactly (aspect_ratio)
+ORACLE_SOURCES = (0, 2, 4, 6)  # snippet positions of the sources (t-3, t-1, t+1, t+3: 0.25 and 0.75 m baselines)
+ORACLE_TARGET = 3
+
+
+@pytest.fixture(scope="module")
+def oracle_snippet(tmp_path_factory):
+    """7 consecutive frames of a residential drive (anti-aliased albedo), target = centre frame."""
+    from synth.sequence import render_sequence
+
+    out = tmp_path_factory.mktemp("oracle_free_map") / "seq"
+    # residential: facades on both sides (the asphalt is nearly textureless);
+    # albedo shading anti-aliased with the default 16 sub-pixel rays (synth.render)
+    render_sequence(out, "residential", seed=5, frames=7, size=ORACLE_SIZE, shading="albedo", progress=False)
+    cfg = load_config("smoke", [
+        f"data.sequences={json.dumps([str(out)])}", "data.crop=[]", "data.crop_reference=[]",
+        f"data.width={ORACLE_SIZE[0]}", f"data.height={ORACLE_SIZE[1]}", "data.frame_stride=1",
+        "data.snippet_length=7",
+    ])  # fmt: skip
+    ds = SnippetDataset(cfg.data.sequences, cfg.data, augment=False)
+    s = ds[0]
+    assert s["has_distance"] and s["has_pose"] and list(s["frames"]) == list(range(7))
+    dynamic = torch.from_numpy(np.asarray(ds.sequences[0].folder.dynamic(ORACLE_TARGET))).bool()[None, None]
+    return s, dynamic
+
+
+def _gaussian_blur(image: torch.Tensor, sigma: float) -> torch.Tensor:
+    """Separable Gaussian blur [B,C,H,W] (replicate padding): a scale space at full resolution."""
+    if sigma <= 0:
+        return image
+    r = int(math.ceil(3 * sigma))
+    k = torch.exp(-torch.arange(-r, r + 1, dtype=image.dtype) ** 2 / (2 * sigma**2))
+    k = k / k.sum()
+    c = image.shape[1]
+    x = F.conv2d(F.pad(image, (r, r, 0, 0), mode="replicate"), k.view(1, 1, 1, -1).repeat(c, 1, 1, 1), groups=c)
+    return F.conv2d(F.pad(x, (0, 0, r, r), mode="replicate"), k.view(1, 1, -1, 1).repeat(c, 1, 1, 1), groups=c)
+
+
+def _optimise_free_map(s, keep: torch.Tensor, poses: list[torch.Tensor], start: float) -> torch.Tensor:
+    """Free log-distance map [1,1,H,W] optimised with Adam through fdn.warp + fdn.losses.
+
+    Coarse to fine: the map is log(start) + up(P8) + up(P4), P8 / P4 free grids at 1/8 and
+    1/4 of the resolution, bilinearly upsampled (a per-pixel map is under-determined on
+    flat paint: measured, it drifts even when started at the truth). Stages blur the
+    images (sigma 4, 2, 1 px) so that the constant start is inside the basin of the
+    photometric loss (its gradient only sees about a pixel around the current match);
+    stage 1 moves P8 only. Loss: reprojection_loss (per-pixel minimum over the sources,
+    Eq. 8) over ``keep`` + 0.05 smoothness (Eq. 11).
+    """
     camera = s["camera"]
-    valid = camera.pixel_rays("cpu")[1].numpy()
-    poses = {k: s["T_gt"][k, 1][None] for k in (0, 2)}
-    h, w = gt.shape
-    start = float(np.median(gt[gt > 0]))  # the best constant in the log sense: a hard start to beat
-    levels = 4
-    params = [torch.zeros(1, 1, h >> l, w >> l, requires_grad=True) for l in range(levels)]
-    pyramid = []
-    for level in range(levels):
-        cam = camera if level == 0 else camera.resized(w >> level, h >> level)
-        imgs = s["images"][None] if level == 0 else F.avg_pool2d(s["images"], 2**level)[None]
-        dyn = dynamic if level == 0 else F.avg_pool2d(dynamic.float(), 2**level) > 0
-        pyramid.append((cam, imgs, dyn))
+    images = s["images"][None]
+    h, w = images.shape[-2:]
+    params = [torch.zeros(1, 1, math.ceil(h / f), math.ceil(w / f), requires_grad=True) for f in (8, 4)]
 
     def log_distance() -> torch.Tensor:
-        up = [p if p.shape[-1] == w else F.interpolate(p, size=(h, w), mode="bilinear", align_corners=False)
-              for p in params]  # fmt: skip
-        return math.log(start) + sum(up)
+        return math.log(start) + sum(F.interpolate(p, size=(h, w), mode="bilinear", align_corners=False) for p in params)
 
-    optimiser = torch.optim.Adam(params, lr=0.05)
-    for _ in range(300):
-        log_d = log_distance()
-        loss = 0.0
-        for level, (cam, imgs, dyn) in enumerate(pyramid):
-            d = log_d.exp() if level == 0 else F.avg_pool2d(log_d, 2**level).exp()
-            loss = loss + _photometric(s, dyn, d, poses, imgs, cam, clip=95.0) + 0.01 * losses.smoothness_loss(d, imgs[:, 1])
-        optimiser.zero_grad()
-        loss.backward()
-        optimiser.step()
-    before = distance_metrics(np.full_like(gt, start), gt, 80.0, valid=valid)["abs_rel"]
-    after = distance_metrics(log_distance().detach().exp()[0, 0].numpy(), gt, 80.0, valid=valid)["abs_rel"]
-    assert after <= 0.5 * before, f"{shading}: Abs Rel {before:.3f} -> {after:.3f}"
+    for stage, sigma in enumerate((4.0, 2.0, 1.0)):
+        blurred = _gaussian_blur(images[0], sigma)[None]  # [1, N, 3, H, W]
+        optimiser = torch.optim.Adam(params[: stage + 1], lr=0.1)
+        for _ in range(40):
+            distance = log_distance().exp()
+            warped, valid = [], []
+            for k, T in zip(ORACLE_SOURCES, poses):
+                wk, vk = inverse_warp(blurred[:, k], distance, T, camera)
+                warped.append(wk)
+                valid.append(vk & keep)
+            target = blurred[:, ORACLE_TARGET]
+            loss, _ = losses.reprojection_loss(target, warped, valid, sources=None, clip_percentile=None)
+            loss = loss + 0.05 * losses.smoothness_loss(distance, target)
+            optimiser.zero_grad()
+            loss.backward()
+            optimiser.step()
+    return log_distance().detach()
+
+
+def _free_map_abs_rel(s, dynamic: torch.Tensor, poses: list[torch.Tensor]) -> tuple[float, float]:
+    gt = s["distance"][ORACLE_TARGET][None]  # [1, 1, H, W]
+    # static, non-sky pixels inside the image circle: sky (gt 0) has no distance and
+    # moving objects break the static-scene assumption of the warp
+    keep = s["camera"].pixel_rays("cpu")[1][None, None] & (gt > 0) & ~dynamic
+    gt_np, keep_np = gt[0, 0].numpy(), keep[0, 0].numpy()
+    start = float(np.median(gt_np[keep_np]))  # the constant start: Abs Rel = the scene's spread
+    pred = _optimise_free_map(s, keep, poses, start).exp()[0, 0].numpy()
+    before = distance_metrics(np.full_like(gt_np, start), gt_np, 80.0, valid=keep_np)["abs_rel"]
+    after = distance_metrics(pred, gt_np, 80.0, valid=keep_np)["abs_rel"]
+    return before, after
+
+
+@pytest.mark.slow
+def test_free_distance_map_recovers_the_ground_truth(oracle_snippet):
+    """A free distance map from a constant start, optimised with the TRUE poses through the
+    photometric loss, halves Abs Rel; with the inverted poses (the wrong direction) it does not."""
+    torch.set_num_threads(1)
+    s, dynamic = oracle_snippet
+    poses = [s["T_gt"][k, ORACLE_TARGET][None] for k in ORACLE_SOURCES]  # T_{source}_{target}
+    before, after = _free_map_abs_rel(s, dynamic, poses)
+    print(f"free map, true poses: Abs Rel {before:.3f} -> {after:.3f}")
+    assert after <= 0.5 * before, f"Abs Rel {before:.3f} -> {after:.3f}"
+    # the same optimisation with T_{target}_{source} in place of T_{source}_{target} must fail
+    inverted = [torch.linalg.inv(T) for T in poses]
+    _, after_inverted = _free_map_abs_rel(s, dynamic, inverted)
+    print(f"free map, inverted poses: Abs Rel {before:.3f} -> {after_inverted:.3f}")
+    assert after_inverted > 0.8 * before, f"inverted poses still give Abs Rel {after_inverted:.3f}"

@@ -179,7 +179,7 @@ def test_albedo_is_bilinear_texture_lookup(front):
     ground = (np.array([-200.0, -200.0, 0.0]), np.array([400.0, 0, 0]), np.array([0, 400.0, 0]))
     tile = 2.0
     world = _world([_quad("ground", *ground, tile, texture="t", category="road")], textures={"t": tex})
-    r = Renderer(world, cam, shading="albedo")
+    r = Renderer(world, cam, shading="albedo", albedo_samples=1)  # the pixel-centre lookup
     f = r.frame(0.0, 0)
     o, d, valid = _rays(r)
     t, ab, _ = _parallelogram_hit(o, d, *ground)
@@ -203,6 +203,75 @@ def test_albedo_is_bilinear_texture_lookup(front):
     assert err.max() <= 2 and err.mean() < 0.3
     sky = ~np.isfinite(t) & valid
     assert np.all(np.abs(f["rgb8"].reshape(-1, 3)[sky].astype(int) - np.round(np.array([0.55, 0.70, 0.90]) * 255)) <= 1)
+
+
+def _ground_albedo_reference(cam, R, o, ground, tile, lin, uv_offsets):
+    """Linear albedo [P, 3] of every pixel: mean over ``uv_offsets`` [K, 2] of the closed-form
+    ground hit's bilinear (repeat-wrap) texture lookup, sky colour for misses; rays from camera.rays."""
+    from synth.render import SKY_ALBEDO_SRGB
+
+    H, W = cam.height, cam.width
+    vv, uu = np.meshgrid(np.arange(H, dtype=np.float64), np.arange(W, dtype=np.float64), indexing="ij")
+    Ht, Wt = lin.shape[:2]
+    sky = srgb_decode(np.asarray(SKY_ALBEDO_SRGB, dtype=np.float64))
+    total, count = np.zeros((H * W, 3)), np.zeros((H * W, 1))
+    for du, dv in uv_offsets:
+        uv_px = torch.from_numpy(np.stack([uu + du, vv + dv], -1).reshape(-1, 2))
+        rays, ok = cam.rays(uv_px)
+        d = rays.numpy().astype(np.float64) @ R.T  # camera -> world
+        ok = ok.numpy() & np.isfinite(d).all(-1)
+        d = np.where(ok[:, None], d, 0.0)
+        t, ab, _ = _parallelogram_hit(o, d, *ground)
+        x = ab[:, 0] * 400.0 / tile * Wt - 0.5
+        y = ab[:, 1] * 400.0 / tile * Ht - 0.5
+        x = np.where(np.isfinite(t), x, 0.0)
+        y = np.where(np.isfinite(t), y, 0.0)
+        x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
+        fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+
+        def at(yy, xx):
+            return lin[yy % Ht, xx % Wt]
+
+        ref = (1 - fy) * ((1 - fx) * at(y0, x0) + fx * at(y0, x0 + 1)) + fy * ((1 - fx) * at(y0 + 1, x0) + fx * at(y0 + 1, x0 + 1))
+        ref = np.where(np.isfinite(t)[:, None], ref, sky)
+        total += np.where(ok[:, None], ref, 0.0)
+        count += ok[:, None]
+    return total / np.maximum(count, 1.0)
+
+
+def test_albedo_antialiased_is_mean_of_subpixel_lookups(front):
+    """albedo_samples=K: each pixel == the mean (linear) of the closed-form bilinear texture lookups
+    at K stratified sub-pixel positions (rays from camera.rays); the distance stays the pixel-centre one.
+    A fine texture (2 texels per 0.25 m) aliases at 128x96: the pixel-centre render differs."""
+    from synth.render import subpixel_offsets
+
+    cam = front.resized(128, 96)
+    tex = _texture(4, 16)
+    ground = (np.array([-200.0, -200.0, 0.0]), np.array([400.0, 0, 0]), np.array([0, 400.0, 0]))
+    tile = 0.25
+    world = _world([_quad("ground", *ground, tile, texture="t", category="road")], textures={"t": tex})
+    lin = srgb_decode(tex.astype(np.float64))
+    r = Renderer(world, cam, shading="albedo", albedo_samples=9)
+    f = r.frame(0.0, 0)
+    centre = Renderer(world, cam, shading="albedo", albedo_samples=1).frame(0.0, 0)
+    o, d, valid = _rays(r)
+    assert np.array_equal(f["distance"], centre["distance"]) and np.array_equal(f["valid"], centre["valid"])
+    # the offsets: a 3 x 3 grid of cell centres inside the pixel square
+    offs = subpixel_offsets(9)
+    assert np.allclose(np.sort(np.unique(offs[:, 0])), [-1 / 3, 0.0, 1 / 3]) and len(np.unique(offs, axis=0)) == 9
+    with pytest.raises(ValueError, match="perfect square"):
+        Renderer(world, cam, shading="albedo", albedo_samples=8)
+    R = r.T_world_camera(0.0)[:3, :3]
+    ref8 = np.round(srgb_encode(_ground_albedo_reference(cam, R, o, ground, tile, lin, offs)) * 255)
+    sel = valid & (f["distance"].reshape(-1) < 30)  # the ground up to 30 m, and the sky (distance 0)
+    got8 = f["rgb8"].reshape(-1, 3)[sel].astype(np.float64)
+    err = np.abs(got8 - ref8[sel])
+    print(f"anti-aliased albedo vs mean of sub-pixel lookups: max {err.max()} /255, mean {err.mean():.3f}")
+    assert err.max() <= 2 and err.mean() < 0.05
+    # the pixel-centre render is far from the box-filtered reference on this aliasing texture
+    alias = np.abs(centre["rgb8"].reshape(-1, 3)[sel].astype(np.float64) - ref8[sel])
+    print(f"pixel-centre albedo vs the same reference: max {alias.max()} /255, mean {alias.mean():.3f}")
+    assert alias.mean() > 5 * max(err.mean(), 0.1)
 
 
 def test_moving_box_mask_and_distance(front):
