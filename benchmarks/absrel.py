@@ -144,6 +144,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--preset", default="cpu", help="training preset (default: cpu)")
     parser.add_argument("--tiny", action="store_true", help="tiny render and network size: a quick pipeline check")
     parser.add_argument("--ablation", action="store_true", help="also train once per ablation flag")
+    parser.add_argument("--ablation-only", action="store_true", help="run the ablation without the main benchmark")
     parser.add_argument("--ablation-budget", type=float, default=None, help="seconds per ablation run (default budget/3)")
     parser.add_argument("--device", default="auto")
     parser.add_argument("--override", action="append", default=[], metavar="key=value",
@@ -158,25 +159,24 @@ def main(argv: list[str] | None = None) -> int:
     info = {"commit": commit(), "machine": machine(), "preset": args.preset, "tiny": args.tiny,
             "dataset": DATASETS[kind], "train_frames": count_frames(dataset, "train"),
             "test_frames": count_frames(dataset, "test")}  # fmt: skip
-    run = train_and_evaluate(f"absrel{suffix}", args.preset, dataset, args.budget, overrides, args.device)
-    result = {**info, "budget_s": args.budget, **run, "paper_woodscape_40": PAPER_TABLE_40}
-    write_json(RESULTS / f"absrel{suffix}.json", result)
-    print(table({f"{args.preset} preset, {run['train_seconds']:.0f} s, {run['steps']} steps": run["metrics"].get("40"),
-                 "Paper (WoodScape)": PAPER_TABLE_40}))  # fmt: skip
-    print(f"\nscale check median(gt/pred) = {run['scale_ratio']:.3f}; wrote {RESULTS / f'absrel{suffix}.json'}")
-    if args.ablation:
-        from fdn.config import load_config
-
-        base = load_config(args.preset)
+    if not args.ablation_only:
+        run = train_and_evaluate(f"absrel{suffix}", args.preset, dataset, args.budget, overrides, args.device)
+        result = {**info, "budget_s": args.budget, **run, "paper_woodscape_40": PAPER_TABLE_40}
+        write_json(RESULTS / f"absrel{suffix}.json", result)
+        print(table({f"{args.preset} preset, {run['train_seconds']:.0f} s, {run['steps']} steps": run["metrics"].get("40"),
+                     "Paper (WoodScape)": PAPER_TABLE_40}))  # fmt: skip
+        print(f"\nscale check median(gt/pred) = {run['scale_ratio']:.3f}; wrote {RESULTS / f'absrel{suffix}.json'}")
+    if args.ablation or args.ablation_only:
+        # As the paper's ablation table: the full method (every component on,
+        # deformable convolutions included, whatever the preset says), then each
+        # component switched off, all with the same training budget.
         budget = args.ablation_budget or args.budget / 3
+        full = overrides + ["model.deformable=true"]
         runs: dict[str, Any] = {"full": train_and_evaluate(f"ablation{suffix}_full", args.preset, dataset, budget,
-                                                           overrides, args.device)}  # fmt: skip
+                                                           full, args.device)}  # fmt: skip
         for name, flags in ABLATIONS.items():
-            if name == "no_deformable" and not base.model.deformable:
-                runs[name] = {"skipped": f"preset {args.preset} has model.deformable = false already"}
-                continue
             runs[name] = train_and_evaluate(f"ablation{suffix}_{name}", args.preset, dataset, budget,
-                                            overrides + flags, args.device)  # fmt: skip
+                                            full + flags, args.device)  # fmt: skip
         write_json(RESULTS / f"ablation{suffix}.json", {**info, "budget_s": budget, "runs": runs})
         print()
         print(table({k: (v["metrics"].get("40") if "metrics" in v else None) for k, v in runs.items()}))
