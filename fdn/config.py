@@ -1,4 +1,4 @@
-"""Typed training configuration and the TOML presets (paper, cpu, smoke).
+"""Typed training configuration and the TOML presets (paper, cpu, smoke, kitti).
 
 A configuration has five sections, each a dataclass: ``model``, ``data``,
 ``loss``, ``optim`` and ``train``. Presets live in ``fdn/configs/<name>.toml``;
@@ -77,6 +77,9 @@ class ModelConfig:
 class DataConfig:
     """Training snippets (paper Sec. "Datasets" and "Implementation Details")."""
 
+    # Layout of the sequence folders: "auto" (detected per folder), "woodscape"
+    # (WoodScape schema, fdn.io_woodscape) or "kitti" (raw KITTI drives, fdn.io_kitti).
+    format: str = "auto"
     dataset: str = ""  # dataset folder with manifest.json (relative paths resolve against the config file)
     sequences: list[str] = field(default_factory=list)  # explicit sequence folders (instead of a manifest)
     split: str = "train"
@@ -168,6 +171,7 @@ _CHOICES: dict[tuple[str, str], tuple[str, ...]] = {
     ("model", "norm"): ("group", "batch"),
     ("model", "upsample"): ("pixelshuffle", "nearest"),
     ("model", "output"): ("distance", "depth"),
+    ("data", "format"): ("auto", "woodscape", "kitti"),
 }
 
 

@@ -1,4 +1,5 @@
-"""Training snippets from WoodScape-schema sequence folders.
+"""Training snippets from sequence folders: WoodScape schema (fdn.io_woodscape) or raw
+KITTI drives (fdn.io_kitti), chosen by ``data.format`` ("auto" detects the layout).
 
 A snippet is N consecutive frames (paper: N = 3) of one sequence; the centre
 frame is the target of the forward sequence. Snippets with a frame slower than
@@ -72,6 +73,7 @@ __all__ = [
     "collate_snippets",
     "same_camera",
     "sequences_for_split",
+    "open_sequence",
 ]
 
 
@@ -252,8 +254,10 @@ def sequences_for_split(cfg: DataConfig, split: str) -> list[Path]:
         root = Path(cfg.dataset)
         manifest = root / "manifest.json"
         if not manifest.is_file():
-            # A single sequence folder works as a dataset of one.
-            if (root / "calibration.json").is_file():
+            # A single sequence folder (or KITTI drive) works as a dataset of one.
+            from fdn.io_kitti import is_kitti_drive
+
+            if (root / "calibration.json").is_file() or is_kitti_drive(root):
                 return [root]
             raise DataError(f"{manifest}: no manifest.json (data.dataset = {cfg.dataset})")
         try:
@@ -271,7 +275,27 @@ def sequences_for_split(cfg: DataConfig, split: str) -> list[Path]:
     return seqs
 
 
+def open_sequence(path: str | os.PathLike[str], fmt: str = "auto") -> Any:
+    """Open one sequence folder: a WoodScape-schema SequenceFolder or a raw KITTI drive.
+
+    ``fmt`` is ``data.format``: "woodscape", "kitti", or "auto" (a folder with
+    image_02/data and oxts/data is a KITTI drive, anything else WoodScape schema).
+    """
+    from fdn.io_kitti import KittiDrive, is_kitti_drive
+    from fdn.io_woodscape import SequenceFolder
+
+    if fmt not in ("auto", "woodscape", "kitti"):
+        raise DataError(f"data.format: must be 'auto', 'woodscape' or 'kitti', got {fmt!r}")
+    if fmt == "kitti" or (fmt == "auto" and is_kitti_drive(path)):
+        return KittiDrive(path)
+    return SequenceFolder(path)
+
+
 def _camera_key(camera: Any) -> str:
+    from fdn.camera import PinholeCamera
+
+    if isinstance(camera, PinholeCamera):
+        return "PinholeCamera" + json.dumps([camera.fx, camera.fy, camera.cx, camera.cy, camera.width, camera.height])
     if hasattr(camera, "to_woodscape"):
         try:
             return type(camera).__name__ + json.dumps(camera.to_woodscape(), sort_keys=True, default=_jsonable)
@@ -301,10 +325,10 @@ class _Sequence:
     """One opened sequence folder plus what the datasets need from it, read once."""
 
     def __init__(self, path: Path, cfg: DataConfig, camera_cache: dict[str, Any]):
-        from fdn.io_woodscape import SequenceFolder
-
         self.path = path
-        self.folder = SequenceFolder(path)
+        self.folder = open_sequence(path, cfg.format)
+        # What the folder's ground truth stores: "distance" (WoodScape schema) or "depth" (KITTI).
+        self.ground_truth: str = getattr(self.folder, "ground_truth", "distance")
         self.frames = [int(f) for f in self.folder.frames]
         cam = self.folder.camera
         self.crop = scaled_crop(cfg, cam.width, cam.height, where=f"{path}: data.crop")
@@ -319,7 +343,7 @@ class _Sequence:
                 speeds.append(float(vd["ego_speed"]))
                 stamps.append(float(vd["timestamp"]))
             except (KeyError, TypeError, ValueError) as exc:
-                raise DataError(f"{path}/vehicle_data/{f:06d}.json: needs 'ego_speed' and 'timestamp' ({exc})") from exc
+                raise DataError(f"{path}: frame {f}: vehicle data needs 'ego_speed' and 'timestamp' ({exc})") from exc
         self.speed_kmh = np.asarray(speeds, dtype=np.float64)
         self.timestamp_us = np.asarray(stamps, dtype=np.float64)
 
@@ -350,6 +374,28 @@ class _Sequence:
         if d.ndim == 3:
             d = d[..., 0]
         d = self._cropped(d)
+        return np.where(np.isfinite(d) & (d > 0), d, 0.0).astype(np.float32)
+
+    def depth_full(self, frame: int) -> np.ndarray | None:
+        """Ground-truth depth z [H_crop, W_crop] at the recorded resolution, cropped, 0 = none.
+
+        Read as stored for a depth folder (KITTI); a distance folder's ground truth is
+        converted with the recorded camera (z = distance cos(theta)).
+        """
+        if hasattr(self.folder, "depth"):
+            d = self._read_optional(self.folder.depth, frame)
+        else:
+            dist = self._read_optional(self.folder.distance, frame)
+            if dist is None:
+                return None
+            dist = np.asarray(dist, dtype=np.float32)
+            if dist.ndim == 3:
+                dist = dist[..., 0]
+            rays, valid = self.folder.camera.pixel_rays("cpu", torch.float64)
+            d = np.where(valid.numpy(), dist * rays[..., 2].numpy(), 0.0)
+        if d is None:
+            return None
+        d = self._cropped(np.asarray(d, dtype=np.float32))
         return np.where(np.isfinite(d) & (d > 0), d, 0.0).astype(np.float32)
 
     def pose(self, frame: int) -> np.ndarray | None:

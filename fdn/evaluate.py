@@ -20,8 +20,16 @@ clamped to [1e-3, cap], no median scaling (fisheye distance is metric; the
 check is ``scale_ratio`` = median over images of median(gt / pred)). Per-image
 metrics and two aggregates: ``mean`` over images (the paper's protocol) and
 ``pooled`` over all pixels. ``--median-scaling`` applies the pinhole/KITTI
-protocol (per-image median scaling). A depth network (``model.output =
-depth``) is converted to Euclidean distance with its camera before comparing.
+protocol (per-image median scaling).
+
+A depth network (``model.output = depth``, the pinhole/KITTI variant) is
+evaluated on DEPTH (z), as the KITTI Eigen protocol does: its prediction is
+compared with the folder's depth ground truth (a KITTI drive's
+proj_depth/groundtruth PNGs as stored; a WoodScape-schema folder's distance
+converted with z = distance cos(theta)), inside the Eigen crop
+(fdn.metrics.eigen_crop_mask of the compared image) and with per-image median
+scaling, both on by default for depth (``median_scaling`` / ``eigen_crop`` =
+None) and switchable (``--[no-]median-scaling``, ``--[no-]eigen-crop``).
 
 Writes ``metrics.json``, ``metrics.md`` (a table next to the paper's WoodScape
 rows) and ``pictures/`` (input, prediction, ground truth, relative error).
@@ -43,11 +51,11 @@ import torch.nn.functional as F
 from fdn import viz
 from fdn.atomic import atomic_write_text, write_json, write_npy
 from fdn.config import Config
-from fdn.data import FrameDataset, sequences_for_split
+from fdn.data import FrameDataset, resample_nearest, sequences_for_split
 from fdn.errors import UserError
-from fdn.metrics import METRIC_NAMES, MetricAccumulator
+from fdn.metrics import METRIC_NAMES, MetricAccumulator, eigen_crop_mask
 
-__all__ = ["PAPER_WOODSCAPE", "evaluate", "predict_frame", "metrics_markdown", "main"]
+__all__ = ["PAPER_WOODSCAPE", "PAPER_KITTI", "evaluate", "predict_frame", "metrics_markdown", "main"]
 
 #: FisheyeDistanceNet on WoodScape, paper Table 1 (for reference in reports).
 PAPER_WOODSCAPE: dict[str, dict[str, float]] = {
@@ -55,6 +63,8 @@ PAPER_WOODSCAPE: dict[str, dict[str, float]] = {
     "40": {"abs_rel": 0.152, "sq_rel": 0.768, "rmse": 2.723, "rmse_log": 0.210, "a1": 0.812, "a2": 0.954, "a3": 0.974},
     "30": {"abs_rel": 0.149, "sq_rel": 0.613, "rmse": 2.402, "rmse_log": 0.204, "a1": 0.810, "a2": 0.957, "a3": 0.976},
 }
+#: The pinhole variant on KITTI Eigen (640x192, median scaling, 80 m cap), as the paper quotes it.
+PAPER_KITTI: dict[str, dict[str, float]] = {"80": {"abs_rel": 0.117, "rmse": 4.739}}
 _TITLES = ("Abs Rel", "Sq Rel", "RMSE", "RMSE log", "δ<1.25", "δ<1.25²", "δ<1.25³")
 
 
@@ -63,18 +73,26 @@ def _cap_key(cap: float) -> str:
 
 
 @torch.no_grad()
-def predict_frame(distance_net: torch.nn.Module, image: torch.Tensor, camera: Any, cfg: Config) -> torch.Tensor:
-    """image [3, h, w] (network size, [0, 1]) -> distance [h, w] in metres (full-resolution output).
+def predict_frame(
+    distance_net: torch.nn.Module, image: torch.Tensor, camera: Any, cfg: Config, quantity: str = "distance"
+) -> torch.Tensor:
+    """image [3, h, w] (network size, [0, 1]) -> distance (or depth) [h, w] in metres (full-resolution output).
 
-    A depth network's output is converted to Euclidean distance with ``camera``.
+    ``quantity = "distance"``: a depth network's output is converted to Euclidean
+    distance with ``camera``; ``"depth"``: a distance network's output is converted to
+    depth z, a depth network's returned as is.
     """
+    from fdn.camera import depth_to_distance, distance_to_depth
+
+    if quantity not in ("distance", "depth"):
+        raise ValueError(f"predict_frame: quantity must be 'distance' or 'depth', got {quantity!r}")
     device = next(distance_net.parameters()).device
     out = distance_net(image[None].to(device))
     pred = out[min(out)][:, :1]
-    if cfg.model.output == "depth":
-        from fdn.camera import depth_to_distance
-
+    if cfg.model.output == "depth" and quantity == "distance":
         pred = depth_to_distance(pred, camera)
+    elif cfg.model.output == "distance" and quantity == "depth":
+        pred = distance_to_depth(pred, camera)
     return pred[0, 0].float().cpu()
 
 
@@ -88,11 +106,18 @@ def metrics_markdown(results: dict[str, Any], title: str = "This checkpoint") ->
         m = entry.get("mean")
         values = ["–"] * len(METRIC_NAMES) if m is None else [f"{m[k]:.3f}" for k in METRIC_NAMES]
         lines.append(f"| {title} | {cap} m | {entry['images']} | " + " | ".join(values) + " |")
-    for cap, m in PAPER_WOODSCAPE.items():
-        lines.append(f"| Paper (WoodScape) | {cap} m | 697 | " + " | ".join(f"{m[k]:.3f}" for k in METRIC_NAMES) + " |")
+    if results.get("quantity") == "depth":
+        for cap, m in PAPER_KITTI.items():
+            lines.append(f"| Paper (KITTI Eigen) | {cap} m | 697 | "
+                         + " | ".join(f"{m[k]:.3f}" if k in m else "–" for k in METRIC_NAMES) + " |")  # fmt: skip
+    else:
+        for cap, m in PAPER_WOODSCAPE.items():
+            lines.append(f"| Paper (WoodScape) | {cap} m | 697 | " + " | ".join(f"{m[k]:.3f}" for k in METRIC_NAMES) + " |")
     extra = (f"\nScale check median(gt / pred): {results['scale_ratio']:.3f} "
-             f"(1 = metric); {results['frames']} frames, compared at {results['compare_at']} resolution"
-             f"{', median scaling' if results['median_scaling'] else ', no median scaling'}.\n")  # fmt: skip
+             f"(1 = metric); {results['frames']} frames, {results.get('quantity', 'distance')} compared at "
+             f"{results['compare_at']} resolution"
+             f"{', median scaling' if results['median_scaling'] else ', no median scaling'}"
+             f"{', Eigen crop' if results.get('eigen_crop') else ''}.\n")  # fmt: skip
     return "\n".join(lines) + "\n" + extra
 
 
@@ -103,14 +128,18 @@ def evaluate(
     out_dir: str | os.PathLike[str] | None = None,
     caps: Sequence[float] = (80.0, 40.0, 30.0),
     compare_at: str = "gt",
-    median_scaling: bool = False,
+    median_scaling: bool | None = None,
     pictures: int = 8,
     device: str = "auto",
     save_predictions: bool = False,
     max_frames: int = 0,
+    eigen_crop: bool | None = None,
 ) -> dict[str, Any]:
-    """Evaluate ``checkpoint`` on the ``split`` of the dataset (or sequence folder) ``data``.
+    """Evaluate ``checkpoint`` on the ``split`` of the dataset (or sequence folder / KITTI drive) ``data``.
 
+    A distance network is compared on distance, a depth network on depth z
+    (module docstring). ``median_scaling`` and ``eigen_crop`` default (None) to
+    on for a depth network and off for a distance network.
     Returns the dict written to ``out_dir/metrics.json`` (when ``out_dir`` is given).
     ``save_predictions`` also writes ``predictions/<sequence>_<frame>.npy`` (the
     prediction at the comparison resolution, float32 metres).
@@ -121,6 +150,11 @@ def evaluate(
         raise UserError(f"--compare-at must be 'gt' or 'network', got {compare_at!r}")
     dev = resolve_device(device)
     net, cfg, state = load_distance_net(checkpoint, dev)
+    quantity = "depth" if cfg.model.output == "depth" else "distance"
+    if median_scaling is None:
+        median_scaling = quantity == "depth"
+    if eigen_crop is None:
+        eigen_crop = quantity == "depth"
     data_cfg = cfg.data
     data_cfg.dataset, data_cfg.sequences = str(data), []
     seqs = sequences_for_split(data_cfg, split)
@@ -141,11 +175,12 @@ def evaluate(
         si, frame = frames.items[idx]
         seq = frames.sequences[si]
         name = f"{seq.path.name}/{frame:06d}"
-        pred = predict_frame(net, item["image"], item["camera"], cfg)
+        pred = predict_frame(net, item["image"], item["camera"], cfg, quantity)
         if not item["has_distance"]:
             continue
+        depth_full = seq.depth_full(frame) if quantity == "depth" else None
         if compare_at == "gt":
-            gt = item["distance_full"]
+            gt = depth_full if depth_full is not None else item["distance_full"]
             key = (si, "gt")
             if key not in valid_cache:
                 c = seq.crop
@@ -154,12 +189,15 @@ def evaluate(
                 valid_cache[key] = cam.pixel_rays("cpu")[1].numpy()
             p = F.interpolate(pred[None, None], size=gt.shape, mode="bilinear", align_corners=False)[0, 0].numpy()
         else:
-            gt = item["distance"][0].numpy()
+            gt = (resample_nearest(depth_full, cfg.data.width, cfg.data.height) if depth_full is not None
+                  else item["distance"][0].numpy())  # fmt: skip
             key = (si, "net")
             if key not in valid_cache:
                 valid_cache[key] = item["camera"].pixel_rays("cpu")[1].numpy()
             p = pred.numpy()
         valid = valid_cache[key]
+        if eigen_crop:
+            valid = valid & eigen_crop_mask(*gt.shape)
         record = acc.add(p, gt, valid=valid, name=name)
         evaluated += 1
         cap0 = max(acc.caps)
@@ -171,7 +209,8 @@ def evaluate(
         if out is not None and k in picture_ids:
             img = viz.to_uint8_rgb(item["image"])
             vmax = min(float(max(caps)), cfg.model.max_distance)
-            gt_net = item["distance"][0].numpy()
+            gt_net = (resample_nearest(depth_full, cfg.data.width, cfg.data.height) if depth_full is not None
+                      else item["distance"][0].numpy())  # fmt: skip
             pred_net = pred.numpy()
             panel = viz.side_by_side(
                 [img, viz.colorize_distance(pred_net, vmax, 0.5), viz.colorize_distance(gt_net, vmax, 0.5),
@@ -180,7 +219,7 @@ def evaluate(
             )  # fmt: skip
             viz.save_png(out / "pictures" / f"{seq.path.name}_{frame:06d}.png", panel)
     if evaluated == 0:
-        raise UserError(f"{data}: split '{split}' has no frame with ground truth (distance/*.npy)")
+        raise UserError(f"{data}: split '{split}' has no frame with ground truth (distance/*.npy or proj_depth/groundtruth)")
     res = acc.results()
     caps_json = {
         _cap_key(cap): {
@@ -197,6 +236,8 @@ def evaluate(
         "frames": evaluated,
         "compare_at": compare_at,
         "median_scaling": median_scaling,
+        "quantity": quantity,
+        "eigen_crop": eigen_crop,
         "network_size": [cfg.data.width, cfg.data.height],
         "metrics": {cap: entry["mean"] for cap, entry in caps_json.items()},
         "caps": caps_json,
@@ -213,7 +254,7 @@ def evaluate(
 
 
 def main(argv: Sequence[str] | None = None, prog: str = "fdn eval") -> int:
-    parser = argparse.ArgumentParser(prog=prog, description="Evaluate a checkpoint against ground-truth distance.")
+    parser = argparse.ArgumentParser(prog=prog, description="Evaluate a checkpoint against ground-truth distance (or depth, for a depth network).")
     parser.add_argument("--checkpoint", required=True, help="checkpoint written by fdn train (.pt)")
     parser.add_argument("--data", required=True, help="dataset folder with manifest.json, or one sequence folder")
     parser.add_argument("--split", default="test", help="split of the manifest (default: test)")
@@ -221,14 +262,18 @@ def main(argv: Sequence[str] | None = None, prog: str = "fdn eval") -> int:
     parser.add_argument("--caps", type=float, nargs="+", default=[80.0, 40.0, 30.0], help="distance caps in metres")
     parser.add_argument("--compare-at", choices=("gt", "network"), default="gt",
                         help="gt: upsample the prediction to the ground truth (default); network: resample GT (nearest)")
-    parser.add_argument("--median-scaling", action="store_true", help="per-image median scaling (pinhole/KITTI protocol)")
+    parser.add_argument("--median-scaling", action=argparse.BooleanOptionalAction, default=None,
+                        help="per-image median scaling (pinhole/KITTI protocol; default: on for a depth network)")
+    parser.add_argument("--eigen-crop", action=argparse.BooleanOptionalAction, default=None,
+                        help="evaluate inside the Eigen crop (default: on for a depth network)")
     parser.add_argument("--pictures", type=int, default=8, help="number of frames drawn to pictures/")
     parser.add_argument("--save-predictions", action="store_true", help="write predictions/*.npy")
     parser.add_argument("--max-frames", type=int, default=0, help="evaluate an evenly spaced subset (0 = all)")
     parser.add_argument("--device", default="auto", help="auto, cpu, cuda")
     args = parser.parse_args(list(argv) if argv is not None else None)
     result = evaluate(args.checkpoint, args.data, args.split, args.out, args.caps, args.compare_at,
-                      args.median_scaling, args.pictures, args.device, args.save_predictions, args.max_frames)  # fmt: skip
+                      args.median_scaling, args.pictures, args.device, args.save_predictions, args.max_frames,
+                      args.eigen_crop)  # fmt: skip
     print(metrics_markdown(result))
     print(f"{prog}: wrote {Path(args.out) / 'metrics.json'}")
     return 0

@@ -8,7 +8,9 @@ the target c = N // 2 (for N = 3: t-1, t, t+1 = 0, 1, 2):
    CSDCL). Each scale's map is upsampled bilinearly to the input resolution
    before warping (monodepth2), so every photometric and consistency term is
    computed at full resolution; the smoothness term uses each scale's own map
-   against the image area-averaged to that scale.
+   against the image area-averaged to that scale. A depth network
+   (``model.output = depth``, pinhole/KITTI) has its upsampled depth z
+   converted to distance z / cos(theta) before warping and CSDCL.
 2. PoseNet(I_c, I_s) -> T_{s}_{c} (the paper's T_{t->t'}) for every source s != c;
    the translation is made metric with fdn.pose.scale_translation(t, dx_{c,s})
    (Sec. "Solving Scale Factor Ambiguity"). Poses between other frames are
@@ -191,6 +193,15 @@ def _camera_valid(camera: Any, batch: int, device: torch.device) -> torch.Tensor
     return camera.pixel_rays(device)[1].expand(batch, 1, -1, -1)
 
 
+def _depth_to_distance(depth: torch.Tensor, camera: Any) -> torch.Tensor:
+    """depth z [B, 1, H, W] -> Euclidean distance [B, 1, H, W] for one camera or a list of B cameras."""
+    from fdn.camera import depth_to_distance
+
+    if isinstance(camera, (list, tuple)):
+        return torch.stack([depth_to_distance(depth[k], cam) for k, cam in enumerate(camera)])
+    return depth_to_distance(depth, camera)
+
+
 class Trainer:
     """Training state and loop. ``Trainer(config, out_dir).train()``.
 
@@ -338,6 +349,9 @@ class Trainer:
         for s in scales:
             full = {f: (d if s == 0 else F.interpolate(d, size=(h, w), mode="bilinear", align_corners=False))
                     for f, d in dist[s].items()}  # fmt: skip
+            if cfg.model.output == "depth":
+                # fdn.warp backprojects along unit rays: a pinhole depth z becomes distance z / cos(theta)
+                full = {f: _depth_to_distance(d, camera) for f, d in full.items()}
             terms: dict[str, torch.Tensor] = {}
             # forward sequence: target c from every source
             warped, valids = [], []
@@ -538,7 +552,7 @@ def main(argv: Sequence[str] | None = None, prog: str = "fdn train") -> int:
         prog=prog,
         description="Train FisheyeDistanceNet (self-supervised, scale-aware) on WoodScape-schema sequences.",
     )
-    parser.add_argument("--config", default="paper", help="preset (paper, cpu, smoke) or a TOML file")
+    parser.add_argument("--config", default="paper", help="preset (paper, cpu, smoke, kitti) or a TOML file")
     parser.add_argument("overrides", nargs="*", metavar="key=value",
                         help="config overrides, e.g. data.dataset=DIR train.batch_size=4 loss.csdcl=false")
     parser.add_argument("--data", help="shorthand for data.dataset=DIR")

@@ -1,0 +1,341 @@
+"""Reader of one raw KITTI drive (the pinhole variant of the paper, KITTI Eigen split).
+
+Layout (KITTI raw data devkit, readme.txt; only the left colour camera is read)::
+
+    <root>/<date>/calib_cam_to_cam.txt                 P_rect_02 (3x4), S_rect_02 (W H)
+    <root>/<date>/<date>_drive_<id>_sync/              <- the drive folder (KittiDrive(path))
+        image_02/data/0000000000.png                   rectified RGB, S_rect_02 pixels
+        image_02/timestamps.txt                        one "YYYY-MM-DD HH:MM:SS.fffffffff" per frame
+        oxts/data/0000000000.txt                       30 numbers: lat lon alt roll pitch yaw vn ve vf ...
+        oxts/timestamps.txt
+        proj_depth/groundtruth/image_02/0000000005.png optional: KITTI depth benchmark, uint16 / 256 m, 0 = none
+
+Conversions at this border (CONVENTIONS.md):
+
+* camera: ``PinholeCamera.from_matrix(P_rect_02[:, :3], *S_rect_02)``; KITTI's
+  rectified pixel coordinates put pixel centres on integers, like this project.
+  The translation column of P_rect_02 (stereo baseline) is not used.
+* ``vehicle(i)``: ``{"timestamp": us, "ego_speed": km/h, "yaw_rate": deg/s}``
+  with ego_speed = 3.6 vf (oxts field 8, forward velocity in m/s) and yaw_rate =
+  degrees(wu) (field 22, rad/s about the vehicle's up axis). The timestamp is
+  the camera's (image_02/timestamps.txt: the exposure the image belongs to),
+  or the oxts one when the camera has none; integer microseconds since the
+  Unix epoch (the clock is taken as UTC), parsed with integer arithmetic and
+  rounded half-up from nanoseconds (no float in between).
+* Ground truth is DEPTH (z), as KITTI stores it: ``depth(i)`` returns it as is.
+  ``distance(i)`` converts it to Euclidean distance with the recorded camera
+  (distance = z / cos(theta), exact per pixel) for the parts of the pipeline
+  that compare distances; the evaluation of a depth network (``model.output =
+  depth``) compares depth with ``depth(i)`` directly (fdn.evaluate).
+
+Malformed files raise :class:`fdn.io_woodscape.FormatError` (calibration:
+:class:`fdn.camera.CalibrationError`), missing ones :class:`MissingDataError`;
+messages name the file, the line and the field.
+"""
+
+from __future__ import annotations
+
+import calendar
+import math
+import os
+import re
+from pathlib import Path
+
+import numpy as np
+
+from fdn.camera import CalibrationError, PinholeCamera
+from fdn.io_woodscape import FormatError, MissingDataError
+
+__all__ = [
+    "OXTS_FIELDS",
+    "parse_timestamp_us",
+    "read_timestamps",
+    "read_calib_cam_to_cam",
+    "read_oxts",
+    "read_depth_png",
+    "is_kitti_drive",
+    "KittiDrive",
+]
+
+#: The 30 values of an oxts line, in order (KITTI raw devkit readme.txt).
+OXTS_FIELDS: tuple[str, ...] = (
+    "lat", "lon", "alt", "roll", "pitch", "yaw", "vn", "ve", "vf", "vl", "vu",
+    "ax", "ay", "az", "af", "al", "au", "wx", "wy", "wz", "wf", "wl", "wu",
+    "pos_accuracy", "vel_accuracy", "navstat", "numsats", "posmode", "velmode", "orimode",
+)  # fmt: skip
+_VF = OXTS_FIELDS.index("vf")  # 8
+_WU = OXTS_FIELDS.index("wu")  # 22
+
+_TIMESTAMP = re.compile(r"^(\d{4})-(\d{2})-(\d{2}) (\d{2}):(\d{2}):(\d{2})(?:\.(\d{1,9}))?$")
+_FRAME_NAME = re.compile(r"^(\d+)\.png$", re.IGNORECASE)
+CALIB_FILE = "calib_cam_to_cam.txt"
+DEPTH_DIR = Path("proj_depth") / "groundtruth" / "image_02"
+
+
+def parse_timestamp_us(text: str, where: str = "timestamp") -> int:
+    """``"YYYY-MM-DD HH:MM:SS.fffffffff"`` -> integer microseconds since the Unix epoch (UTC).
+
+    Integer arithmetic only: the fraction (up to 9 digits) is read as nanoseconds
+    and rounded half-up to microseconds. ``where`` names the file and line in errors.
+    """
+    m = _TIMESTAMP.match(text.strip())
+    if m is None:
+        raise FormatError(f"{where}: expected 'YYYY-MM-DD HH:MM:SS.fffffffff', got {text.strip()!r}")
+    year, month, day, hour, minute, second = (int(g) for g in m.groups()[:6])
+    if not (1 <= month <= 12 and 1 <= day <= 31 and hour < 24 and minute < 60 and second < 61):
+        raise FormatError(f"{where}: date/time out of range in {text.strip()!r}")
+    frac = m.group(7) or ""
+    ns = int(frac.ljust(9, "0")) if frac else 0
+    seconds = calendar.timegm((year, month, day, hour, minute, second, 0, 0, 0))
+    return seconds * 1_000_000 + (ns + 500) // 1000
+
+
+def read_timestamps(path: str | os.PathLike) -> list[int]:
+    """timestamps.txt -> one integer microsecond timestamp per (non-empty) line, in frame order."""
+    path = Path(path)
+    if not path.is_file():
+        raise MissingDataError(f"{path}: file not found")
+    lines = path.read_text(encoding="utf-8").splitlines()
+    while lines and not lines[-1].strip():
+        lines.pop()
+    return [parse_timestamp_us(line, f"{path}: line {k + 1}") for k, line in enumerate(lines)]
+
+
+def _numbers(path: Path, key: str, text: str, count: int, lineno: int) -> np.ndarray:
+    try:
+        values = np.array([float(v) for v in text.split()], dtype=np.float64)
+    except ValueError:
+        raise CalibrationError(f"{path}: line {lineno}: field '{key}' is not a list of numbers: {text.strip()!r}") from None
+    if values.size != count:
+        raise CalibrationError(f"{path}: line {lineno}: field '{key}' needs {count} numbers, got {values.size}")
+    if not np.isfinite(values).all():
+        raise CalibrationError(f"{path}: line {lineno}: field '{key}' has non-finite values")
+    return values
+
+
+def read_calib_cam_to_cam(path: str | os.PathLike, camera: str = "02") -> PinholeCamera:
+    """calib_cam_to_cam.txt -> the rectified PinholeCamera of camera ``camera`` (``"02"``: left colour).
+
+    K = P_rect_XX[:, :3] (3x4 row-major, 12 numbers), size = S_rect_XX (W H). Raises
+    CalibrationError naming the file, the line and the key for a missing or malformed
+    field, a skewed or non-canonical K (P[2, :3] must be (0, 0, 1)).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise MissingDataError(f"{path}: calibration file not found")
+    keys = {f"P_rect_{camera}": 12, f"S_rect_{camera}": 2}
+    found: dict[str, np.ndarray] = {}
+    for lineno, line in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1):
+        if ":" not in line:
+            continue
+        key, value = line.split(":", 1)
+        key = key.strip()
+        if key in keys:
+            if key in found:
+                raise CalibrationError(f"{path}: line {lineno}: field '{key}' given twice")
+            found[key] = _numbers(path, key, value, keys[key], lineno)
+    for key in keys:
+        if key not in found:
+            raise CalibrationError(f"{path}: missing field '{key}'")
+    P = found[f"P_rect_{camera}"].reshape(3, 4)
+    size = found[f"S_rect_{camera}"]
+    key_p, key_s = f"P_rect_{camera}", f"S_rect_{camera}"
+    if not np.allclose(P[2, :3], (0.0, 0.0, 1.0), atol=1e-9):
+        raise CalibrationError(f"{path}: field '{key_p}': third row of K must be (0, 0, 1), got {P[2, :3].tolist()}")
+    if abs(P[0, 1]) > 1e-9 * max(abs(P[0, 0]), 1.0) or abs(P[1, 0]) > 1e-9:
+        raise CalibrationError(f"{path}: field '{key_p}': skewed K is not supported (K[0, 1] = {P[0, 1]})")
+    if not all(float(s).is_integer() and s > 0 for s in size):
+        raise CalibrationError(f"{path}: field '{key_s}': image size must be positive integers, got {size.tolist()}")
+    try:
+        cam = PinholeCamera.from_matrix(P[:, :3], int(size[0]), int(size[1]))
+    except CalibrationError as exc:
+        raise CalibrationError(f"{path}: field '{key_p}': {exc}") from None
+    cam.name = f"kitti_{camera}"
+    return cam
+
+
+def read_oxts(path: str | os.PathLike) -> np.ndarray:
+    """One oxts/data/*.txt file -> float64 [30] (fields in :data:`OXTS_FIELDS` order)."""
+    path = Path(path)
+    if not path.is_file():
+        raise MissingDataError(f"{path}: file not found")
+    lines = [ln for ln in path.read_text(encoding="utf-8").splitlines() if ln.strip()]
+    if len(lines) != 1:
+        raise FormatError(f"{path}: expected one line of {len(OXTS_FIELDS)} numbers, got {len(lines)} lines")
+    parts = lines[0].split()
+    if len(parts) != len(OXTS_FIELDS):
+        raise FormatError(f"{path}: line 1: expected {len(OXTS_FIELDS)} numbers, got {len(parts)}")
+    values = np.empty(len(parts), dtype=np.float64)
+    for k, p in enumerate(parts):
+        try:
+            values[k] = float(p)
+        except ValueError:
+            raise FormatError(f"{path}: line 1: field '{OXTS_FIELDS[k]}' (value {k}) is not a number: {p!r}") from None
+    for k in (_VF, _WU):
+        if not math.isfinite(values[k]):
+            raise FormatError(f"{path}: line 1: field '{OXTS_FIELDS[k]}' is not finite: {parts[k]!r}")
+    return values
+
+
+def read_depth_png(path: str | os.PathLike) -> np.ndarray:
+    """KITTI depth-benchmark PNG (uint16, depth * 256, 0 = no measurement) -> float32 [H, W] metres."""
+    import cv2
+
+    path = Path(path)
+    if not path.is_file():
+        raise MissingDataError(f"{path}: file not found")
+    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if raw is None or raw.ndim != 2 or raw.dtype != np.uint16:
+        what = "unreadable" if raw is None else f"{raw.dtype} {raw.shape}"
+        raise FormatError(f"{path}: expected a single-channel uint16 depth PNG, got {what}")
+    return (raw.astype(np.float32) / 256.0).astype(np.float32)
+
+
+def is_kitti_drive(path: str | os.PathLike) -> bool:
+    """Whether ``path`` looks like a raw KITTI drive folder (image_02/data and oxts/data)."""
+    p = Path(path)
+    return (p / "image_02" / "data").is_dir() and (p / "oxts" / "data").is_dir()
+
+
+class KittiDrive:
+    """One raw KITTI drive folder, with the interface of fdn.io_woodscape.SequenceFolder.
+
+    ``frames``: sorted frame indices (from image_02/data); ``camera``: PinholeCamera
+    at S_rect_02 size (from ``<drive>/../calib_cam_to_cam.txt``, or one inside the
+    drive folder). Readers by frame index: ``rgb(i) -> uint8 [H, W, 3]``,
+    ``vehicle(i) -> {"timestamp": us, "ego_speed": km/h, "yaw_rate": deg/s}``,
+    ``depth(i) -> float32 [H, W]`` metres (z, 0 = none), ``distance(i) -> float32
+    [H, W]`` (the depth converted to Euclidean distance with ``camera``).
+    ``has_distance`` / ``has_depth``: proj_depth/groundtruth/image_02 exists;
+    ``has_poses`` is False (``T_world_camera`` raises MissingDataError).
+    ``ground_truth = "depth"`` tells the evaluation what the files store.
+    """
+
+    ground_truth = "depth"
+
+    def __init__(self, path: str | os.PathLike) -> None:
+        self.path = Path(path)
+        if not self.path.is_dir():
+            raise MissingDataError(f"{self.path}: KITTI drive folder not found")
+        image_dir = self.path / "image_02" / "data"
+        if not image_dir.is_dir():
+            raise MissingDataError(f"{self.path}: no image_02/data folder (not a raw KITTI drive)")
+        self._rgb: dict[int, Path] = {}
+        for p in sorted(image_dir.iterdir()):
+            m = _FRAME_NAME.match(p.name)
+            if m:
+                self._rgb[int(m.group(1))] = p
+        if not self._rgb:
+            raise MissingDataError(f"{image_dir}: no .png images")
+        self.frames: list[int] = sorted(self._rgb)
+        self._camera: PinholeCamera | None = None
+        self._stamps: dict[str, list[int] | None] = {}
+
+    # ------------------------------------------------------------------ calibration
+    @property
+    def calibration_path(self) -> Path:
+        for p in (self.path.parent / CALIB_FILE, self.path / CALIB_FILE):
+            if p.is_file():
+                return p
+        raise MissingDataError(f"{self.path.parent / CALIB_FILE}: calibration file not found")
+
+    @property
+    def camera(self) -> PinholeCamera:
+        if self._camera is None:
+            self._camera = read_calib_cam_to_cam(self.calibration_path, "02")
+        return self._camera
+
+    # ------------------------------------------------------------------ per frame
+    def _name(self, i: int) -> str:
+        p = self._rgb.get(int(i))
+        if p is None:
+            raise MissingDataError(f"{self.path}: no frame {i}")
+        return p.stem
+
+    def rgb(self, i: int) -> np.ndarray:
+        """uint8 [H, W, 3] RGB of frame i (must have the calibration's S_rect_02 size)."""
+        import cv2
+
+        p = self.path / "image_02" / "data" / f"{self._name(i)}.png"
+        img = cv2.imread(str(p), cv2.IMREAD_COLOR)
+        if img is None:
+            raise FormatError(f"{p}: not a readable image")
+        cam = self.camera
+        if img.shape[:2] != (cam.height, cam.width):
+            raise FormatError(
+                f"{p}: image is {img.shape[1]}x{img.shape[0]} but {self.calibration_path}: "
+                f"S_rect_02 says {cam.width}x{cam.height}"
+            )
+        return np.ascontiguousarray(img[:, :, ::-1])
+
+    def _timestamps(self, sensor: str) -> list[int] | None:
+        if sensor not in self._stamps:
+            p = self.path / sensor / "timestamps.txt"
+            self._stamps[sensor] = read_timestamps(p) if p.is_file() else None
+        return self._stamps[sensor]
+
+    def timestamp_us(self, i: int) -> int:
+        """Integer microseconds of frame i: image_02/timestamps.txt, else oxts/timestamps.txt."""
+        self._name(i)
+        for sensor in ("image_02", "oxts"):
+            stamps = self._timestamps(sensor)
+            if stamps is not None:
+                if int(i) >= len(stamps):
+                    raise FormatError(
+                        f"{self.path / sensor / 'timestamps.txt'}: no line for frame {i} ({len(stamps)} lines)"
+                    )
+                return stamps[int(i)]
+        raise MissingDataError(f"{self.path}: no image_02/timestamps.txt or oxts/timestamps.txt")
+
+    def oxts(self, i: int) -> np.ndarray:
+        """float64 [30] oxts record of frame i (fields :data:`OXTS_FIELDS`)."""
+        return read_oxts(self.path / "oxts" / "data" / f"{self._name(i)}.txt")
+
+    def vehicle(self, i: int) -> dict:
+        """{"timestamp": us (int), "ego_speed": km/h (3.6 vf), "yaw_rate": deg/s (wu)} of frame i."""
+        o = self.oxts(i)
+        return {
+            "timestamp": self.timestamp_us(i),
+            "ego_speed": float(o[_VF]) * 3.6,
+            "yaw_rate": math.degrees(float(o[_WU])),
+        }
+
+    @property
+    def has_depth(self) -> bool:
+        return (self.path / DEPTH_DIR).is_dir()
+
+    has_distance = has_depth
+
+    @property
+    def has_poses(self) -> bool:
+        return False
+
+    def depth(self, i: int) -> np.ndarray:
+        """float32 [H, W] ground-truth depth z in metres of frame i, 0 = none (MissingDataError if absent)."""
+        p = self.path / DEPTH_DIR / f"{self._name(i)}.png"
+        d = read_depth_png(p)
+        cam = self.camera
+        if d.shape != (cam.height, cam.width):
+            raise FormatError(f"{p}: depth map is {d.shape[1]}x{d.shape[0]}, the camera is {cam.width}x{cam.height}")
+        return d
+
+    def distance(self, i: int) -> np.ndarray:
+        """float32 [H, W] Euclidean distance of frame i: depth(i) / cos(theta) per pixel, 0 = none."""
+        d = self.depth(i)
+        rays, _ = self.camera._pixel_rays_numpy()
+        return np.where(d > 0, d / rays[..., 2], 0.0).astype(np.float32)
+
+    def dynamic(self, i: int) -> np.ndarray:
+        raise MissingDataError(f"{self.path}: KITTI drives have no dynamic-object masks")
+
+    def T_world_camera(self, i: int) -> np.ndarray:
+        raise MissingDataError(f"{self.path}: poses from oxts are not read (no T_world_camera)")
+
+    def T_world_vehicle(self, i: int) -> np.ndarray:
+        raise MissingDataError(f"{self.path}: poses from oxts are not read (no T_world_vehicle)")
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __repr__(self) -> str:
+        return f"KittiDrive({str(self.path)!r}, {len(self.frames)} frames)"
