@@ -491,7 +491,7 @@ def test_unproject_jacobian_at_the_principal_point(front_camera):
 # ----------------------------------------------------------------------------
 
 
-def _check_transformed_projection(cam, cam2, pts, sx, sy, x0, y0):
+def _assert_transformed_projection(cam, cam2, pts, sx, sy, x0, y0):
     uv, valid = cam.project(t64(pts))
     uv2, valid2 = cam2.project(t64(pts))
     u, v = npy(uv)[:, 0], npy(uv)[:, 1]
@@ -521,7 +521,7 @@ def test_resized_matches_closed_form(front_camera, directions, size):
     np.testing.assert_allclose(cam2.T_vehicle_camera, front_camera.T_vehicle_camera, atol=0)
     rng = np.random.default_rng(8)
     pts = _random_points(directions, rng, 5000)
-    _check_transformed_projection(front_camera, cam2, pts, sx, sy, 0, 0)
+    _assert_transformed_projection(front_camera, cam2, pts, sx, sy, 0, 0)
     # pixel rays of the resized camera are the original rays at u = (u' + 0.5)/sx - 0.5
     rays2, valid2 = cam2.pixel_rays(dtype=torch.float64)
     g = grid_uv(W2, H2)
@@ -539,7 +539,7 @@ def test_cropped_matches_closed_form(front_camera, directions):
     for k in ("k1", "k2", "k3", "k4", "aspect_ratio"):
         assert getattr(cam2, k) == pytest.approx(getattr(front_camera, k), rel=1e-12)
     rng = np.random.default_rng(9)
-    _check_transformed_projection(front_camera, cam2, _random_points(directions, rng, 5000), 1.0, 1.0, 128, 227)
+    _assert_transformed_projection(front_camera, cam2, _random_points(directions, rng, 5000), 1.0, 1.0, 128, 227)
 
 
 def test_paper_crop_then_resize_chain(front_camera, directions):
@@ -548,7 +548,7 @@ def test_paper_crop_then_resize_chain(front_camera, directions):
     cam2 = front_camera.cropped(x0, y0, 1024, 512).resized(512, 256)
     assert (cam2.width, cam2.height) == (512, 256)
     rng = np.random.default_rng(10)
-    _check_transformed_projection(front_camera, cam2, _random_points(directions, rng, 5000), 0.5, 0.5, x0, y0)
+    _assert_transformed_projection(front_camera, cam2, _random_points(directions, rng, 5000), 0.5, 0.5, x0, y0)
     rays, valid = cam2.pixel_rays(dtype=torch.float64)
     assert bool(valid.all())
     uv, _ = cam2.project(rays)
@@ -698,10 +698,10 @@ def test_property_resize_and_crop(make_calibration, directions, drawn, fx, fy):
     W2, H2 = max(8, round(W * fx)), max(8, round(H * fy))
     rng = np.random.default_rng(seed)
     pts = _random_points(directions, rng, 1000)
-    _check_transformed_projection(cam, cam.resized(W2, H2), pts, W2 / W, H2 / H, 0, 0)
+    _assert_transformed_projection(cam, cam.resized(W2, H2), pts, W2 / W, H2 / H, 0, 0)
     x0, y0 = int(rng.integers(0, W // 2)), int(rng.integers(0, H // 2))
     w, h = int(rng.integers(4, W - x0 + 1)), int(rng.integers(4, H - y0 + 1))
-    _check_transformed_projection(cam, cam.cropped(x0, y0, w, h), pts, 1.0, 1.0, x0, y0)
+    _assert_transformed_projection(cam, cam.cropped(x0, y0, w, h), pts, 1.0, 1.0, x0, y0)
 
 
 # ----------------------------------------------------------------------------
