@@ -354,27 +354,30 @@ class _Sequence:
         c = self.crop
         return array[c.y0 : c.y0 + c.height, c.x0 : c.x0 + c.width]
 
-    def distance(self, frame: int, width: int, height: int) -> torch.Tensor | None:
+    def _raw_distance(self, frame: int) -> np.ndarray | None:
+        """Recorded distance ground truth [H, W] float32 (uncropped), or None."""
         d = self._read_optional(self.folder.distance, frame)
         if d is None:
             return None
         d = np.asarray(d, dtype=np.float32)
-        if d.ndim == 3:
-            d = d[..., 0]
-        d = resample_nearest(self._cropped(d), width, height)
-        d = np.where(np.isfinite(d) & (d > 0), d, 0.0).astype(np.float32)
+        return d[..., 0] if d.ndim == 3 else d
+
+    @staticmethod
+    def _clean(d: np.ndarray) -> np.ndarray:
+        """0 wherever there is no finite positive measurement (CONVENTIONS.md)."""
+        return np.where(np.isfinite(d) & (d > 0), d, 0.0).astype(np.float32)
+
+    def distance(self, frame: int, width: int, height: int) -> torch.Tensor | None:
+        d = self._raw_distance(frame)
+        if d is None:
+            return None
+        d = self._clean(resample_nearest(self._cropped(d), width, height))
         return torch.from_numpy(np.ascontiguousarray(d))[None]
 
     def distance_full(self, frame: int) -> np.ndarray | None:
         """Ground truth at the recorded resolution, cropped (for evaluation at GT resolution)."""
-        d = self._read_optional(self.folder.distance, frame)
-        if d is None:
-            return None
-        d = np.asarray(d, dtype=np.float32)
-        if d.ndim == 3:
-            d = d[..., 0]
-        d = self._cropped(d)
-        return np.where(np.isfinite(d) & (d > 0), d, 0.0).astype(np.float32)
+        d = self._raw_distance(frame)
+        return None if d is None else self._clean(self._cropped(d))
 
     def depth_full(self, frame: int) -> np.ndarray | None:
         """Ground-truth depth z [H_crop, W_crop] at the recorded resolution, cropped, 0 = none.
@@ -385,18 +388,14 @@ class _Sequence:
         if hasattr(self.folder, "depth"):
             d = self._read_optional(self.folder.depth, frame)
         else:
-            dist = self._read_optional(self.folder.distance, frame)
+            dist = self._raw_distance(frame)
             if dist is None:
                 return None
-            dist = np.asarray(dist, dtype=np.float32)
-            if dist.ndim == 3:
-                dist = dist[..., 0]
             rays, valid = self.folder.camera.pixel_rays("cpu", torch.float64)
             d = np.where(valid.numpy(), dist * rays[..., 2].numpy(), 0.0)
         if d is None:
             return None
-        d = self._cropped(np.asarray(d, dtype=np.float32))
-        return np.where(np.isfinite(d) & (d > 0), d, 0.0).astype(np.float32)
+        return self._clean(self._cropped(np.asarray(d, dtype=np.float32)))
 
     def pose(self, frame: int) -> np.ndarray | None:
         T = self._read_optional(self.folder.T_world_camera, frame)
