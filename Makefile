@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.fdn-installed
 PYTEST_ARGS ?=
 
-.PHONY: demo test test-fast bench setup clean
+.PHONY: demo test test-fast bench absrel setup clean
 
 $(STAMP): pyproject.toml scripts/setup.sh
 	bash scripts/setup.sh $(VENV)
@@ -22,8 +22,15 @@ test: $(STAMP)
 test-fast: $(STAMP)
 	$(PY) -m pytest -n 2 -m "not slow" $(PYTEST_ARGS)
 
+# Speed benchmarks (a few minutes each); `make absrel` trains for 20 minutes.
 bench: $(STAMP)
-	$(PY) -m benchmarks.run_all
+	$(PY) -m benchmarks.bench_geometry
+	$(PY) -m benchmarks.bench_render
+	$(PY) -m benchmarks.bench_nn
+	$(PY) -m benchmarks.bench_train
+
+absrel: $(STAMP)
+	$(PY) -m benchmarks.absrel
 
 clean:
 	rm -rf $(VENV) demo_out .pytest_cache
