@@ -56,6 +56,14 @@ def _conv3x3(in_ch: int, out_ch: int, stride: int, deformable: bool) -> nn.Modul
     return nn.Conv2d(in_ch, out_ch, kernel_size=3, stride=stride, padding=1, bias=False)
 
 
+def _shortcut(in_ch: int, out_ch: int, stride: int, norm: str, groups_gn: int) -> nn.Module | None:
+    """The 1x1 projection of a residual block's input, or None for an identity shortcut."""
+    if stride == 1 and in_ch == out_ch:
+        return None
+    return nn.Sequential(nn.Conv2d(in_ch, out_ch, kernel_size=1, stride=stride, bias=False),
+                         make_norm(norm, out_ch, groups_gn))
+
+
 class BasicBlock(nn.Module):
     """Two 3x3 convolutions with an identity (or 1x1 projection) shortcut."""
 
@@ -70,11 +78,7 @@ class BasicBlock(nn.Module):
         self.conv2 = _conv3x3(planes, out_ch, 1, deformable)
         self.norm2 = make_norm(norm, out_ch, groups_gn)
         self.relu = nn.ReLU(inplace=True)
-        self.downsample: nn.Module | None = None
-        if stride != 1 or in_ch != out_ch:
-            self.downsample = nn.Sequential(
-                nn.Conv2d(in_ch, out_ch, kernel_size=1, stride=stride, bias=False),
-                make_norm(norm, out_ch, groups_gn))
+        self.downsample = _shortcut(in_ch, out_ch, stride, norm, groups_gn)
 
     def forward(self, x: Tensor) -> Tensor:
         identity = x if self.downsample is None else self.downsample(x)
@@ -99,11 +103,7 @@ class Bottleneck(nn.Module):
         self.conv3 = nn.Conv2d(planes, out_ch, kernel_size=1, bias=False)
         self.norm3 = make_norm(norm, out_ch, groups_gn)
         self.relu = nn.ReLU(inplace=True)
-        self.downsample: nn.Module | None = None
-        if stride != 1 or in_ch != out_ch:
-            self.downsample = nn.Sequential(
-                nn.Conv2d(in_ch, out_ch, kernel_size=1, stride=stride, bias=False),
-                make_norm(norm, out_ch, groups_gn))
+        self.downsample = _shortcut(in_ch, out_ch, stride, norm, groups_gn)
 
     def forward(self, x: Tensor) -> Tensor:
         identity = x if self.downsample is None else self.downsample(x)
