@@ -100,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
             frames_out: list[dict] = []
             raws: list[np.ndarray] = []
 
-            def render() -> None:
+            def render(rp: Renderer = rp) -> None:  # bind this spp's renderer now
                 # frame index = sampler seed: 0, 1, ... in call order
                 frames_out.append(rp.frame(time_s, len(frames_out)))
                 raws.append(rp.last_raw_radiance)

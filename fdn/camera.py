@@ -509,8 +509,8 @@ class FisheyeCamera(CameraModel):
 
     def pixel_theta(self) -> np.ndarray:
         """Incidence angle [H, W] (radians, float64) of every pixel centre."""
-        directions, _ = self._pixel_rays_numpy()
-        return np.arccos(np.clip(directions[..., 2], -1.0, 1.0))
+        directions, _ = self.pixel_rays(dtype=torch.float64)  # cached
+        return np.arccos(np.clip(directions[..., 2].numpy(), -1.0, 1.0))
 
     # -- field of view --------------------------------------------------------
     def fov_degrees(self) -> dict[str, float]:

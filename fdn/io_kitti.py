@@ -42,8 +42,9 @@ import re
 from pathlib import Path
 
 import numpy as np
+import torch
 
-from fdn.camera import CalibrationError, PinholeCamera
+from fdn.camera import CalibrationError, PinholeCamera, depth_to_distance
 from fdn.io_woodscape import FormatError, MissingDataError
 
 __all__ = [
@@ -321,9 +322,9 @@ class KittiDrive:
 
     def distance(self, i: int) -> np.ndarray:
         """float32 [H, W] Euclidean distance of frame i: depth(i) / cos(theta) per pixel, 0 = none."""
-        d = self.depth(i)
-        rays, _ = self.camera._pixel_rays_numpy()
-        return np.where(d > 0, d / rays[..., 2], 0.0).astype(np.float32)
+        depth = torch.from_numpy(np.asarray(self.depth(i), dtype=np.float64))
+        # the camera's cached pixel rays: no per-frame rebuild of the ray table
+        return depth_to_distance(depth, self.camera).numpy().astype(np.float32)
 
     def dynamic(self, i: int) -> np.ndarray:
         raise MissingDataError(f"{self.path}: KITTI drives have no dynamic-object masks")

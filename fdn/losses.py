@@ -73,6 +73,14 @@ def _check_4d(name: str, x: Tensor) -> None:
         raise ValueError(f"fdn.losses: {name} must be a [B, C, H, W] tensor, got {shape}")
 
 
+def _check_pair(where: str, a_name: str, a: Tensor, b_name: str, b: Tensor) -> None:
+    """Both [B, C, H, W] and of the same shape, else a ValueError naming them."""
+    _check_4d(a_name, a)
+    _check_4d(b_name, b)
+    if a.shape != b.shape:
+        raise ValueError(f"fdn.losses.{where}: {a_name} {tuple(a.shape)} and {b_name} {tuple(b.shape)} differ")
+
+
 def _as_mask(name: str, mask: Tensor, like: Tensor) -> Tensor:
     """Bool mask broadcast to ``like``'s batch and spatial shape (1 channel)."""
     _check_4d(name, mask)
@@ -119,10 +127,7 @@ def ssim(x: Tensor, y: Tensor, window: int = 3, mask: Tensor | None = None) -> T
     exactly the unmasked SSIM. At pixels whose window holds no valid pixel the
     value is meaningless (but finite).
     """
-    _check_4d("x", x)
-    _check_4d("y", y)
-    if x.shape != y.shape:
-        raise ValueError(f"fdn.losses.ssim: x {tuple(x.shape)} and y {tuple(y.shape)} differ")
+    _check_pair("ssim", "x", x, "y", y)
     if window < 1 or window % 2 == 0:
         raise ValueError(f"fdn.losses.ssim: window must be a positive odd integer, got {window}")
     pad = window // 2
@@ -170,13 +175,7 @@ def photometric_error(
     valid pixels ignores invalid neighbours, so nothing about invalid pixels
     (their warped or target values) reaches the loss or its gradient.
     """
-    _check_4d("target", target)
-    _check_4d("prediction", prediction)
-    if target.shape != prediction.shape:
-        raise ValueError(
-            f"fdn.losses.photometric_error: target {tuple(target.shape)} and "
-            f"prediction {tuple(prediction.shape)} differ"
-        )
+    _check_pair("photometric_error", "target", target, "prediction", prediction)
     if not 0.0 <= alpha <= 1.0:
         raise ValueError(f"fdn.losses.photometric_error: alpha must be in [0, 1], got {alpha}")
     mask = None if valid is None else _as_mask("valid", valid, target)
@@ -403,13 +402,7 @@ def distance_consistency(sampled: Tensor, transformed: Tensor, valid: Tensor | N
     mask M_{t->t'}; all ``[B,1,H,W]`` (``fdn.warp.warp_distance`` returns them).
     No valid pixel: 0 with a zero (finite) gradient.
     """
-    _check_4d("sampled", sampled)
-    _check_4d("transformed", transformed)
-    if sampled.shape != transformed.shape:
-        raise ValueError(
-            f"fdn.losses.distance_consistency: sampled {tuple(sampled.shape)} and "
-            f"transformed {tuple(transformed.shape)} differ"
-        )
+    _check_pair("distance_consistency", "sampled", sampled, "transformed", transformed)
     mask = None if valid is None else _as_mask("valid", valid, sampled)
     return masked_mean((transformed - sampled).abs(), mask)
 

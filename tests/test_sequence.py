@@ -5,7 +5,6 @@ scene.ply ray cast independently)."""
 from __future__ import annotations
 
 import json
-import os
 import shutil
 from pathlib import Path
 
