@@ -13,24 +13,19 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from benchmarks.common import ROOT, RESULTS, commit, machine, time_repeats, write_json
+from benchmarks.common import RESULTS, commit, machine, time_repeats, write_json
 from fdn.camera import FisheyeCamera
+from fdn.paths import default_calibration
 from fdn.pose import pose_to_transform
 from fdn.warp import inverse_warp
 
 OUT = RESULTS / "geometry.json"
-
-
-def shared_root() -> Path:
-    override = os.environ.get("FDN_SHARED")
-    return Path(override).expanduser().resolve() if override else ROOT.parent / "shared"
 
 
 def bench_lookup_table(calibration: dict, repeats: int, n_roots: int = 2000) -> dict[str, Any]:
@@ -139,9 +134,9 @@ def main(argv: list[str] | None = None, prog: str = "bench_geometry") -> int:
     parser.add_argument("--repeats", type=int, default=5, help="timed repeats per measurement (median)")
     parser.add_argument("--out", type=Path, default=OUT, help="JSON output path")
     parser.add_argument("--calibration", type=Path, default=None,
-                        help="WoodScape calibration (default: ../shared/woodscape/front.json)")
+                        help="WoodScape calibration (default: the packaged real front calibration)")
     args = parser.parse_args(argv)
-    calib_path = args.calibration or shared_root() / "woodscape" / "front.json"
+    calib_path = args.calibration or default_calibration()
     with open(calib_path, encoding="utf-8") as f:
         calibration = json.load(f)
     machine_info = machine()

@@ -1,6 +1,6 @@
 """Camera models: the WoodScape 4th-order polynomial fisheye and the pinhole.
 
-Conventions (../shared/CONVENTIONS.md): camera frame x right, y down, z forward;
+Conventions (docs/CONVENTIONS.md): camera frame x right, y down, z forward;
 pixel centres on integer coordinates, the image spans [-0.5, W-0.5] x [-0.5, H-0.5];
 distance is the Euclidean norm of a camera-frame point, depth its z.
 

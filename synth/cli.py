@@ -52,7 +52,7 @@ def _parser(prog: str) -> argparse.ArgumentParser:
     r.add_argument("--albedo-samples", type=_positive_int, default=None,
                    help="albedo shading: sub-pixel rays averaged per pixel, a perfect square "
                         "(default 16; 1 = the pixel-centre ray only)")
-    r.add_argument("--calib", default=None, help="WoodScape calibration JSON (default: shared/woodscape/front.json)")
+    r.add_argument("--calib", default=None, help="WoodScape calibration JSON (default: the packaged real WoodScape front calibration)")
     r.add_argument("--start-time", type=float, default=0.0, help="time of frame 0 on the trajectory, seconds")
     r.add_argument("--no-progress", action="store_true")
     r.add_argument("--out", required=True, help="output sequence folder")

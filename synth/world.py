@@ -1,7 +1,7 @@
 """The scene description contract between the scene builder and the renderer.
 
 Everything the renderer needs to know about a synthetic world is in a
-:class:`World`; nothing else is shared.  Frames follow ../shared/CONVENTIONS.md:
+:class:`World`; nothing else is shared.  Frames follow docs/CONVENTIONS.md:
 world z up (metres), vehicle ISO 8855 (x forward, y left, z up, origin on the
 ground under the middle of the rear axle), poses ``T_a_b`` map frame b into a.
 

@@ -1,13 +1,13 @@
-"""Shared pytest fixtures: the reference data in ../shared and an independent
-float64 numpy implementation of the WoodScape radial_poly model.
+"""Shared pytest fixtures: the real WoodScape reference data shipped in
+fdn/resources and an independent float64 numpy implementation of the WoodScape
+radial_poly model.
 
-The reference model here is written from ../shared/CONVENTIONS.md alone (it never
+The reference model here is written from docs/CONVENTIONS.md alone (it never
 calls fdn.camera), so geometry tests can assert against it instead of against the
 code's own output.
 
-shared/ is located as the sibling of the repository root
-(``Path(__file__).resolve().parents[2] / "shared"``); set ``FDN_SHARED`` to use
-another folder.
+The reference files are read from the repository itself (fdn/resources, see its
+README for their source and licence): nothing outside the clone is needed.
 """
 
 from __future__ import annotations
@@ -31,39 +31,19 @@ def pytest_configure(config: pytest.Config) -> None:
         torch.set_num_threads(1)
 
 
-def shared_root() -> Path:
-    """The shared reference folder (env ``FDN_SHARED`` overrides the sibling default)."""
-    override = os.environ.get("FDN_SHARED")
-    if override:
-        return Path(override).expanduser().resolve()
-    return Path(__file__).resolve().parents[2] / "shared"
+RESOURCES = Path(__file__).resolve().parents[1] / "fdn" / "resources"
 
 
 @pytest.fixture(scope="session")
-def shared_dir() -> Path:
-    root = shared_root()
-    if not (root / "woodscape" / "front.json").is_file():
-        pytest.fail(
-            f"reference data not found: {root / 'woodscape' / 'front.json'} "
-            "(set FDN_SHARED to the folder holding woodscape/front.json)",
-            pytrace=False,
-        )
-    return root
-
-
-@pytest.fixture(scope="session")
-def front_json_path(shared_dir: Path) -> Path:
+def front_json_path() -> Path:
     """Real WoodScape front-camera calibration (1280x966)."""
-    return shared_dir / "woodscape" / "front.json"
+    return RESOURCES / "front.json"
 
 
 @pytest.fixture(scope="session")
-def front_jpg_path(shared_dir: Path) -> Path:
+def front_jpg_path() -> Path:
     """Real WoodScape front-camera image (1280x966)."""
-    path = shared_dir / "woodscape" / "front.jpg"
-    if not path.is_file():
-        pytest.fail(f"reference image not found: {path}", pytrace=False)
-    return path
+    return RESOURCES / "front.jpg"
 
 
 @pytest.fixture(scope="session")

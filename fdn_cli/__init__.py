@@ -1,5 +1,11 @@
-"""The ``fdn`` command. Each subcommand lives in its own module, imported only
-when it runs (so ``fdn --help`` is fast and ``fdn predict`` needs no renderer)."""
+"""The ``fdn`` command: one dispatcher above both packages.
+
+fdn (the method) never imports synth (the rendered world); synth imports fdn.
+This package sits above both, so it is the one place that names either. Each
+subcommand's module is imported only when it runs: importing all of them costs
+about 2 s (torch, Mitsuba, Dr.Jit), which ``fdn --help`` and ``fdn predict``
+(no renderer needed) should not pay.
+"""
 
 from __future__ import annotations
 
@@ -11,7 +17,7 @@ from fdn.errors import UserError
 
 # name -> (module with main(argv, prog) -> int, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
-    "demo": ("synth.demo", "the main job: render a small synthetic set, train, evaluate, report"),
+    "demo": ("fdn_cli.demo", "the main job: render a small synthetic set, train, evaluate, report"),
     "camera": ("fdn.camera_info", "inspect a WoodScape calibration: field of view, isolines picture"),
     "synth": ("synth.cli", "render synthetic fisheye sequences and datasets (Mitsuba 3)"),
     "train": ("fdn.train", "train FisheyeDistanceNet (self-supervised, scale-aware)"),

@@ -17,10 +17,21 @@ import argparse
 import time
 from pathlib import Path
 
-from fdn.atomic import atomic_write_text, write_json
-from fdn.errors import UserError
+import cv2
 
-DEMO_DATASET = Path(__file__).resolve().parent / "configs" / "demo.toml"
+import synth
+from fdn.atomic import atomic_write_text, write_json
+from fdn.camera import FisheyeCamera
+from fdn.camera_info import describe
+from fdn.config import load_config
+from fdn.errors import UserError
+from fdn.evaluate import evaluate, metrics_markdown
+from fdn.paths import default_calibration, default_image
+from fdn.train import Trainer
+from fdn.viz import draw_theta_isolines, save_png
+from synth.dataset import render_dataset
+
+DEMO_DATASET = Path(synth.__file__).resolve().parent / "configs" / "demo.toml"
 
 
 def _stage(number: int, title: str) -> float:
@@ -41,14 +52,6 @@ def run_demo(
     progress: bool = True,
 ) -> dict:
     """Run the five stages into ``out_dir``; returns the evaluation results."""
-    from fdn.camera import FisheyeCamera
-    from fdn.camera_info import describe
-    from fdn.config import load_config
-    from fdn.evaluate import evaluate, metrics_markdown
-    from fdn.paths import default_calibration, default_image
-    from fdn.train import Trainer
-    from fdn.viz import draw_theta_isolines, save_png
-    from synth.dataset import render_dataset
 
     out_dir.mkdir(parents=True, exist_ok=True)
     started = time.monotonic()
@@ -60,12 +63,8 @@ def run_demo(
     print(f"           {calib}: {camera.width}x{camera.height}, field of view "
           f"{info['fov_horizontal_deg']:.1f} x {info['fov_vertical_deg']:.1f} deg, "
           f"theta = 90 deg at {info['image_circle_90deg_radius_px']:.0f} px")  # fmt: skip
-    image_path = default_image()
-    if image_path is not None:
-        import cv2
-
-        rgb = cv2.cvtColor(cv2.imread(str(image_path)), cv2.COLOR_BGR2RGB)
-        save_png(out_dir / "camera_isolines.png", draw_theta_isolines(rgb, camera, 15.0))
+    rgb = cv2.cvtColor(cv2.imread(str(default_image())), cv2.COLOR_BGR2RGB)
+    save_png(out_dir / "camera_isolines.png", draw_theta_isolines(rgb, camera, 15.0))
     _done(t0)
 
     t0 = _stage(2, f"render: synthetic fisheye sequences ({dataset_config.name})")
