@@ -1,7 +1,16 @@
 """What every benchmark records: the commit, the machine, medians, atomic JSON.
 
 Each benchmark writes ``benchmarks/results/<name>.json`` with at least
-``{"commit": commit(), "machine": machine(), "results": {...}}``.
+``{"commit": commit(), "machine": machine(), "results": {...}}`` through
+:func:`write_json`, which keeps two promises of a record:
+
+- **a clean, committed tree**: a record whose commit is "+dirty" (or unknown) is
+  not written to benchmarks/results/<name>.json; it goes to
+  ``<name>.dirty.json`` beside it (git ignores those) with a warning, so a
+  trial run never overwrites a real record and is never mistaken for one;
+- **no machine paths**: every string that is an absolute path is written
+  relative to the repository when it lies inside it, and as its file name
+  otherwise.
 """
 
 from __future__ import annotations
@@ -14,7 +23,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
-from fdn.atomic import write_json
+from fdn import atomic
 
 __all__ = ["ROOT", "RESULTS", "commit", "machine", "write_json", "time_repeats"]
 
@@ -38,6 +47,38 @@ def commit() -> str:
     except (OSError, subprocess.SubprocessError):
         return "unknown"
     return value + ("+dirty" if status.returncode == 0 and status.stdout.strip() else "")
+
+
+def scrub_paths(value: Any) -> Any:
+    """``value`` with every absolute path string made repository-relative (or reduced to its name)."""
+    if isinstance(value, dict):
+        return {k: scrub_paths(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [scrub_paths(v) for v in value]
+    if isinstance(value, str) and os.path.isabs(value):
+        path = Path(value)
+        try:
+            return path.resolve().relative_to(ROOT).as_posix()
+        except ValueError:
+            return path.name
+    return value
+
+
+def write_json(path: str | os.PathLike[str], payload: dict[str, Any]) -> Path:
+    """Write a benchmark record atomically: paths scrubbed, dirty trees diverted (module docstring).
+
+    Returns the path actually written.
+    """
+    path = Path(path)
+    payload = scrub_paths(payload)
+    recorded = str(payload.get("commit", "unknown"))
+    if path.resolve().parent == RESULTS.resolve() and (recorded.endswith("+dirty") or recorded == "unknown"):
+        diverted = path.with_name(path.stem + ".dirty.json")
+        print(f"[bench] commit {recorded!r} is not a clean committed tree: not a record; wrote {diverted.name} "
+              "instead (commit, then re-run to record)")  # fmt: skip
+        path = diverted
+    atomic.write_json(path, payload)
+    return path
 
 
 def machine() -> dict[str, Any]:

@@ -1,0 +1,26 @@
+"""benchmarks.common: records are scrubbed of machine paths and never come from a dirty tree."""
+
+from __future__ import annotations
+
+import json
+
+from benchmarks import common
+
+
+def test_scrub_paths_makes_repository_paths_relative_and_drops_others():
+    inside = str(common.ROOT / "benchmarks" / "work" / "runs" / "absrel" / "eval")
+    payload = {"a": inside, "b": ["/somewhere/else/front.json", 3, "relative/x"], "c": {"d": "/tmp"}}
+    assert common.scrub_paths(payload) == {
+        "a": "benchmarks/work/runs/absrel/eval",
+        "b": ["front.json", 3, "relative/x"],
+        "c": {"d": "tmp"},
+    }
+
+
+def test_dirty_record_is_diverted_and_clean_one_written(tmp_path, monkeypatch):
+    monkeypatch.setattr(common, "RESULTS", tmp_path)
+    written = common.write_json(tmp_path / "x.json", {"commit": "0" * 40 + "+dirty", "p": str(common.ROOT)})
+    assert written == tmp_path / "x.dirty.json" and not (tmp_path / "x.json").exists()
+    assert json.loads(written.read_text())["p"] == "."
+    written = common.write_json(tmp_path / "x.json", {"commit": "0" * 40})
+    assert written == tmp_path / "x.json" and json.loads(written.read_text())["commit"] == "0" * 40
