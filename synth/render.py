@@ -20,10 +20,9 @@ centre. From those rays:
   shading). Default K = DEFAULT_ALBEDO_SAMPLES = 16: with one pixel-centre ray
   the band-limited textures alias at small sizes and every frame samples them
   differently, so a frame warped with the true distance and pose cannot match
-  the next one (measured: mean photometric error, Eq. 8, at the true distance
-  and pose on unoccluded static pixels, city seed 5, 128x96, 0.75 m baseline:
-  0.134 with one ray, 0.059 with 16, 0.044 for path shading; at 320x240 0.084
-  and 0.033). ``albedo_samples=1`` is the pixel-centre lookup (exactly the
+  the next one (the photometric error at the true distance and pose is 2-3x
+  higher with one ray: the figures are in the README's "What the harness
+  proves"). ``albedo_samples=1`` is the pixel-centre lookup (exactly the
   texture at the centre ray's hit). Distance, dynamic mask and surface always
   come from the pixel-centre ray;
   ``shading="path"``: path tracing (Mitsuba ``path`` integrator) under an
