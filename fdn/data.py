@@ -28,8 +28,11 @@ distance           float32 [N, 1, h, w]        ground-truth distance (0 = none),
 has_distance       bool                        whether ``distance`` holds ground truth (zeros when
                                                the folder has none or load_distance=False)
 T_gt               float32 [N, N, 4, 4]        ground truth T_gt[a, b] = T_{a}_{b} (camera b -> a),
-                                               diagnostics only (identity when unknown)
-has_pose           bool
+                                               diagnostics / oracles only (identity when unknown)
+T_world_camera     float64 [N, 4, 4]           ground-truth camera poses from poses.json (camera ->
+                                               world; identity when unknown)
+has_pose           bool                        whether T_gt / T_world_camera hold ground truth (False
+                                               when the folder has none or load_pose=False)
 camera             CameraModel                 the cropped + resized camera
 sequence           str                         sequence folder
 frames             int64 [N]                   frame ids
@@ -38,7 +41,11 @@ index              int                         snippet index in the dataset
 
 :func:`collate_snippets` stacks samples into a batch; ``camera`` becomes one
 camera when every sample has the same calibration, else a list of B cameras
-(``fdn.warp`` accepts either).
+(``fdn.warp`` accepts either; fdn.camera_batch).
+
+Ground truth (distance, poses) is read only when asked: ``load_distance`` /
+``load_pose``. The self-supervised trainer asks for neither, so its loss
+cannot read them; oracles and evaluation do.
 """
 
 from __future__ import annotations
@@ -54,8 +61,12 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from fdn.camera_batch import batch_camera, camera_key, same_camera
 from fdn.config import Config, DataConfig
 from fdn.errors import UserError
+from fdn.io_kitti import KittiDrive, is_kitti_drive
+from fdn.io_woodscape import SequenceFolder
+from fdn.pose import vehicle_displacement
 
 __all__ = [
     "DataError",
@@ -236,8 +247,6 @@ def displacement_matrix(speeds_kmh: Sequence[float], timestamps_us: Sequence[flo
     dx[i, j] = 0.5 (v_i + v_j) |t_j - t_i| (speeds km/h -> m/s, times us -> s); the
     paper's Delta x for the pose of frame i relative to frame j.
     """
-    from fdn.pose import vehicle_displacement
-
     v = torch.as_tensor(np.asarray(speeds_kmh, dtype=np.float64))
     t = torch.as_tensor(np.asarray(timestamps_us, dtype=np.float64))
     dx = vehicle_displacement(v[:, None], v[None, :], t[:, None], t[None, :])
@@ -255,8 +264,6 @@ def sequences_for_split(cfg: DataConfig, split: str) -> list[Path]:
         manifest = root / "manifest.json"
         if not manifest.is_file():
             # A single sequence folder (or KITTI drive) works as a dataset of one.
-            from fdn.io_kitti import is_kitti_drive
-
             if (root / "calibration.json").is_file() or is_kitti_drive(root):
                 return [root]
             raise DataError(f"{manifest}: no manifest.json (data.dataset = {cfg.dataset})")
@@ -281,44 +288,11 @@ def open_sequence(path: str | os.PathLike[str], fmt: str = "auto") -> Any:
     ``fmt`` is ``data.format``: "woodscape", "kitti", or "auto" (a folder with
     image_02/data and oxts/data is a KITTI drive, anything else WoodScape schema).
     """
-    from fdn.io_kitti import KittiDrive, is_kitti_drive
-    from fdn.io_woodscape import SequenceFolder
-
     if fmt not in ("auto", "woodscape", "kitti"):
         raise DataError(f"data.format: must be 'auto', 'woodscape' or 'kitti', got {fmt!r}")
     if fmt == "kitti" or (fmt == "auto" and is_kitti_drive(path)):
         return KittiDrive(path)
     return SequenceFolder(path)
-
-
-def _camera_key(camera: Any) -> str:
-    from fdn.camera import PinholeCamera
-
-    if isinstance(camera, PinholeCamera):
-        return "PinholeCamera" + json.dumps([camera.fx, camera.fy, camera.cx, camera.cy, camera.width, camera.height])
-    if hasattr(camera, "to_woodscape"):
-        try:
-            return type(camera).__name__ + json.dumps(camera.to_woodscape(), sort_keys=True, default=_jsonable)
-        except TypeError:
-            pass
-    return f"{type(camera).__name__}:{id(camera)}"
-
-
-def _jsonable(obj: Any) -> Any:
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, (np.floating, np.integer)):
-        return obj.item()
-    raise TypeError(type(obj).__name__)
-
-
-def same_camera(a: Any, b: Any) -> bool:
-    """Whether two cameras have the same calibration (identity, or equal WoodScape dicts)."""
-    if a is b:
-        return True
-    if type(a) is not type(b) or (a.width, a.height) != (b.width, b.height):
-        return False
-    return _camera_key(a) == _camera_key(b)
 
 
 class _Sequence:
@@ -335,7 +309,7 @@ class _Sequence:
         net_cam = network_camera(cam, self.crop, cfg.width, cfg.height)
         # Sequences with the same calibration share one camera object (cheap batching,
         # one pixel-ray cache).
-        self.camera = camera_cache.setdefault(_camera_key(net_cam), net_cam)
+        self.camera = camera_cache.setdefault(camera_key(net_cam), net_cam)
         speeds, stamps = [], []
         for f in self.frames:
             vd = self.folder.vehicle(f)
@@ -413,6 +387,9 @@ class SnippetDataset(Dataset):
     """N-frame training snippets over sequence folders (see the module docstring for a sample).
 
     ``augment`` turns on the colour jitter (``data.color_augmentation`` must be on too).
+    ``load_distance`` / ``load_pose`` read the ground-truth distance / camera poses
+    (``distance``, ``T_gt``, ``T_world_camera``); off, those keys hold zeros / identities
+    and ``has_distance`` / ``has_pose`` are False (the self-supervised default of fdn.train).
     The jitter of snippet ``index`` in epoch ``e`` is drawn from a generator seeded
     with (seed, e, index), so it does not depend on worker processes or on how
     many batches were drawn before: resuming mid-epoch reproduces the same batches.
@@ -426,10 +403,12 @@ class SnippetDataset(Dataset):
         augment: bool = False,
         seed: int = 0,
         load_distance: bool = True,
+        load_pose: bool = True,
     ):
         if not sequences:
             raise DataError("data: no sequence folders given")
         self.cfg = cfg
+        self.load_pose = load_pose
         self.augment = bool(augment and cfg.color_augmentation)
         self.seed = int(seed)
         self.epoch = 0
@@ -458,14 +437,19 @@ class SnippetDataset(Dataset):
 
     @classmethod
     def from_config(
-        cls, cfg: Config, split: str | None = None, augment: bool | None = None, load_distance: bool = True
+        cls,
+        cfg: Config,
+        split: str | None = None,
+        augment: bool | None = None,
+        load_distance: bool = True,
+        load_pose: bool = True,
     ) -> "SnippetDataset":
         """The snippets of ``split`` (default data.split); jitter on for the training split by default."""
         split = split or cfg.data.split
         if augment is None:
             augment = split == cfg.data.split
         return cls(sequences_for_split(cfg.data, split), cfg.data, augment=augment, seed=cfg.train.seed,
-                   load_distance=load_distance)  # fmt: skip
+                   load_distance=load_distance, load_pose=load_pose)  # fmt: skip
 
     @property
     def cameras(self) -> list[Any]:
@@ -513,15 +497,17 @@ class SnippetDataset(Dataset):
         else:
             sample["distance"] = torch.zeros(n, 1, cfg.height, cfg.width)
             sample["has_distance"] = False
-        poses = [seq.pose(f) for f in frames]
+        poses = [seq.pose(f) for f in frames] if self.load_pose else [None]
         if all(p is not None for p in poses):
             T = np.stack(poses)  # T_world_camera [N, 4, 4]
             # T_gt[a, b] = T_{a}_{b} = inv(T_world_a) @ T_world_b: camera b -> camera a.
             rel = np.einsum("aij,bjk->abik", np.linalg.inv(T), T)
             sample["T_gt"] = torch.as_tensor(rel, dtype=torch.float32)
+            sample["T_world_camera"] = torch.as_tensor(T, dtype=torch.float64)
             sample["has_pose"] = True
         else:
             sample["T_gt"] = torch.eye(4).expand(n, n, 4, 4).clone()
+            sample["T_world_camera"] = torch.eye(4, dtype=torch.float64).expand(n, 4, 4).clone()
             sample["has_pose"] = False
         return sample
 
@@ -575,8 +561,7 @@ def collate_snippets(samples: list[dict[str, Any]]) -> dict[str, Any]:
     for key in samples[0]:
         values = [s[key] for s in samples]
         if key == "camera":
-            first = values[0]
-            batch[key] = first if all(same_camera(first, c) for c in values[1:]) else list(values)
+            batch[key] = batch_camera(values)
         elif isinstance(values[0], torch.Tensor):
             batch[key] = torch.stack(values)
         elif isinstance(values[0], bool):

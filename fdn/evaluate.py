@@ -50,6 +50,8 @@ import torch.nn.functional as F
 
 from fdn import viz
 from fdn.atomic import atomic_write_text, write_json, write_npy
+from fdn.camera import depth_to_distance, distance_to_depth
+from fdn.checkpoint import check_output_dir, load_distance_net, resolve_device
 from fdn.config import Config
 from fdn.data import FrameDataset, resample_nearest, sequences_for_split
 from fdn.errors import UserError
@@ -82,8 +84,6 @@ def predict_frame(
     distance with ``camera``; ``"depth"``: a distance network's output is converted to
     depth z, a depth network's returned as is.
     """
-    from fdn.camera import depth_to_distance, distance_to_depth
-
     if quantity not in ("distance", "depth"):
         raise ValueError(f"predict_frame: quantity must be 'distance' or 'depth', got {quantity!r}")
     device = next(distance_net.parameters()).device
@@ -144,8 +144,6 @@ def evaluate(
     ``save_predictions`` also writes ``predictions/<sequence>_<frame>.npy`` (the
     prediction at the comparison resolution, float32 metres).
     """
-    from fdn.train import load_distance_net, resolve_device
-
     if compare_at not in ("gt", "network"):
         raise UserError(f"--compare-at must be 'gt' or 'network', got {compare_at!r}")
     dev = resolve_device(device)
@@ -271,6 +269,7 @@ def main(argv: Sequence[str] | None = None, prog: str = "fdn eval") -> int:
     parser.add_argument("--max-frames", type=int, default=0, help="evaluate an evenly spaced subset (0 = all)")
     parser.add_argument("--device", default="auto", help="auto, cpu, cuda")
     args = parser.parse_args(list(argv) if argv is not None else None)
+    check_output_dir(args.out)  # before the evaluation, not after it
     result = evaluate(args.checkpoint, args.data, args.split, args.out, args.caps, args.compare_at,
                       args.median_scaling, args.pictures, args.device, args.save_predictions, args.max_frames,
                       args.eigen_crop)  # fmt: skip

@@ -30,9 +30,12 @@ import torch.nn.functional as F
 
 from fdn import viz
 from fdn.atomic import write_npy
+from fdn.camera import depth_to_distance
+from fdn.checkpoint import check_output_dir, load_distance_net, resolve_device
 from fdn.config import Config
 from fdn.data import CropBox, network_camera, preprocess_image, scaled_crop
 from fdn.errors import UserError
+from fdn.io_woodscape import load_calibration
 
 __all__ = ["IMAGE_EXTENSIONS", "VIDEO_EXTENSIONS", "Predictor", "iter_inputs", "main"]
 
@@ -47,8 +50,6 @@ class Predictor:
     """
 
     def __init__(self, checkpoint: str | os.PathLike[str], camera: Any, crop: str = "auto", device: str = "auto"):
-        from fdn.train import load_distance_net, resolve_device
-
         self.device = resolve_device(device)
         self.net, self.cfg, _ = load_distance_net(checkpoint, self.device)
         self.camera = camera
@@ -82,8 +83,6 @@ class Predictor:
         out = self.net(image[None].to(self.device))
         pred = out[min(out)][:, :1]
         if cfg.model.output == "depth":
-            from fdn.camera import depth_to_distance
-
             pred = depth_to_distance(pred, self.net_camera)
         pred = F.interpolate(pred.float(), size=(c.height, c.width), mode="bilinear", align_corners=False)
         full = np.zeros((h, w), np.float32)
@@ -153,12 +152,9 @@ def main(argv: Sequence[str] | None = None, prog: str = "fdn predict") -> int:
     args = parser.parse_args(list(argv) if argv is not None else None)
     if args.every < 1:
         raise UserError(f"--every must be >= 1, got {args.every}")
-    from fdn.io_woodscape import load_calibration
-
+    out = check_output_dir(args.out)  # before loading anything
     camera = load_calibration(args.calib)
     predictor = Predictor(args.checkpoint, camera, crop=args.crop, device=args.device)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     count = 0
     for name, rgb in iter_inputs(args.input, args.every, args.max_frames):
         distance = predictor.predict(rgb, where=f"{args.input} ({name})")

@@ -13,20 +13,15 @@ the target c = N // 2 (for N = 3: t-1, t, t+1 = 0, 1, 2):
    converted to distance z / cos(theta) before warping and CSDCL.
 2. PoseNet(I_c, I_s) -> T_{s}_{c} (the paper's T_{t->t'}) for every source s != c;
    the translation is made metric with fdn.pose.scale_translation(t, dx_{c,s})
-   (Sec. "Solving Scale Factor Ambiguity"). Poses between other frames are
-   composed: T_{j}_{i} = T_{j}_{c} T_{c}_{i} with T_{c}_{i} = T_{i}_{c}^-1. The
-   backward sequence (targets t-1 and t+1, source t) uses these inverses rather
-   than a second pose prediction: the pose of a pair is then one consistent
-   rigid motion, and the backward warps supervise the same pose output.
-3. Forward sequence ^nL_p^f: fdn.losses.reprojection_loss on I_c from all
-   sources (ego mask, per-pixel minimum, automask Eq. 10, 95th-percentile
-   clipping). Backward sequence ^nL_p^b: the same for each target s != c from
-   the single source c, averaged over those targets.
-4. CSDCL ^nL_dc (Eq. 12): for every pair i < j of the snippet, both directions,
-   fdn.warp.warp_distance + fdn.losses.distance_consistency; summed over pairs
-   and directions as Eq. 12 sums them (each term a mean over valid pixels).
-5. Smoothness ^nL_s (Eq. 11) on every target frame's map, averaged.
-6. fdn.losses.multiscale_total: L = sum_n L_n / 2^(n-1), averaged over scales.
+   (Sec. "Solving Scale Factor Ambiguity"): fdn.objective.network_poses. Poses
+   between other frames are composed (fdn.objective.snippet_poses):
+   T_{j}_{i} = T_{j}_{c} T_{c}_{i} with T_{c}_{i} = T_{i}_{c}^-1. The backward
+   sequence uses these inverses rather than a second pose prediction: the pose
+   of a pair is then one consistent rigid motion.
+3. Eq. (13) on those distances and poses: fdn.objective.objective (forward and
+   backward photometric terms, CSDCL over every pair both directions, smoothness,
+   the multi-scale sum). The oracle tests call the same function with ground
+   truth.
 
 The loss compares un-augmented images; only the networks see the jittered ones.
 
@@ -36,6 +31,7 @@ Command line: ``fdn train --config FILE|preset [key=value ...] [--out DIR] [--re
 from __future__ import annotations
 
 import argparse
+import copy
 import math
 import os
 import random
@@ -46,59 +42,34 @@ from typing import Any, Sequence
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch.utils.data import DataLoader
+from tqdm import tqdm
 
-from fdn import losses
-from fdn.atomic import torch_save
-from fdn.config import Config, ConfigError, apply_overrides, config_from_dict, config_to_dict, load_config, save_config
+from fdn import losses, objective, viz
+from fdn.camera_batch import depth_to_distance as _depth_to_distance  # noqa: F401 - tests/test_kitti.py
+from fdn.checkpoint import (
+    CHECKPOINT_VERSION,
+    architecture_changes,
+    build_networks,
+    check_output_dir,
+    checkpoint_config,
+    load_checkpoint,
+    resolve_device,
+    rng_state,
+    save_checkpoint,
+    save_model_checkpoint,
+    set_rng_state,
+)
+from fdn.config import Config, apply_overrides, config_to_dict, load_config, save_config
 from fdn.data import SnippetDataset, collate_snippets
 from fdn.errors import UserError
-from fdn.nn import DistanceNet, PoseNet
-from fdn.pose import invert_transform, pose_to_transform, scale_translation
-from fdn.warp import inverse_warp, warp_distance
 
-__all__ = [
-    "NonFiniteLossError",
-    "StepDropSchedule",
-    "Trainer",
-    "build_networks",
-    "resolve_device",
-    "load_checkpoint",
-    "load_distance_net",
-    "save_checkpoint",
-    "save_model_checkpoint",
-    "main",
-]
-
-CHECKPOINT_VERSION = 1
-
+# build_networks, load_checkpoint, save_model_checkpoint, resolve_device: fdn.checkpoint
+# (imported here too, for callers of the old names)
+__all__ = ["NonFiniteLossError", "StepDropSchedule", "Trainer", "main"]
 
 class NonFiniteLossError(RuntimeError):
     """The loss or a gradient became NaN/inf; the message names epoch, step and snippets."""
-
-
-def resolve_device(name: str) -> torch.device:
-    """'auto' -> cuda when available, else cpu; otherwise torch.device(name)."""
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    device = torch.device(name)
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise ConfigError(f"train.device = {name!r} but CUDA is not available")
-    return device
-
-
-def build_networks(cfg: Config) -> tuple[DistanceNet, PoseNet]:
-    """The distance and pose networks of a configuration (untrained)."""
-    m = cfg.model
-    distance_net = DistanceNet(
-        num_layers=m.num_layers, norm=m.norm, deformable=m.deformable, upsample=m.upsample,
-        output=m.output, min_value=m.min_distance, max_value=m.max_distance,
-        scales=tuple(range(cfg.loss.num_scales)),
-        init_value=m.init_distance if m.init_distance > 0 else None,
-    )  # fmt: skip
-    pose_net = PoseNet(num_layers=m.num_layers, norm=m.norm, deformable=m.deformable)
-    return distance_net, pose_net
 
 
 class StepDropSchedule:
@@ -126,80 +97,6 @@ class StepDropSchedule:
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.lr, self.lr_final, self.drop_step = float(state["lr"]), float(state["lr_final"]), state["drop_step"]
-
-
-def save_checkpoint(state: dict[str, Any], path: str | os.PathLike[str]) -> None:
-    """Write a checkpoint atomically (temp file in the same folder, then os.replace)."""
-    torch_save(state, path)
-
-
-def save_model_checkpoint(
-    path: str | os.PathLike[str], cfg: Config, distance_net: torch.nn.Module, pose_net: torch.nn.Module | None = None
-) -> None:
-    """A weights-only checkpoint (no optimiser state) that eval/predict read like a training one."""
-    state: dict[str, Any] = {"version": CHECKPOINT_VERSION, "config": config_to_dict(cfg),
-                             "distance_net": distance_net.state_dict(), "step": 0, "epoch": 0,
-                             "network_size": [cfg.data.width, cfg.data.height]}  # fmt: skip
-    if pose_net is not None:
-        state["pose_net"] = pose_net.state_dict()
-    save_checkpoint(state, path)
-
-
-def load_checkpoint(path: str | os.PathLike[str], map_location: Any = "cpu") -> dict[str, Any]:
-    """Read a checkpoint written by the trainer; clear errors for missing/foreign files."""
-    path = Path(path)
-    if not path.is_file():
-        raise UserError(f"checkpoint {path} does not exist")
-    try:
-        state = torch.load(path, map_location=map_location, weights_only=False)
-    except Exception as exc:  # noqa: BLE001 - any unpickling failure is a bad file
-        raise UserError(f"checkpoint {path}: cannot be read ({exc})") from exc
-    for key in ("config", "distance_net"):
-        if not isinstance(state, dict) or key not in state:
-            raise UserError(f"checkpoint {path}: not an fdn checkpoint (no '{key}')")
-    return state
-
-
-def load_distance_net(
-    path: str | os.PathLike[str], device: torch.device | str = "cpu"
-) -> tuple[DistanceNet, Config, dict[str, Any]]:
-    """DistanceNet (eval mode, on ``device``) and the configuration of a checkpoint."""
-    state = load_checkpoint(path, map_location="cpu")
-    cfg = config_from_dict(state["config"], origin=f"checkpoint {path}: config")
-    distance_net, _ = build_networks(cfg)
-    distance_net.load_state_dict(state["distance_net"])
-    return distance_net.to(device).eval(), cfg, state
-
-
-def _rng_state() -> dict[str, Any]:
-    state = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
-    if torch.cuda.is_available():
-        state["cuda"] = torch.cuda.get_rng_state_all()
-    return state
-
-
-def _set_rng_state(state: dict[str, Any]) -> None:
-    torch.set_rng_state(state["torch"])
-    np.random.set_state(state["numpy"])
-    random.setstate(state["python"])
-    if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
-
-
-def _camera_valid(camera: Any, batch: int, device: torch.device) -> torch.Tensor:
-    """Field-of-view mask of the target pixels, [B, 1, H, W] bool."""
-    if isinstance(camera, (list, tuple)):
-        return torch.stack([c.pixel_rays(device)[1] for c in camera]).unsqueeze(1)
-    return camera.pixel_rays(device)[1].expand(batch, 1, -1, -1)
-
-
-def _depth_to_distance(depth: torch.Tensor, camera: Any) -> torch.Tensor:
-    """depth z [B, 1, H, W] -> Euclidean distance [B, 1, H, W] for one camera or a list of B cameras."""
-    from fdn.camera import depth_to_distance
-
-    if isinstance(camera, (list, tuple)):
-        return torch.stack([depth_to_distance(depth[k], cam) for k, cam in enumerate(camera)])
-    return depth_to_distance(depth, camera)
 
 
 class Trainer:
@@ -240,7 +137,8 @@ class Trainer:
         )
         # Ground truth is never used by the loss: not even read while training.
         self.dataset = (dataset if dataset is not None
-                        else SnippetDataset.from_config(config, augment=True, load_distance=False))  # fmt: skip
+                        else SnippetDataset.from_config(config, augment=True, load_distance=False, load_pose=False))  # fmt: skip
+        self.objective_options = objective.ObjectiveOptions.from_config(config.loss)
         n = len(self.dataset)
         self.steps_per_epoch = n // t.batch_size if n >= t.batch_size else 1
         if t.time_budget_s > 0:
@@ -273,7 +171,7 @@ class Trainer:
             "step": self.step,
             "step_in_epoch": self.step_in_epoch,
             "elapsed_s": self.elapsed_s,
-            "rng": _rng_state(),
+            "rng": rng_state(),
             "network_size": [self.cfg.data.width, self.cfg.data.height],
             "history_tail": self.history[-100:],
         }
@@ -284,15 +182,27 @@ class Trainer:
         return path
 
     def load(self, path: str | os.PathLike[str]) -> None:
+        """Restore a training checkpoint; its architecture options must equal this configuration's."""
         state = load_checkpoint(path, map_location=self.device)
-        self.distance_net.load_state_dict(state["distance_net"])
-        self.pose_net.load_state_dict(state["pose_net"])
+        changed = architecture_changes(checkpoint_config(state, path), self.cfg)
+        if changed:
+            raise UserError(f"{path}: cannot resume with a different architecture: {', '.join(changed)}")
+        missing = [k for k in ("pose_net", "optimizer", "scheduler", "epoch", "step", "step_in_epoch", "elapsed_s", "rng")
+                   if k not in state]  # fmt: skip
+        if missing:
+            raise UserError(f"{path}: not a training checkpoint (no {', '.join(repr(k) for k in missing)})")
+        try:
+            self.distance_net.load_state_dict(state["distance_net"])
+            self.pose_net.load_state_dict(state["pose_net"])
+        except RuntimeError as exc:
+            first = str(exc).strip().splitlines()[0]
+            raise UserError(f"{path}: the weights do not fit the configuration ({first})") from exc
         self.optimizer.load_state_dict(state["optimizer"])
         self.schedule.load_state_dict(state["scheduler"])
         self.epoch, self.step = int(state["epoch"]), int(state["step"])
         self.step_in_epoch = int(state["step_in_epoch"])
         self.elapsed_s = float(state["elapsed_s"])
-        _set_rng_state(state["rng"])
+        set_rng_state(state["rng"])
 
     # ------------------------------------------------------------------ data order
     def epoch_batches(self, epoch: int) -> list[list[int]]:
@@ -306,8 +216,10 @@ class Trainer:
 
     # ------------------------------------------------------------------ the objective
     def compute_losses(self, batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        """Eq. (13) for one batch. Returns (total loss, detached logs)."""
-        cfg, lc = self.cfg, self.cfg.loss
+        """Eq. (13) for one batch (fdn.objective on the networks' outputs). Returns (total loss, detached logs).
+
+        Reads only images, images_aug, dx and camera: never the ground truth.
+        """
         dev = self.device
         images = batch["images"].to(dev)  # [B, N, 3, H, W], un-augmented (loss)
         net_in = batch["images_aug"].to(dev)  # network input
@@ -316,100 +228,29 @@ class Trainer:
         b, n, _, h, w = images.shape
         c = n // 2
         sources = [s for s in range(n) if s != c]
-        need_all = lc.backward_sequence or lc.csdcl
-        frames = list(range(n)) if need_all else [c]
+        lc = self.cfg.loss
+        frames = list(range(n)) if (lc.backward_sequence or lc.csdcl) else [c]
 
         # 1. distances at every scale for the needed frames, one batched pass
-        x = net_in[:, frames].reshape(b * len(frames), 3, h, w)
-        out = self.distance_net(x)
-        scales = sorted(out)
+        out = self.distance_net(net_in[:, frames].reshape(b * len(frames), 3, h, w))
         dist = {s: {f: out[s].reshape(b, len(frames), 1, *out[s].shape[-2:])[:, k] for k, f in enumerate(frames)}
-                for s in scales}  # fmt: skip
+                for s in sorted(out)}  # fmt: skip
 
-        # 2. poses T_{s}_{c} for every source, one batched pass, metric translation
+        # 2. poses T_{s}_{c} for every source, one batched pass, metric translation; then every pair
         tgt = net_in[:, c : c + 1].expand(b, len(sources), 3, h, w).reshape(-1, 3, h, w)
         src = net_in[:, sources].reshape(-1, 3, h, w)
         euler, trans = self.pose_net(tgt, src)
-        euler = euler.reshape(b, len(sources), 3)
-        trans = trans.reshape(b, len(sources), 3)
-        T: dict[tuple[int, int], torch.Tensor] = {}  # T[(a, b)] = T_{a}_{b}: camera b -> camera a
-        for k, s in enumerate(sources):
-            t_bar = scale_translation(trans[:, k], dx[:, c, s])
-            T[(s, c)] = pose_to_transform(euler[:, k], t_bar)
-            T[(c, s)] = invert_transform(T[(s, c)])
-        for i in sources:
-            for j in sources:
-                if i != j:
-                    T[(j, i)] = T[(j, c)] @ T[(c, i)]
+        euler, trans = euler.reshape(b, len(sources), 3), trans.reshape(b, len(sources), 3)
+        poses = objective.snippet_poses(objective.network_poses(euler, trans, dx, c, sources), c)
 
-        valid_full = _camera_valid(camera, b, dev)
-        per_scale: dict[int, dict[str, torch.Tensor]] = {}
-        info0: dict[str, torch.Tensor] = {}
-        targets = [c] + (sources if lc.backward_sequence else [])
-        for s in scales:
-            full = {f: (d if s == 0 else F.interpolate(d, size=(h, w), mode="bilinear", align_corners=False))
-                    for f, d in dist[s].items()}  # fmt: skip
-            if cfg.model.output == "depth":
-                # fdn.warp backprojects along unit rays: a pinhole depth z becomes distance z / cos(theta)
-                full = {f: _depth_to_distance(d, camera) for f, d in full.items()}
-            terms: dict[str, torch.Tensor] = {}
-            # forward sequence: target c from every source
-            warped, valids = [], []
-            for src_f in sources:
-                wimg, valid = inverse_warp(images[:, src_f], full[c], T[(src_f, c)], camera)
-                warped.append(wimg)
-                valids.append(valid if lc.ego_mask else None)
-            loss_f, info = losses.reprojection_loss(
-                images[:, c], warped, valids,
-                sources=[images[:, k] for k in sources] if lc.automask else None,
-                alpha=lc.alpha, clip_percentile=lc.percentile,
-            )  # fmt: skip
-            terms["photometric_forward"] = loss_f
-            if s == 0:
-                info0 = {"error": info["error"], "mask": info["mask"], "automask": info["automask"],
-                         "warped": warped[0].detach()}  # fmt: skip
-            # backward sequence: each other frame as target, the centre frame as source
-            if lc.backward_sequence:
-                back = []
-                for tgt_f in sources:
-                    wimg, valid = inverse_warp(images[:, c], full[tgt_f], T[(c, tgt_f)], camera)
-                    loss_b, _ = losses.reprojection_loss(
-                        images[:, tgt_f], [wimg], [valid if lc.ego_mask else None],
-                        sources=[images[:, c]] if lc.automask else None,
-                        alpha=lc.alpha, clip_percentile=lc.percentile,
-                    )  # fmt: skip
-                    back.append(loss_b)
-                terms["photometric_backward"] = torch.stack(back).mean()
-            # cross-sequence distance consistency over every pair, both directions (Eq. 12)
-            if lc.csdcl and lc.gamma > 0:
-                dc = []
-                for i in range(n):
-                    for j in range(i + 1, n):
-                        for a, bb in ((i, j), (j, i)):
-                            sampled, transformed, valid = warp_distance(full[bb], full[a], T[(bb, a)], camera)
-                            dc.append(losses.distance_consistency(sampled, transformed, valid))
-                terms["distance_consistency"] = torch.stack(dc).sum()
-            # edge-aware smoothness at the scale's own resolution (Eq. 11)
-            if lc.beta > 0:
-                factor = 2**s
-                sm = []
-                for f in targets:
-                    d = dist[s][f]
-                    img = images[:, f] if s == 0 else F.avg_pool2d(images[:, f], factor)
-                    if img.shape[-2:] != d.shape[-2:]:
-                        img = F.interpolate(images[:, f], size=d.shape[-2:], mode="area")
-                    vmask = valid_full if s == 0 else (F.avg_pool2d(valid_full.float(), factor) > 0.5)
-                    if vmask.shape[-2:] != d.shape[-2:]:
-                        vmask = F.interpolate(valid_full.float(), size=d.shape[-2:], mode="nearest") > 0.5
-                    sm.append(losses.smoothness_loss(d, img, vmask))
-                terms["smoothness"] = torch.stack(sm).mean()
-            per_scale[s] = terms
-        total, logs = losses.multiscale_total(per_scale, beta=lc.beta, gamma=lc.gamma, mean_over_scales=True)
-        logs = dict(logs)
+        # 3. Eq. (13)
+        result = objective.objective(images, dist, poses, camera, self.objective_options, output=self.cfg.model.output)
+        logs = dict(result.logs)
         logs["translation_norm"] = trans.detach().norm(dim=-1).mean()
-        logs["distance_mean"] = dist[scales[0]][c].detach().mean()
-        self.last_outputs = {"image": images[:, c].detach(), "distance": dist[scales[0]][c].detach(), **info0}
-        return total, logs
+        s0 = min(dist)
+        logs["distance_mean"] = dist[s0][c].detach().mean()
+        self.last_outputs = {"image": images[:, c].detach(), "distance": dist[s0][c].detach(), **result.info}
+        return result.total, logs
 
     def _describe_batch(self, batch: dict[str, Any]) -> str:
         seqs = batch.get("sequence", [])
@@ -447,6 +288,7 @@ class Trainer:
     # ------------------------------------------------------------------ logging
     def _tb(self):
         if self._writer is None:
+            # optional heavy import (tensorboard, ~1 s): only when the first scalar is logged
             from torch.utils.tensorboard import SummaryWriter
 
             self._writer = SummaryWriter(log_dir=str(self.out_dir / "tensorboard"))
@@ -460,8 +302,6 @@ class Trainer:
                 if key not in ("epoch", "step") and math.isfinite(value):
                     writer.add_scalar(f"train/{key}", value, self.step)
         if t.image_log_every and self.step % t.image_log_every == 0 and self.last_outputs:
-            from fdn import viz
-
             out = self.last_outputs
             img = (out["image"][0].permute(1, 2, 0).cpu().numpy() * 255).round().astype(np.uint8)
             dist = viz.colorize_distance(out["distance"][0, 0].cpu().numpy(), self.cfg.model.max_distance)
@@ -509,8 +349,6 @@ class Trainer:
         }
 
     def _run_epochs(self, t0: float, reason: str | None, max_epochs: int) -> str:
-        from tqdm import tqdm
-
         t = self.cfg.train
         while reason is None and self.epoch < max_epochs:
             self.dataset.set_epoch(self.epoch)
@@ -563,12 +401,14 @@ def main(argv: Sequence[str] | None = None, prog: str = "fdn train") -> int:
     overrides = list(args.overrides)
     if args.data:
         overrides.append(f"data.dataset={args.data}")
-    out = Path(args.out)
+    out = check_output_dir(args.out)
     if args.resume:
         ckpt = out / "checkpoints" / "last.pt"
-        state = load_checkpoint(ckpt)
-        cfg = config_from_dict(state["config"], origin=f"{ckpt}: config")
-        cfg = apply_overrides(cfg, overrides, origin=f"{ckpt}: config")
+        saved = checkpoint_config(load_checkpoint(ckpt), ckpt)
+        cfg = apply_overrides(copy.deepcopy(saved), overrides, origin=f"{ckpt}: config")
+        changed = architecture_changes(saved, cfg)
+        if changed:  # before building anything: the weights could not be loaded
+            raise UserError(f"--resume {ckpt}: cannot change the architecture of a run: {', '.join(changed)}")
         trainer = Trainer(cfg, out, resume=ckpt)
     else:
         cfg = load_config(args.config, overrides)

@@ -12,27 +12,14 @@ sample vectorised.
 
 from __future__ import annotations
 
-from typing import Sequence, Union
-
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
 from fdn.camera import CameraModel
+from fdn.camera_batch import Cameras, per_sample, pixel_valid
 
 __all__ = ["backproject", "project_points", "uv_to_grid", "inverse_warp", "warp_distance", "transform_map"]
-
-Cameras = Union[CameraModel, Sequence[CameraModel]]
-
-
-def _per_sample(camera: Cameras, batch: int) -> list[CameraModel] | None:
-    if isinstance(camera, CameraModel):
-        return None
-    cameras = list(camera)
-    if len(cameras) != batch:
-        raise ValueError(f"got {len(cameras)} cameras for a batch of {batch}")
-    return cameras
-
 
 def _check_map(name: str, x: Tensor, camera: CameraModel) -> None:
     if x.dim() != 4:
@@ -50,7 +37,7 @@ def _rays_chw(camera: CameraModel, like: Tensor) -> tuple[Tensor, Tensor]:
 
 def backproject(distance: Tensor, camera: Cameras) -> Tensor:
     """Eq. (6): P_t = Pi^-1(p_t, D_t). distance [B,1,H,W] -> camera points [B,3,H,W]."""
-    cameras = _per_sample(camera, distance.shape[0])
+    cameras = per_sample(camera, distance.shape[0])
     if cameras is None:
         _check_map("distance", distance, camera)  # type: ignore[arg-type]
         rays, _ = _rays_chw(camera, distance)  # type: ignore[arg-type]
@@ -60,13 +47,6 @@ def backproject(distance: Tensor, camera: Cameras) -> Tensor:
         _check_map("distance", distance, cam)
         rays.append(_rays_chw(cam, distance)[0])
     return torch.stack(rays) * distance
-
-
-def _target_valid(camera: Cameras, like: Tensor) -> Tensor:
-    cameras = _per_sample(camera, like.shape[0])
-    if cameras is None:
-        return camera.pixel_rays(like.device, like.dtype)[1].expand(like.shape[0], 1, -1, -1)  # type: ignore[union-attr]
-    return torch.stack([cam.pixel_rays(like.device, like.dtype)[1] for cam in cameras]).unsqueeze(1)
 
 
 def transform_map(T: Tensor, points: Tensor) -> Tensor:
@@ -79,7 +59,7 @@ def transform_map(T: Tensor, points: Tensor) -> Tensor:
 
 def project_points(points: Tensor, camera: Cameras) -> tuple[Tensor, Tensor]:
     """Camera points [B,3,H,W] -> uv [B,H,W,2] and valid [B,1,H,W] (in image and FOV)."""
-    cameras = _per_sample(camera, points.shape[0])
+    cameras = per_sample(camera, points.shape[0])
     xyz = points.permute(0, 2, 3, 1)
     if cameras is None:
         uv, valid = camera.project(xyz)  # type: ignore[union-attr]
@@ -108,7 +88,7 @@ def _sample_grid(source: Tensor, distance: Tensor, T_source_target: Tensor, came
     points_target = backproject(distance, camera)
     points_source = transform_map(T_source_target, points_target)
     uv, valid = project_points(points_source, camera)
-    valid = valid & _target_valid(camera, distance) & (distance > 0)
+    valid = valid & pixel_valid(camera, distance.shape[0], distance.device, distance.dtype) & (distance > 0)
     grid = uv_to_grid(uv, valid, source.shape[-1], source.shape[-2])
     return grid, valid, points_source
 

@@ -27,6 +27,8 @@ from fdn.data import (
     sample_jitter_params,
     scaled_crop,
 )
+from fdn.objective import ground_truth_poses, snippet_poses
+from fdn.train import Trainer
 
 W, H = 160, 120  # recorded size of the fake sequences
 
@@ -247,3 +249,61 @@ def test_manifest_split(tmp_path, small_calibration):
     assert len(SnippetDataset.from_config(cfg, split="test")) == 2
     with pytest.raises(DataError, match="val"):
         SnippetDataset.from_config(cfg, split="val")
+
+
+def _random_poses(n: int, seed: int = 1) -> np.ndarray:
+    """n random rigid camera -> world poses [n, 4, 4] (scipy rotations, metres)."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(seed)
+    T = np.tile(np.eye(4), (n, 1, 1))
+    T[:, :3, :3] = Rotation.random(n, random_state=seed).as_matrix()
+    T[:, :3, 3] = rng.normal(0.0, 3.0, (n, 3))
+    return T
+
+
+def test_ground_truth_is_read_only_when_asked(tmp_path, small_calibration):
+    seq = write_sequence(tmp_path / "s", small_calibration, [20.0] * 3)
+    plain = SnippetDataset.from_config(_cfg([seq]), augment=False, load_distance=False, load_pose=False)[0]
+    assert not plain["has_distance"] and not plain["has_pose"]
+    assert not plain["distance"].any()
+    assert torch.equal(plain["T_world_camera"], torch.eye(4, dtype=torch.float64).expand(3, 4, 4))
+    assert torch.equal(plain["T_gt"], torch.eye(4).expand(3, 3, 4, 4))
+    full = SnippetDataset.from_config(_cfg([seq]), augment=False, load_distance=True, load_pose=True)[0]
+    assert full["has_distance"] and full["has_pose"] and full["distance"].any()
+    # the self-supervised trainer asks for neither
+    trainer = Trainer(_cfg([seq], "model.deformable=false"), tmp_path / "run")
+    assert not trainer.dataset.load_distance and not trainer.dataset.load_pose
+    s = trainer.dataset[0]
+    assert not s["has_distance"] and not s["has_pose"]
+
+
+def test_ground_truth_poses_match_the_objective_composition(tmp_path, small_calibration):
+    """poses.json T_world_camera -> the relative poses the objective composes (T_a_b: b -> a)."""
+    n = 5
+    seq = write_sequence(tmp_path / "s", small_calibration, [20.0] * n)
+    T_wc = _random_poses(n)
+    (seq / "poses.json").write_text(json.dumps(
+        [{"frame": i, "T_world_camera": T_wc[i].tolist(), "T_world_vehicle": T_wc[i].tolist()} for i in range(n)]
+    ))  # fmt: skip
+    ds = SnippetDataset.from_config(_cfg([seq], "data.snippet_length=5"), augment=False, load_pose=True)
+    sample = ds[0]
+    assert sample["has_pose"] and sample["T_world_camera"].dtype == torch.float64
+    np.testing.assert_array_equal(sample["T_world_camera"].numpy(), T_wc)
+    batch = collate_snippets([sample])
+    assert batch["T_world_camera"].shape == (1, n, 4, 4)
+    gt = ground_truth_poses(batch["T_world_camera"], dtype=torch.float64)
+    # independent reference: a world point seen from camera i and from camera j
+    X_w = np.array([1.5, -2.0, 7.0, 1.0])
+    for i in range(n - 1):
+        j = i + 1  # consecutive frames, both directions
+        X_i, X_j = np.linalg.inv(T_wc[i]) @ X_w, np.linalg.inv(T_wc[j]) @ X_w
+        np.testing.assert_allclose(gt[(j, i)][0].numpy() @ X_i, X_j, atol=1e-10)  # T_j_i: camera i -> camera j
+        np.testing.assert_allclose(gt[(i, j)][0].numpy() @ X_j, X_i, atol=1e-10)
+        np.testing.assert_allclose(sample["T_gt"][j, i].numpy(), gt[(j, i)][0].numpy(), atol=1e-5)
+    # the paper's T_{t->t'} = T_source_target: composing the centre's poses gives every pair
+    c = n // 2
+    composed = snippet_poses({s: gt[(s, c)] for s in range(n) if s != c}, c)
+    assert set(composed) == set(gt)
+    for key, T in gt.items():
+        np.testing.assert_allclose(composed[key].numpy(), T.numpy(), atol=1e-10, err_msg=str(key))

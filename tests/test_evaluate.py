@@ -13,10 +13,10 @@ import torch
 import torch.nn.functional as F
 
 from fdn.camera import FisheyeCamera
+from fdn.checkpoint import build_networks, save_model_checkpoint
 from fdn.config import load_config
 from fdn.evaluate import main
 from fdn.metrics import METRIC_NAMES, distance_metrics
-from fdn.train import build_networks, save_model_checkpoint
 from test_data import write_sequence
 
 W, H = 160, 120

@@ -344,6 +344,7 @@ def test_evaluation_compares_depth_with_median_scaling_and_eigen_crop(drive, tmp
 
 def test_trainer_warps_a_depth_network_with_distance(drive, tmp_path, monkeypatch):
     """A depth network predicting z = 5 m everywhere: fdn.train hands the warp 5 |(x, y, 1)|."""
+    import fdn.objective as objective
     import fdn.train as train
     from fdn.data import collate_snippets
 
@@ -357,13 +358,13 @@ def test_trainer_warps_a_depth_network_with_distance(drive, tmp_path, monkeypatc
 
     trainer.distance_net = Constant()
     seen: list[torch.Tensor] = []
-    real = train.inverse_warp
+    real = objective.inverse_warp  # the trainer's objective lives in fdn.objective
 
     def spy(source, distance, T, camera):
         seen.append(distance.detach())
         return real(source, distance, T, camera)
 
-    monkeypatch.setattr(train, "inverse_warp", spy)
+    monkeypatch.setattr(objective, "inverse_warp", spy)
     trainer.compute_losses(collate_snippets([trainer.dataset[0]]))
     sx, sy = 128 / W, 64 / H
     fx, fy, cx, cy = sx * FX, sy * FY, sx * (CX + 0.5) - 0.5, sy * (CY + 0.5) - 0.5

@@ -1,12 +1,15 @@
 """Oracles for the whole differentiable path, before any network.
 
 On rendered sequences (albedo and path-traced shading) with their ground-truth
-distance and poses, going through fdn.data (exact camera), fdn.warp and
-fdn.losses exactly as training does:
+distance and poses, going through fdn.data (exact camera) and the training
+objective itself (fdn.objective, the code Trainer.compute_losses calls, fed
+ground truth instead of the networks' outputs):
 
-1. the photometric loss is lowest at the true distance and the true pose:
-   scaling the distance by 1.2 or 0.8, rotating the pose by 1 degree about any
-   axis, or scaling its translation by 1.1 or 0.9 all raise it;
+1. every term of Eq. (13) is lowest at the true distance and the true poses:
+   the forward photometric term, the backward one, the cross-sequence distance
+   consistency (CSDCL, Eq. 12) and the total each rise when the distance is
+   scaled by 1.2 or 0.8, the pose rotated by 1 degree about any axis, or its
+   translation scaled by 1.1 or 0.9;
 2. a free log-distance map, initialised to the median of the ground truth and
    optimised with the true poses through the photometric loss (+ smoothness),
    halves Abs Rel against the ground truth (and does not with inverted poses).
@@ -26,7 +29,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from fdn import losses
+from fdn import losses, objective
 from fdn.config import load_config
 from fdn.data import SnippetDataset
 from fdn.metrics import distance_metrics
@@ -39,7 +42,7 @@ STRIDE = 3  # frames between target and sources: 0.75 m baseline at 27 km/h and 
 
 @pytest.fixture(scope="module", params=["albedo", "path"])
 def snippet(request, tmp_path_factory):
-    """Target + two sources of a rendered city sequence, with ground truth and the dynamic mask."""
+    """Target + two sources of a rendered city sequence, with ground truth and the dynamic masks."""
     from synth.sequence import render_sequence
 
     out = tmp_path_factory.mktemp(f"oracle_{request.param}") / "seq"
@@ -49,28 +52,14 @@ def snippet(request, tmp_path_factory):
         f"data.sequences={json.dumps([str(out)])}", "data.crop=[]", "data.crop_reference=[]",
         f"data.width={SIZE[0]}", f"data.height={SIZE[1]}", f"data.frame_stride={STRIDE}",
     ])  # fmt: skip
-    ds = SnippetDataset(cfg.data.sequences, cfg.data, augment=False)
+    ds = SnippetDataset(cfg.data.sequences, cfg.data, augment=False, load_distance=True, load_pose=True)
     s = ds[0]
     assert s["has_distance"] and s["has_pose"]
     folder = ds.sequences[0].folder
-    dynamic = torch.from_numpy(np.asarray(folder.dynamic(int(s["frames"][1])))).bool()[None, None]
+    dynamic = torch.stack([torch.from_numpy(np.asarray(folder.dynamic(int(f)))).bool()[None] for f in s["frames"]])
     # the vehicle data agree with the rendered motion: dx = |translation| of the true pose
     assert float(s["dx"][1, 0]) == pytest.approx(float(s["T_gt"][0, 1, :3, 3].norm()), rel=0.02)
-    return request.param, s, dynamic
-
-
-def _photometric(s, dynamic: torch.Tensor, distance: torch.Tensor, poses: dict[int, torch.Tensor],
-                 images: torch.Tensor | None = None, camera=None, clip: float | None = None) -> torch.Tensor:  # fmt: skip
-    """Forward-sequence photometric loss of the centre frame (ego mask, per-pixel min over sources)."""
-    images = s["images"][None] if images is None else images
-    camera = s["camera"] if camera is None else camera
-    warped, valid = [], []
-    for k in (0, 2):
-        w, v = inverse_warp(images[:, k], distance, poses[k], camera)
-        warped.append(w)
-        valid.append(v & ~dynamic)  # moving objects break the static-scene assumption
-    loss, _ = losses.reprojection_loss(images[:, 1], warped, valid, sources=None, clip_percentile=clip)
-    return loss
+    return request.param, s, dynamic, objective.ObjectiveOptions.from_config(cfg.loss)
 
 
 def _rotation(deg: float, axis: int) -> torch.Tensor:
@@ -79,28 +68,74 @@ def _rotation(deg: float, axis: int) -> torch.Tensor:
     return make_transform(euler_to_matrix(e), torch.zeros(3))[None]
 
 
-def test_true_distance_and_pose_minimise_the_photometric_loss(snippet):
-    shading, s, dynamic = snippet
-    distance = s["distance"][1][None]  # 0 (sky) is never valid in the warp
-    poses = {k: s["T_gt"][k, 1][None] for k in (0, 2)}  # T_{source}_{target}
-    true = float(_photometric(s, dynamic, distance, poses))
+def _smooth_support(distance: torch.Tensor, rel: float = 0.1) -> torch.Tensor:
+    """[1,1,H,W] bool: a surface (> 0) whose 4-neighbours are surfaces within ``rel`` of it."""
+    d = F.pad(distance, (1, 1, 1, 1), mode="replicate")
+    centre = d[..., 1:-1, 1:-1]
+    ok = centre > 0
+    for dy, dx in ((0, 1), (2, 1), (1, 0), (1, 2)):
+        nb = d[..., dy : dy + centre.shape[-2], dx : dx + centre.shape[-1]]
+        ok = ok & (nb > 0) & ((nb - centre).abs() <= rel * centre)
+    return ok
+
+
+def _terms(s, dynamic: torch.Tensor, scale: float, T_source_centre: dict[int, torch.Tensor], options):
+    """Eq. (13) through fdn.objective with ground truth in place of the networks' outputs.
+
+    distance: the true maps of every frame times ``scale`` (0 = sky stays invalid in the
+    warp); poses: every pair composed from the centre's by fdn.objective.snippet_poses, the
+    composition the trainer uses on PoseNet's output. Moving objects break the
+    static-scene assumption of the warp, so ``keep`` removes them from the targets.
+    """
+    n = s["images"].shape[0]
+    distances = {0: {f: s["distance"][f][None] * scale for f in range(n)}}
+    keep = {f: ~dynamic[f][None] for f in range(n)}
+    # ground truth has holes (0 = sky), and between the pixel centres of an occlusion boundary
+    # no distance exists to interpolate: CSDCL samples and smoothness only where it is defined
+    defined = {f: _smooth_support(s["distance"][f][None]) & keep[f] for f in range(n)}
+    poses = objective.snippet_poses(T_source_centre, n // 2)
+    result = objective.objective(s["images"][None], distances, poses, s["camera"], options, keep=keep,
+                                 defined=defined)  # fmt: skip
+    return {k: float(result.logs[k]) for k in (*TERMS, "loss")}
+
+
+TERMS = ("photometric_forward", "photometric_backward", "distance_consistency")
+
+
+def test_true_distance_and_pose_minimise_every_term_of_the_objective(snippet):
+    shading, s, dynamic, options = snippet
+    c = s["images"].shape[0] // 2
+    # the true poses of the centre from the data set's poses.json (float64 composition)
+    gt = objective.ground_truth_poses(s["T_world_camera"][None])
+    true_poses = {k: gt[(k, c)] for k in (0, 2)}  # T_{source}_{target}
+    true = _terms(s, dynamic, 1.0, true_poses, options)
     perturbed = {
-        "distance x1.2": _photometric(s, dynamic, distance * 1.2, poses),
-        "distance x0.8": _photometric(s, dynamic, distance * 0.8, poses),
+        "distance x1.2": _terms(s, dynamic, 1.2, true_poses, options),
+        "distance x0.8": _terms(s, dynamic, 0.8, true_poses, options),
     }
     for axis in range(3):
         for sign in (1.0, -1.0):
-            rotated = {k: _rotation(sign, axis) @ T for k, T in poses.items()}
-            perturbed[f"rotation {sign:+.0f} deg about {'xyz'[axis]}"] = _photometric(s, dynamic, distance, rotated)
+            rotated = {k: _rotation(sign, axis) @ T for k, T in true_poses.items()}
+            perturbed[f"rotation {sign:+.0f} deg about {'xyz'[axis]}"] = _terms(s, dynamic, 1.0, rotated, options)
     for factor in (1.1, 0.9):
         scaled = {}
-        for k, T in poses.items():
+        for k, T in true_poses.items():
             T = T.clone()
             T[:, :3, 3] *= factor
             scaled[k] = T
-        perturbed[f"translation x{factor}"] = _photometric(s, dynamic, distance, scaled)
-    for name, value in perturbed.items():
-        assert float(value) > 1.05 * true, f"{shading}: {name} gives {float(value):.4f} <= true {true:.4f}"
+        perturbed[f"translation x{factor}"] = _terms(s, dynamic, 1.0, scaled, options)
+    print(f"{shading}: truth " + ", ".join(f"{k} {v:.4g}" for k, v in true.items()))
+    # CSDCL (Eq. 12) is an L1 in metres: shrinking every distance by 0.8 also shrinks the
+    # residual the truth leaves (occlusions), so its margin is the smallest (measured 1.04x
+    # for x0.8, 128x96 city; every other perturbation >= 1.07x)
+    margin = {"photometric_forward": 1.05, "photometric_backward": 1.05, "distance_consistency": 1.02, "loss": 1.05}
+    failures = []
+    for name, values in perturbed.items():
+        print(f"  {name}: " + ", ".join(f"{k} {v / true[k]:.3f}x" for k, v in values.items()))
+        for term, m in margin.items():
+            if not values[term] > m * true[term]:
+                failures.append(f"{name}: {term} {values[term]:.4g} <= {m} x true {true[term]:.4g}")
+    assert not failures, f"{shading}: " + "; ".join(failures)
 
 
 ORACLE_SIZE = (160, 128)  # multiples of 32 (data config); the calibration is resized exactly (aspect_ratio)

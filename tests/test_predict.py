@@ -13,10 +13,10 @@ import torch
 import torch.nn.functional as F
 
 from fdn.camera import FisheyeCamera
+from fdn.checkpoint import build_networks, save_model_checkpoint
 from fdn.config import load_config
 from fdn.errors import UserError
 from fdn.predict import main
-from fdn.train import build_networks, save_model_checkpoint
 
 
 @pytest.fixture(scope="module")

@@ -9,9 +9,10 @@ from pathlib import Path
 import pytest
 import torch
 
+from fdn.checkpoint import load_checkpoint
 from fdn.config import ConfigError, available_presets, config_from_dict, config_to_dict, load_config, save_config
 from fdn.data import SnippetDataset, collate_snippets
-from fdn.train import NonFiniteLossError, Trainer, load_checkpoint, main
+from fdn.train import NonFiniteLossError, Trainer, main
 
 
 # ----------------------------------------------------------------------------- configuration

@@ -1,0 +1,325 @@
+"""The paper's objective (Eq. 13) as pure functions of images, distances and poses.
+
+Inputs, for a batch of N-frame snippets with the target c = N // 2:
+
+- ``images`` [B, N, 3, H, W]: the un-augmented frames the loss compares;
+- ``distances``: ``{scale s: {frame f: D [B, 1, H/2^s, W/2^s]}}`` (the network's
+  output per frame and scale, or ground truth: ``{0: {f: D_gt}}``). A depth
+  network's maps are depth z (``output="depth"``) and are converted to distance
+  after upsampling;
+- ``poses``: :data:`Poses`, ``{(a, b): T_a_b [B, 4, 4]}`` mapping camera b into
+  camera a (CONVENTIONS.md), so the paper's T_{t->t'} is ``poses[(t', t)]``. Built
+  from PoseNet (:func:`network_poses` + :func:`snippet_poses`) or from ground truth
+  (:func:`ground_truth_poses`). Only the pairs that a term uses are read;
+- ``camera``: one camera or a list of B cameras (fdn.camera_batch).
+
+Nothing here knows about networks, the dataset or ground truth: the trainer and
+the oracle tests call the same code.
+
+Terms of one scale (each scale's maps are upsampled bilinearly to the input
+size first, monodepth2, so every photometric and consistency term is computed
+at full resolution):
+
+- ^nL_p^f (:func:`photometric_forward`): I_c from every source, Eq. 8-10;
+- ^nL_p^b (:func:`photometric_backward`): each source frame as target, I_c as
+  the source, averaged over those targets;
+- ^nL_dc (:func:`distance_consistency`, Eq. 12): every pair i < j, both
+  directions, summed;
+- ^nL_s (:func:`smoothness`, Eq. 11): every target's map at the scale's own
+  resolution against the image area-averaged to it, averaged;
+
+and :func:`objective` sums them over the scales (Eq. 13, fdn.losses.multiscale_total).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Mapping, Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from fdn import losses
+from fdn.camera_batch import Cameras, depth_to_distance, pixel_valid
+from fdn.config import LossConfig
+from fdn.pose import invert_transform, pose_to_transform, scale_translation
+from fdn.warp import inverse_warp, warp_distance
+
+__all__ = [
+    "Poses",
+    "ObjectiveOptions",
+    "ObjectiveResult",
+    "network_poses",
+    "snippet_poses",
+    "ground_truth_poses",
+    "upsample_distances",
+    "photometric_forward",
+    "photometric_backward",
+    "distance_consistency",
+    "smoothness",
+    "scale_terms",
+    "objective",
+]
+
+Poses = Mapping[tuple[int, int], Tensor]  # (a, b) -> T_a_b [B, 4, 4]: camera b -> camera a
+Masks = Mapping[int, Tensor]  # frame -> [B, 1, H, W] bool: pixels the photometric terms may use
+
+
+@dataclass(frozen=True)
+class ObjectiveOptions:
+    """The loss settings (fdn.config.LossConfig) the objective reads."""
+
+    alpha: float = 0.85  # SSIM weight, Eq. (8)
+    beta: float = 0.001  # smoothness weight, Eq. (11); 0 = no smoothness term
+    gamma: float = 0.001  # CSDCL weight, Eq. (12)
+    percentile: float | None = 95.0  # photometric clipping; None = none
+    automask: bool = True  # Eq. (10)
+    ego_mask: bool = True  # M_{t->t'}
+    backward_sequence: bool = True
+    csdcl: bool = True
+    mean_over_scales: bool = True  # Eq. (13) "averaged over scale"
+
+    @classmethod
+    def from_config(cls, loss: LossConfig) -> "ObjectiveOptions":
+        return cls(alpha=loss.alpha, beta=loss.beta, gamma=loss.gamma, percentile=loss.percentile,
+                   automask=loss.automask, ego_mask=loss.ego_mask, backward_sequence=loss.backward_sequence,
+                   csdcl=loss.csdcl)  # fmt: skip
+
+
+@dataclass
+class ObjectiveResult:
+    """``total`` (differentiable scalar), ``logs`` (detached: ``loss``, each term averaged over
+    scales, ``L_n/scale{s}``), ``terms`` ``{scale: {term: scalar}}`` (differentiable) and
+    ``info`` (scale 0, forward sequence: ``error``, ``mask``, ``automask`` [B,1,H,W], ``warped``
+    [B,3,H,W] from the first source; detached)."""
+
+    total: Tensor
+    logs: dict[str, Tensor]
+    terms: dict[int, dict[str, Tensor]]
+    info: dict[str, Tensor] = field(default_factory=dict)
+
+
+# ----------------------------------------------------------------------------- poses
+
+
+def network_poses(euler: Tensor, translation: Tensor, dx: Tensor, centre: int, sources: Sequence[int]) -> dict[int, Tensor]:
+    """PoseNet output -> ``{s: T_s_c [B, 4, 4]}`` with metric translation.
+
+    euler, translation [B, S, 3] (PoseNet(I_c, I_s) for the sources in order, the paper's
+    T_{t->t'}); dx [B, N, N] vehicle displacement in metres. The translation is scaled to
+    |t| = dx[c, s] (Sec. "Solving Scale Factor Ambiguity", fdn.pose.scale_translation).
+    """
+    return {s: pose_to_transform(euler[:, k], scale_translation(translation[:, k], dx[:, centre, s]))
+            for k, s in enumerate(sources)}  # fmt: skip
+
+
+def snippet_poses(T_source_centre: Mapping[int, Tensor], centre: int) -> dict[tuple[int, int], Tensor]:
+    """Every pose of the snippet from the centre's: ``{(a, b): T_a_b}`` for all a != b.
+
+    T_{s}_{c} given; T_{c}_{s} = T_{s}_{c}^-1; T_{j}_{i} = T_{j}_{c} T_{c}_{i}. The backward
+    sequence and CSDCL use these compositions rather than another prediction, so that
+    the pose of a pair is one consistent rigid motion.
+    """
+    T: dict[tuple[int, int], Tensor] = {}
+    for s, T_sc in T_source_centre.items():
+        T[(s, centre)] = T_sc
+        T[(centre, s)] = invert_transform(T_sc)
+    sources = list(T_source_centre)
+    for i in sources:
+        for j in sources:
+            if i != j:
+                T[(j, i)] = T[(j, centre)] @ T[(centre, i)]
+    return T
+
+
+def ground_truth_poses(T_world_camera: Tensor, dtype: torch.dtype = torch.float32) -> dict[tuple[int, int], Tensor]:
+    """Ground-truth ``{(a, b): T_a_b = T_world_a^-1 T_world_b}`` for all a != b.
+
+    T_world_camera [B, N, 4, 4] (camera -> world, poses.json; float64 recommended), composed in
+    its own precision, returned as ``dtype``.
+    """
+    inv = invert_transform(T_world_camera)
+    n = T_world_camera.shape[1]
+    return {(a, b): (inv[:, a] @ T_world_camera[:, b]).to(dtype) for a in range(n) for b in range(n) if a != b}
+
+
+# ----------------------------------------------------------------------------- terms
+
+
+def upsample_distances(
+    distances: Mapping[int, Tensor], size: tuple[int, int], camera: Cameras, output: str = "distance"
+) -> dict[int, Tensor]:
+    """``{frame: D [B,1,h,w]}`` -> ``{frame: distance [B,1,H,W]}`` at the input size.
+
+    Bilinear (align_corners=False) where h, w differ from ``size``; a depth map z becomes the
+    distance z / cos(theta) (fdn.warp backprojects along unit rays).
+    """
+    full = {f: (d if tuple(d.shape[-2:]) == tuple(size)
+                else F.interpolate(d, size=size, mode="bilinear", align_corners=False))
+            for f, d in distances.items()}  # fmt: skip
+    if output == "depth":
+        full = {f: depth_to_distance(d, camera) for f, d in full.items()}
+    return full
+
+
+def _keep(valid: Tensor, keep: Masks | None, frame: int) -> Tensor:
+    return valid if keep is None or frame not in keep else valid & keep[frame]
+
+
+def photometric_forward(
+    images: Tensor, distance: Tensor, poses: Poses, camera: Cameras, centre: int, sources: Sequence[int],
+    options: ObjectiveOptions, keep: Masks | None = None,
+) -> tuple[Tensor, dict[str, Tensor], list[Tensor]]:  # fmt: skip
+    """^nL_p^f: I_c reconstructed from every source (Eq. 7-10, fdn.losses.reprojection_loss).
+
+    images [B,N,3,H,W]; distance of the centre [B,1,H,W]; uses poses[(s, c)] = T_s_c.
+    ``keep[c]`` (optional) removes target pixels, e.g. moving objects for an oracle.
+    Returns (loss, info of reprojection_loss, warped images).
+    """
+    warped, valids = [], []
+    for s in sources:
+        wimg, valid = inverse_warp(images[:, s], distance, poses[(s, centre)], camera)
+        warped.append(wimg)
+        valids.append(_keep(valid, keep, centre) if options.ego_mask else (None if keep is None else keep.get(centre)))
+    loss, info = losses.reprojection_loss(
+        images[:, centre], warped, valids,
+        sources=[images[:, s] for s in sources] if options.automask else None,
+        alpha=options.alpha, clip_percentile=options.percentile,
+    )  # fmt: skip
+    return loss, info, warped
+
+
+def photometric_backward(
+    images: Tensor, distances: Mapping[int, Tensor], poses: Poses, camera: Cameras, centre: int,
+    targets: Sequence[int], options: ObjectiveOptions, keep: Masks | None = None,
+) -> Tensor:  # fmt: skip
+    """^nL_p^b: each frame t of ``targets`` reconstructed from I_c (poses[(c, t)] = T_c_t), averaged.
+
+    distances {frame: [B,1,H,W]} must hold every target's map.
+    """
+    back = []
+    for t in targets:
+        wimg, valid = inverse_warp(images[:, centre], distances[t], poses[(centre, t)], camera)
+        mask = _keep(valid, keep, t) if options.ego_mask else (None if keep is None else keep.get(t))
+        loss_b, _ = losses.reprojection_loss(
+            images[:, t], [wimg], [mask],
+            sources=[images[:, centre]] if options.automask else None,
+            alpha=options.alpha, clip_percentile=options.percentile,
+        )  # fmt: skip
+        back.append(loss_b)
+    return torch.stack(back).mean()
+
+
+def distance_consistency(
+    distances: Mapping[int, Tensor], poses: Poses, camera: Cameras, frames: Sequence[int],
+    keep: Masks | None = None, defined: Masks | None = None,
+) -> Tensor:  # fmt: skip
+    """^nL_dc, Eq. (12): sum over every pair i < j of ``frames``, both directions (a -> b), of
+    mean_valid |D_{a->b} - D^_{a->b}| (fdn.warp.warp_distance + fdn.losses.distance_consistency).
+
+    distances {frame: [B,1,H,W]}; uses poses[(b, a)] = T_b_a for both orders. ``keep[a]``
+    removes target pixels; ``defined[b]`` (ground truth with holes) keeps only samples whose
+    whole bilinear footprint in frame b is defined (a hole is 0, not a distance).
+    """
+    dc = []
+    frames = list(frames)
+    for x, i in enumerate(frames):
+        for j in frames[x + 1 :]:
+            for a, b in ((i, j), (j, i)):
+                if defined is None or b not in defined:
+                    sampled, transformed, valid = warp_distance(distances[b], distances[a], poses[(b, a)], camera)
+                else:
+                    # sample the definition mask with the same grid: 1 only when all 4 neighbours are defined
+                    source = torch.cat([distances[b], defined[b].to(distances[b].dtype)], dim=1)
+                    both, transformed, valid = warp_distance(source, distances[a], poses[(b, a)], camera)
+                    sampled = both[:, :1]
+                    valid = valid & (both[:, 1:] > 1.0 - 1e-4)
+                valid = _keep(valid, keep, a)
+                dc.append(losses.distance_consistency(sampled, transformed, valid))
+    return torch.stack(dc).sum()
+
+
+def smoothness(
+    distances: Mapping[int, Tensor], images: Tensor, targets: Sequence[int], scale: int, valid_full: Tensor,
+    defined: Masks | None = None,
+) -> Tensor:  # fmt: skip
+    """^nL_s, Eq. (11): edge-aware smoothness of each target's map at the scale's own resolution.
+
+    distances {frame: [B,1,H/2^s,W/2^s]} (the maps as predicted, not upsampled); images
+    [B,N,3,H,W] are area-averaged to the map's size; valid_full [B,1,H,W] the field of view;
+    ``defined[f]`` [B,1,H,W] (ground truth with holes) where frame f's distance is defined.
+    Averaged over the targets.
+    """
+    factor = 2**scale
+    sm = []
+    for f in targets:
+        d = distances[f]
+        img = images[:, f] if scale == 0 else F.avg_pool2d(images[:, f], factor)
+        if img.shape[-2:] != d.shape[-2:]:
+            img = F.interpolate(images[:, f], size=d.shape[-2:], mode="area")
+        vmask = valid_full if scale == 0 else (F.avg_pool2d(valid_full.float(), factor) > 0.5)
+        if vmask.shape[-2:] != d.shape[-2:]:
+            vmask = F.interpolate(valid_full.float(), size=d.shape[-2:], mode="nearest") > 0.5
+        if defined is not None and f in defined:
+            m = defined[f]
+            if m.shape[-2:] != d.shape[-2:]:
+                m = F.interpolate(m.float(), size=d.shape[-2:], mode="nearest") > 0.5
+            vmask = vmask & m
+        sm.append(losses.smoothness_loss(d, img, vmask))
+    return torch.stack(sm).mean()
+
+
+def scale_terms(
+    images: Tensor, distances: Mapping[int, Tensor], poses: Poses, camera: Cameras, scale: int,
+    options: ObjectiveOptions, output: str = "distance", keep: Masks | None = None,
+    defined: Masks | None = None, valid_full: Tensor | None = None,
+) -> tuple[dict[str, Tensor], dict[str, Any]]:  # fmt: skip
+    """The terms of L_n for one scale (see the module docstring). Returns (terms, forward info)."""
+    b, n, _, h, w = images.shape
+    c = n // 2
+    sources = [s for s in range(n) if s != c]
+    if valid_full is None:
+        valid_full = pixel_valid(camera, b, images.device)
+    full = upsample_distances(distances, (h, w), camera, output)
+    terms: dict[str, Tensor] = {}
+    loss_f, info, warped = photometric_forward(images, full[c], poses, camera, c, sources, options, keep)
+    terms["photometric_forward"] = loss_f
+    info = {"error": info["error"], "mask": info["mask"], "automask": info["automask"], "warped": warped[0].detach()}
+    if options.backward_sequence:
+        terms["photometric_backward"] = photometric_backward(images, full, poses, camera, c, sources, options, keep)
+    if options.csdcl and options.gamma > 0:
+        terms["distance_consistency"] = distance_consistency(full, poses, camera, range(n), keep, defined)
+    if options.beta > 0:
+        targets = [c] + (sources if options.backward_sequence else [])
+        terms["smoothness"] = smoothness(distances, images, targets, scale, valid_full, defined)
+    return terms, info
+
+
+def objective(
+    images: Tensor, distances: Mapping[int, Mapping[int, Tensor]], poses: Poses, camera: Cameras,
+    options: ObjectiveOptions, output: str = "distance", keep: Masks | None = None,
+    defined: Masks | None = None,
+) -> ObjectiveResult:  # fmt: skip
+    """Eq. (13): L = sum_n L_n / 2^(n-1) (averaged over the scales when options.mean_over_scales).
+
+    images [B,N,3,H,W]; distances {scale: {frame: [B,1,H/2^s,W/2^s]}} with the centre frame
+    at every scale, and every frame when the backward sequence or CSDCL is on; poses
+    {(a, b): T_a_b [B,4,4]}. Two optional masks {frame: [B,1,H,W] bool}, never used in
+    training (the networks' maps are defined everywhere and nothing is known to move):
+    ``keep`` removes target pixels from the photometric and consistency terms (e.g. moving
+    objects), ``defined`` says where a frame's distance is defined (ground truth: > 0) for
+    CSDCL's source samples and the smoothness term.
+    """
+    b = images.shape[0]
+    valid_full = pixel_valid(camera, b, images.device)
+    per_scale: dict[int, dict[str, Tensor]] = {}
+    info0: dict[str, Tensor] = {}
+    for s in sorted(distances):
+        terms, info = scale_terms(images, distances[s], poses, camera, s, options, output, keep, defined, valid_full)
+        per_scale[s] = terms
+        if not info0:
+            info0 = info
+    total, logs = losses.multiscale_total(per_scale, beta=options.beta, gamma=options.gamma,
+                                          mean_over_scales=options.mean_over_scales)  # fmt: skip
+    return ObjectiveResult(total=total, logs=dict(logs), terms=per_scale, info=info0)
