@@ -8,6 +8,7 @@ FFT spectra for band-limiting, and the preset files themselves for the layout fi
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import tomllib
@@ -173,6 +174,58 @@ def test_determinism():
     ys = [np.concatenate([s.vertices for s in w.static if s.texture == "asphalt"])[:, 1].min() for w in (a, c)]
     assert ys[1] < ys[0] and ys[1] <= c.ego.T_world_vehicle(25.0)[1, 3] - 80.0
     assert math.isclose(a.stats["ego_events"]["turn_end_s"], c.stats["ego_events"]["turn_end_s"])
+
+
+# build_world("city", 3) recorded on main at 3ea1056, before synth/scene.py was split into
+# presets / meshes / props / streets / analytic: the split must not change a single draw.
+# Structure (names, textures, categories, vertex counts, faces) is hashed exactly; floats are
+# compared through moments (sum, index-weighted sum, sum of squares) at 1e-9 relative, which
+# any moved vertex or changed draw breaks but last-bit BLAS/SIMD differences between CPUs do not.
+CITY3_STRUCTURE_SHA256 = "86eef866126e82fccfb7b8b9c4f7c83c7ab39795037bac6f1194e2384f9369f2"
+CITY3_MOMENTS = {
+    "vertices": [4017312.593783085, -1878185.477330338, 854106.0394247194, 1897252.8634966332, -1035683.8149941331, 227737.81562012187, 369712293.3804031, 224908086.2536052, 12746166.307176683],
+    "uv": [223104.4690367237, 207840.39988953772, 65819.30937393387, 50461.31153142171, 10006469.27535706, 2119017.5501438514],
+    "textures": [618850.8092046268, 609606.4308169931, 516737.5713076098, 329145.8976610426, 320866.3530753497, 284888.82942638104, 21237766810.87808, 21071473551.642754, 16557606672.669363],
+    "moving": [-73.56175435586549, 7566.033338144247, -14.427219788424907, -2378.3903132156843, 0.0, -39.985193509743965, 4037.9926079226034, -0.8620899953908758, -1872.4020280394507, 0.0, 134.53075794607417, 451964.80398391414, 96.46924205392581, 335130.8981613437, 0.0],
+    "ego": [17.310107491275662, 386.5045415204974, -5.147384979939385, -137.49065823198927, 0.0, 7.587186159317503, 253.2064561460766, -4.598438271682706, -86.3541932499455, 0.0, 16.580894142017275, 8685.548720812125, 4.419105857982727, 1129.352632568199, 0.0],
+    "sun": [-0.21387713411189782, 0.8620219022910172, 0.45953760615934086],
+}
+
+
+def _moments(a: np.ndarray) -> np.ndarray:
+    """[sum, index-weighted sum, sum of squares] per column of a [N, K] float64 array."""
+    a = np.asarray(a, np.float64).reshape(len(a), -1)
+    w = np.arange(1, len(a) + 1, dtype=np.float64)[:, None] / len(a)
+    return np.concatenate([a.sum(0), (w * a).sum(0), (a * a).sum(0)])
+
+
+def _world_fingerprint(world: World) -> tuple[str, dict[str, list[float]]]:
+    h = hashlib.sha256()
+    surfaces = world.all_surfaces()
+    for s in surfaces:
+        h.update(f"{s.name}|{s.texture}|{s.category}|{s.vertices.shape}|".encode())
+        h.update(s.faces.astype("<i8").tobytes())
+    for m in world.moving:
+        h.update(f"{m.object_id}|{m.kind}|{len(m.surfaces)}".encode())
+    h.update(json.dumps(sorted(world.textures)).encode())
+    t = np.linspace(0.0, world.duration_s, 21)
+    cols = [0, 3, 4, 7, 11]  # cos(heading), x, sin(heading), y, z of each pose
+    return h.hexdigest(), {
+        "vertices": _moments(np.concatenate([s.vertices for s in surfaces])).tolist(),
+        "uv": _moments(np.concatenate([s.uv for s in surfaces])).tolist(),
+        "textures": _moments(np.stack([world.textures[k].reshape(-1, 3).astype(np.float64).sum(0)
+                                       for k in sorted(world.textures)])).tolist(),
+        "moving": _moments(np.concatenate([m.T_world_object(t).reshape(-1, 16) for m in world.moving])[:, cols]).tolist(),
+        "ego": _moments(world.ego.T_world_vehicle(t).reshape(-1, 16)[:, cols]).tolist(),
+        "sun": world.sun_direction.tolist(),
+    }
+
+
+def test_world_matches_the_recording_from_before_the_split():
+    structure, moments = _world_fingerprint(build_world("city", 3))
+    assert structure == CITY3_STRUCTURE_SHA256
+    for key, expected in CITY3_MOMENTS.items():
+        np.testing.assert_allclose(moments[key], expected, rtol=1e-9, atol=1e-9, err_msg=key)
 
 
 # ----------------------------------------------------------------------------- presets differ
