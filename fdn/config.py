@@ -20,7 +20,6 @@ Ablation switches (paper Table 2): ``loss.backward_sequence``,
 from __future__ import annotations
 
 import dataclasses
-import math
 import os
 import tomllib
 import typing
@@ -29,7 +28,10 @@ from pathlib import Path
 from typing import Any
 
 from fdn.atomic import atomic_write_text
-from fdn.errors import UserError
+from fdn.nn.decoder import NUM_CH_DEC, DistanceDecoder
+from fdn.nn.networks import DistanceNet
+from fdn.nn.resnet import NUM_LAYERS, NormKind
+from fdn.schema import Bool, Choice, ConfigError, Field, Float, Int, List, Str, check_value, config_error, read_toml
 
 __all__ = [
     "ConfigError",
@@ -51,10 +53,6 @@ __all__ = [
 ]
 
 PRESETS_DIR = Path(__file__).resolve().parent / "configs"
-
-
-class ConfigError(UserError, ValueError):
-    """A configuration file or override is invalid; the message names the file and the key."""
 
 
 @dataclass
@@ -167,12 +165,72 @@ _SECTIONS: dict[str, type] = {
     "train": TrainConfig,
 }
 
-_CHOICES: dict[tuple[str, str], tuple[str, ...]] = {
-    ("model", "norm"): ("group", "batch"),
-    ("model", "upsample"): ("pixelshuffle", "nearest"),
-    ("model", "output"): ("distance", "depth"),
-    ("data", "format"): ("auto", "woodscape", "kitti"),
+# What the networks accept, read from their code (not repeated here): the ResNet depths with a
+# block table, the norms, the decoder's upsampling modes and output heads, the distance net's
+# output mappings. The encoder halves the image five times (one decoder stage per halving).
+_DECODER_HINTS = typing.get_type_hints(DistanceDecoder.__init__)
+_NET_HINTS = typing.get_type_hints(DistanceNet.__init__)
+NET_STRIDE = 2 ** len(NUM_CH_DEC)
+RULES: dict[tuple[str, str], Field] = {
+    ("model", "num_layers"): Choice(*NUM_LAYERS),
+    ("model", "norm"): Choice(*typing.get_args(NormKind)),
+    ("model", "upsample"): Choice(*typing.get_args(_DECODER_HINTS["upsample"])),
+    ("model", "output"): Choice(*typing.get_args(_NET_HINTS["output"])),
+    ("model", "min_distance"): Float(0.0, lo_open=True),
+    ("model", "max_distance"): Float(0.0, lo_open=True),
+    ("model", "init_distance"): Float(0.0),
+    ("data", "format"): Choice("auto", "woodscape", "kitti"),  # fdn.data.open_sequence
+    ("data", "snippet_length"): Int(2),
+    ("data", "frame_stride"): Int(1),
+    ("data", "crop"): List(Int(0), lengths=(0, 4)),
+    ("data", "crop_reference"): List(Int(1), lengths=(0, 2)),
+    ("data", "width"): Int(NET_STRIDE, multiple_of=NET_STRIDE),
+    ("data", "height"): Int(NET_STRIDE, multiple_of=NET_STRIDE),
+    ("data", "static_speed_kmh"): Float(0.0),
+    ("data", "augmentation_probability"): Float(0.0, 1.0),
+    ("data", "brightness"): Float(0.0, 1.0, hi_open=True),
+    ("data", "contrast"): Float(0.0, 1.0, hi_open=True),
+    ("data", "saturation"): Float(0.0, 1.0, hi_open=True),
+    ("data", "hue"): Float(0.0, 0.5),
+    ("data", "max_snippets"): Int(0),
+    ("loss", "alpha"): Float(0.0, 1.0),
+    ("loss", "beta"): Float(0.0),
+    ("loss", "gamma"): Float(0.0),
+    ("loss", "percentile"): Float(0.0, 100.0, lo_open=True),
+    ("loss", "num_scales"): Int(1, len(NUM_CH_DEC)),  # one distance head per decoder stage
+    ("optim", "lr"): Float(0.0, lo_open=True),
+    ("optim", "lr_final"): Float(0.0, lo_open=True),
+    ("optim", "final_fraction"): Float(0.0, 1.0, hi_open=True),
+    ("optim", "beta1"): Float(0.0, 1.0, hi_open=True),
+    ("optim", "beta2"): Float(0.0, 1.0, hi_open=True),
+    ("optim", "weight_decay"): Float(0.0),
+    ("optim", "grad_clip"): Float(0.0),
+    ("train", "batch_size"): Int(1),
+    ("train", "epochs"): Int(0),
+    ("train", "time_budget_s"): Float(0.0),
+    ("train", "max_steps"): Int(0),
+    ("train", "num_workers"): Int(0),
+    ("train", "device"): Str(convert=lambda v: _check_device(v)),
+    ("train", "log_every"): Int(1),
+    ("train", "image_log_every"): Int(0),
+    ("train", "threads"): Int(0),
 }
+
+
+def _check_device(value: str) -> str:
+    if value in ("auto", "cpu") or value == "cuda" or (value.startswith("cuda:") and value[5:].isdigit()):
+        return value
+    raise ValueError(f'must be "auto", "cpu", "cuda" or "cuda:N" (got "{value}")')
+
+
+_BY_TYPE: dict[Any, Field] = {int: Int(), float: Float(), bool: Bool(), str: Str(),
+                              list[int]: List(Int()), list[str]: List(Str())}
+
+
+def field_schema(section: str) -> dict[str, Field]:
+    """{key: Field} of one section: its rule, or the dataclass type's plain check (a new field)."""
+    hints = typing.get_type_hints(_SECTIONS[section])
+    return {f.name: RULES.get((section, f.name)) or _BY_TYPE[hints[f.name]] for f in dataclasses.fields(_SECTIONS[section])}
 
 
 def available_presets() -> list[str]:
@@ -180,49 +238,14 @@ def available_presets() -> list[str]:
     return sorted(p.stem for p in PRESETS_DIR.glob("*.toml"))
 
 
-def _coerce(value: Any, typ: Any, where: str) -> Any:
-    """Check/convert one TOML value to the dataclass field type, or raise ConfigError."""
-    origin = typing.get_origin(typ)
-    if typ is bool:
-        if isinstance(value, bool):
-            return value
-        raise ConfigError(f"{where}: expected true/false, got {value!r}")
-    if typ is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            if isinstance(value, float) and value.is_integer():
-                return int(value)
-            raise ConfigError(f"{where}: expected an integer, got {value!r}")
-        return value
-    if typ is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{where}: expected a number, got {value!r}")
-        value = float(value)
-        if not math.isfinite(value):
-            raise ConfigError(f"{where}: expected a finite number, got {value!r}")
-        return value
-    if typ is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"{where}: expected a string, got {value!r}")
-        return value
-    if origin is list:
-        (item_type,) = typing.get_args(typ)
-        if not isinstance(value, (list, tuple)):
-            raise ConfigError(f"{where}: expected a list, got {value!r}")
-        return [_coerce(v, item_type, f"{where}[{i}]") for i, v in enumerate(value)]
-    raise ConfigError(f"{where}: unsupported field type {typ!r}")  # pragma: no cover
-
-
 def _apply_section(target: Any, section: str, values: Any, origin: str) -> None:
     if not isinstance(values, dict):
-        raise ConfigError(f"{origin}: [{section}] must be a table, got {values!r}")
-    hints = typing.get_type_hints(type(target))
-    names = {f.name for f in dataclasses.fields(target)}
+        raise config_error(origin, section, f"must be a table (got {values!r})")
+    fields = field_schema(section)
     for key, value in values.items():
-        if key not in names:
-            raise ConfigError(
-                f"{origin}: unknown key '{section}.{key}' (known keys of [{section}]: {', '.join(sorted(names))})"
-            )
-        setattr(target, key, _coerce(value, hints[key], f"{origin}: {section}.{key}"))
+        if key not in fields:
+            raise config_error(origin, f"{section}.{key}", f"unknown key (known: {', '.join(sorted(fields))})")
+        setattr(target, key, check_value(fields[key], value, origin, f"{section}.{key}"))
 
 
 def _apply_dict(cfg: Config, data: dict[str, Any], origin: str) -> None:
@@ -230,9 +253,7 @@ def _apply_dict(cfg: Config, data: dict[str, Any], origin: str) -> None:
         if section == "source":
             continue
         if section not in _SECTIONS:
-            raise ConfigError(
-                f"{origin}: unknown section '{section}' (known sections: {', '.join(_SECTIONS)})"
-            )
+            raise config_error(origin, section, f"unknown section (known: {', '.join(_SECTIONS)})")
         _apply_section(getattr(cfg, section), section, values, origin)
 
 
@@ -252,58 +273,26 @@ def _parse_override(text: str) -> tuple[str, str, Any]:
 
 
 def validate(cfg: Config, origin: str = "config") -> None:
-    """Range and consistency checks; raises ConfigError naming the key."""
-    for (section, key), choices in _CHOICES.items():
-        value = getattr(getattr(cfg, section), key)
-        if value not in choices:
-            raise ConfigError(f"{origin}: {section}.{key} must be one of {choices}, got {value!r}")
-    m, d, lo, o, t = cfg.model, cfg.data, cfg.loss, cfg.optim, cfg.train
+    """Every field against its rule (fdn.schema), then the checks across fields; raises ConfigError."""
+    for section in _SECTIONS:
+        target = getattr(cfg, section)
+        for key, spec in field_schema(section).items():
+            check_value(spec, getattr(target, key), origin, f"{section}.{key}")
+    m, d, t = cfg.model, cfg.data, cfg.train
 
     def need(cond: bool, key: str, msg: str) -> None:
         if not cond:
-            raise ConfigError(f"{origin}: {key} {msg}")
+            raise config_error(origin, key, msg)
 
-    need(m.num_layers in (18, 34, 50), "model.num_layers", f"must be 18, 34 or 50, got {m.num_layers}")
-    need(0 < m.min_distance < m.max_distance, "model.min_distance/max_distance",
-         f"need 0 < min < max, got {m.min_distance}, {m.max_distance}")
+    need(m.min_distance < m.max_distance, "model.min_distance",
+         f"must be < model.max_distance = {m.max_distance!r} (got {m.min_distance!r})")
     need(m.init_distance == 0 or m.min_distance < m.init_distance < m.max_distance, "model.init_distance",
-         f"must be 0 or inside (min_distance, max_distance), got {m.init_distance}")
-    need(d.snippet_length >= 2, "data.snippet_length", f"must be >= 2, got {d.snippet_length}")
-    need(d.frame_stride >= 1, "data.frame_stride", f"must be >= 1, got {d.frame_stride}")
-    need(len(d.crop) in (0, 4), "data.crop", f"must be [] or [x0, y0, width, height], got {d.crop}")
-    if d.crop:
-        need(d.crop[0] >= 0 and d.crop[1] >= 0 and d.crop[2] > 0 and d.crop[3] > 0, "data.crop",
-             f"needs x0, y0 >= 0 and width, height > 0, got {d.crop}")
-    need(len(d.crop_reference) in (0, 2) and all(v > 0 for v in d.crop_reference), "data.crop_reference",
-         f"must be [] or [width, height], got {d.crop_reference}")
-    need(d.width > 0 and d.height > 0, "data.width/height", f"must be positive, got {d.width}x{d.height}")
-    # The encoder downsamples by 32; the decoder's skip connections need multiples of 32.
-    need(d.width % 32 == 0 and d.height % 32 == 0, "data.width/height",
-         f"must be multiples of 32 (the encoder's stride), got {d.width}x{d.height}")
-    need(d.static_speed_kmh >= 0, "data.static_speed_kmh", "must be >= 0")
-    need(0 <= d.augmentation_probability <= 1, "data.augmentation_probability", "must be in [0, 1]")
-    for key in ("brightness", "contrast", "saturation"):
-        need(0 <= getattr(d, key) < 1, f"data.{key}", "must be in [0, 1)")
-    need(0 <= d.hue <= 0.5, "data.hue", "must be in [0, 0.5]")
-    need(d.max_snippets >= 0, "data.max_snippets", "must be >= 0")
-    need(0 <= lo.alpha <= 1, "loss.alpha", f"must be in [0, 1], got {lo.alpha}")
-    need(lo.beta >= 0 and lo.gamma >= 0, "loss.beta/gamma", "must be >= 0")
-    need(0 < lo.percentile <= 100, "loss.percentile", f"must be in (0, 100], got {lo.percentile}")
-    need(1 <= lo.num_scales <= 4, "loss.num_scales", f"must be 1..4, got {lo.num_scales}")
-    need(o.lr > 0 and o.lr_final > 0, "optim.lr/lr_final", "must be > 0")
-    need(0 <= o.final_fraction < 1, "optim.final_fraction", "must be in [0, 1)")
-    need(0 <= o.beta1 < 1 and 0 <= o.beta2 < 1, "optim.beta1/beta2", "must be in [0, 1)")
-    need(o.grad_clip >= 0 and o.weight_decay >= 0, "optim.grad_clip/weight_decay", "must be >= 0")
-    need(t.batch_size >= 1, "train.batch_size", f"must be >= 1, got {t.batch_size}")
+         f"must be 0 or inside (model.min_distance, model.max_distance) = ({m.min_distance!r}, "
+         f"{m.max_distance!r}) (got {m.init_distance!r})")
+    need(not d.crop or (d.crop[2] > 0 and d.crop[3] > 0), "data.crop",
+         f"needs width, height > 0 in [x0, y0, width, height] (got {d.crop})")
     need(t.epochs >= 1 or t.time_budget_s > 0 or t.max_steps > 0, "train.epochs",
-         "must be >= 1 unless train.time_budget_s or train.max_steps bounds the run")
-    need(t.time_budget_s >= 0 and t.max_steps >= 0, "train.time_budget_s/max_steps", "must be >= 0")
-    need(t.num_workers >= 0, "train.num_workers", "must be >= 0")
-    need(t.log_every >= 1 and t.image_log_every >= 0, "train.log_every/image_log_every",
-         "log_every must be >= 1, image_log_every >= 0")
-    need(t.device == "auto" or t.device == "cpu" or t.device.startswith("cuda"), "train.device",
-         f"must be auto, cpu or cuda[:N], got {t.device!r}")
-    need(t.threads >= 0, "train.threads", "must be >= 0")
+         "must be >= 1 unless train.time_budget_s or train.max_steps bounds the run (got 0)")
 
 
 def _resolve_source(preset_or_path: str | os.PathLike[str]) -> Path:
@@ -311,7 +300,7 @@ def _resolve_source(preset_or_path: str | os.PathLike[str]) -> Path:
     path = Path(text)
     if path.suffix == ".toml" or path.exists() or os.sep in text:
         if not path.is_file():
-            raise ConfigError(f"config file {path} does not exist")
+            raise ConfigError(f"{path}: config file not found")
         return path
     candidate = PRESETS_DIR / f"{text}.toml"
     if not candidate.is_file():
@@ -329,11 +318,7 @@ def load_config(preset_or_path: str | os.PathLike[str] = "paper", overrides: typ
     its data works from anywhere.
     """
     path = _resolve_source(preset_or_path)
-    try:
-        with open(path, "rb") as f:
-            data = tomllib.load(f)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: invalid TOML: {exc}") from exc
+    data = read_toml(path)
     cfg = Config()
     _apply_dict(cfg, data, str(path))
     is_preset = path.resolve().parent == PRESETS_DIR
@@ -351,7 +336,7 @@ def apply_overrides(cfg: Config, overrides: typing.Sequence[str] = (), origin: s
     for text in overrides:
         section, name, value = _parse_override(text)
         if section not in _SECTIONS:
-            raise ConfigError(f"override '{text}': unknown section '{section}' (known: {', '.join(_SECTIONS)})")
+            raise config_error(f"override '{text}'", section, f"unknown section (known: {', '.join(_SECTIONS)})")
         _apply_section(getattr(cfg, section), section, {name: value}, f"override '{text}'")
     # Absolute paths: a checkpoint's configuration must not depend on the working directory.
     if cfg.data.dataset:

@@ -26,118 +26,75 @@ each is rendered (or resumed) with :func:`synth.sequence.render_sequence`, then
 from __future__ import annotations
 
 import os
-import tomllib
 from pathlib import Path
 from typing import Any
 
-from fdn.errors import UserError
+from fdn.schema import Bool, Choice, ConfigError, Dict, Field, Float, Int, List, Str, check, config_error, read_toml
 from synth.io import write_json
+from synth.presets import PRESETS, load_preset
 from synth.sequence import SequenceError, parse_size, render_sequence
 
-__all__ = ["ConfigError", "load_config", "render_dataset", "SPLITS"]
+__all__ = ["ConfigError", "DATASET_SCHEMA", "load_config", "render_dataset", "SPLITS"]
 
 SPLITS = ("train", "val", "test")
-_KEYS = {"frames", "size", "fps", "spp", "shading", "calib", "start_time", "splits", "name", "description", "max_depth", "denoise"}
 
-
-class ConfigError(UserError):
-    """A bad dataset config: the message names the file and the field."""
+DATASET_SCHEMA: dict[str, Field] = {
+    "name": Str(default=None),  # default: the file's stem
+    "description": Str(default=None),
+    "frames": Int(1, default=60),
+    "size": Field("any", default="640x483", convert=lambda v: list(parse_size(v))),
+    "fps": Float(0.0, lo_open=True, default=30.0),
+    "spp": Int(1, default=None),  # None: the renderer's default
+    "shading": Choice("path", "albedo", default="path"),
+    "calib": Str(default=None),
+    "start_time": Float(default=0.0),
+    "max_depth": Int(1, default=3),  # path length of the path tracer
+    "denoise": Bool(default=True),
+    # [splits.<split>] <preset> = [seeds]
+    "splits": Dict(Dict(List(Int(0), min_length=1, unique=True)), keys=SPLITS, min_length=1),
+}
 
 
 def load_config(config_path: str | os.PathLike) -> dict[str, Any]:
-    """Read and validate a dataset TOML config -> normalised dict (size as [w, h], calib absolute)."""
+    """Read and validate a dataset TOML config -> normalised dict (size as [w, h], calib absolute).
+
+    Raises ConfigError (fdn.schema) naming the file and the field.
+    """
     path = Path(config_path)
-    try:
-        raw = tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: config file not found") from None
-    except OSError as e:
-        raise ConfigError(f"{path}: cannot read ({e.strerror})") from None
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"{path}: invalid TOML: {e}") from None
-    unknown = sorted(set(raw) - _KEYS)
-    if unknown:
-        raise ConfigError(f"{path}: unknown field(s) {', '.join(unknown)} (allowed: {', '.join(sorted(_KEYS))})")
-
-    def field(name: str, kind: type | tuple, default: Any) -> Any:
-        value = raw.get(name, default)
-        if value is not None and (not isinstance(value, kind) or isinstance(value, bool) and kind is not bool):
-            raise ConfigError(f"{path}: field '{name}' must be {getattr(kind, '__name__', kind)}, got {value!r}")
-        return value
-
-    cfg: dict[str, Any] = {"name": field("name", str, path.stem)}
-    cfg["frames"] = field("frames", int, 60)
-    if cfg["frames"] < 1:
-        raise ConfigError(f"{path}: field 'frames' must be >= 1, got {cfg['frames']}")
-    try:
-        cfg["size"] = list(parse_size(raw.get("size", "640x483")))
-    except SequenceError as e:
-        raise ConfigError(f"{path}: field 'size': {e}") from None
-    cfg["fps"] = float(field("fps", (int, float), 30.0))
-    if not cfg["fps"] > 0:
-        raise ConfigError(f"{path}: field 'fps' must be > 0")
-    cfg["spp"] = field("spp", int, None)
-    if cfg["spp"] is not None and cfg["spp"] < 1:
-        raise ConfigError(f"{path}: field 'spp' must be >= 1, got {cfg['spp']}")
-    cfg["shading"] = field("shading", str, "path")
-    if cfg["shading"] not in ("path", "albedo"):
-        raise ConfigError(f"{path}: field 'shading' must be 'path' or 'albedo', got {cfg['shading']!r}")
-    calib = field("calib", str, None)
-    if calib:
-        c = Path(calib)
+    cfg = check(read_toml(path), DATASET_SCHEMA, str(path))
+    if cfg["name"] is None:
+        cfg["name"] = path.stem
+    cfg.pop("description")
+    if cfg["calib"]:
+        c = Path(cfg["calib"])
         c = c if c.is_absolute() else (path.parent / c)
         if not c.is_file():
-            raise ConfigError(f"{path}: field 'calib': file {c} not found")
+            raise config_error(str(path), "calib", f"file {c} not found")
         cfg["calib"] = str(c.resolve())
     else:
         cfg["calib"] = None
-    cfg["start_time"] = float(field("start_time", (int, float), 0.0))
-    cfg["max_depth"] = field("max_depth", int, 3)
-    cfg["denoise"] = field("denoise", bool, True)
-
-    splits = raw.get("splits")
-    if not isinstance(splits, dict) or not splits:
-        raise ConfigError(f"{path}: field 'splits' must be a table like [splits.train] city = [1, 2]")
     seen: dict[tuple[str, int], str] = {}
-    norm: dict[str, dict[str, list[int]]] = {}
-    for split, presets in splits.items():
-        if split not in SPLITS:
-            raise ConfigError(f"{path}: field 'splits.{split}': unknown split (use {', '.join(SPLITS)})")
-        if not isinstance(presets, dict):
-            raise ConfigError(f"{path}: field 'splits.{split}' must be a table preset = [seeds]")
-        norm[split] = {}
+    for split, presets in cfg["splits"].items():
         for preset, seeds in presets.items():
-            where = f"splits.{split}.{preset}"
-            if not isinstance(seeds, list) or not seeds or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in seeds):
-                raise ConfigError(f"{path}: field '{where}' must be a non-empty list of non-negative integer seeds")
-            if len(set(seeds)) != len(seeds):
-                raise ConfigError(f"{path}: field '{where}' repeats a seed")
             for s in seeds:
                 if (preset, s) in seen:
-                    raise ConfigError(
-                        f"{path}: field '{where}': scene {preset} seed {s} is also in split '{seen[(preset, s)]}' "
-                        "(splits are by scene, a scene may be in one split only)"
-                    )
+                    raise config_error(str(path), f"splits.{split}.{preset}",
+                                       f"scene {preset} seed {s} is also in split '{seen[(preset, s)]}' "
+                                       "(splits are by scene, a scene may be in one split only)")
                 seen[(preset, s)] = split
-            norm[split][preset] = list(seeds)
-    cfg["splits"] = norm
     return cfg
 
 
 def _check_presets(cfg: dict[str, Any], path: Path) -> None:
-    from synth import scene as scene_module
-
     for split, presets in cfg["splits"].items():
         for preset in presets:
-            if preset in scene_module.PRESETS:
+            if preset in PRESETS:
                 continue
             try:
-                scene_module.load_preset(preset)
-            except Exception as e:
-                raise ConfigError(
-                    f"{path}: field 'splits.{split}.{preset}': unknown scene preset "
-                    f"(built-in: {', '.join(scene_module.PRESETS)}): {e}"
-                ) from None
+                load_preset(preset)
+            except ConfigError as e:
+                raise config_error(str(path), f"splits.{split}.{preset}",
+                                   f"unknown scene preset (built-in: {', '.join(PRESETS)}): {e}") from None
 
 
 def render_dataset(config_path: str | os.PathLike, out_dir: str | os.PathLike, progress: bool = True) -> dict[str, Any]:

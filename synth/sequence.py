@@ -39,6 +39,7 @@ import numpy as np
 
 from fdn.errors import UserError
 from fdn.paths import default_calibration
+from fdn.schema import ConfigError
 from synth.io import write_json, write_npy, write_ply, write_png
 
 __all__ = [
@@ -202,7 +203,7 @@ def _build_world(preset: Any, seed: int, duration_s: float):
 
     try:
         return scene_module.build_world(preset, seed, duration_s=duration_s)
-    except scene_module.PresetError as e:
+    except ConfigError as e:
         raise SequenceError(f"scene preset {preset!r}: {e}") from None
 
 

@@ -138,14 +138,6 @@ class Centreline:
         s = np.concatenate([[0.0], np.cumsum(seg)])
         return Centreline.from_samples(s, x, y, self.heading.copy(), self.kappa / (1.0 - d * self.kappa))
 
-    def nearest_s(self, xy: np.ndarray) -> np.ndarray:
-        """Arc length of the nearest sample for points xy [N,2] (brute force on a decimated grid)."""
-        xy = np.atleast_2d(xy)
-        step = max(1, len(self.s) // 4000)
-        px, py, ps = self.x[::step], self.y[::step], self.s[::step]
-        d2 = (xy[:, None, 0] - px[None]) ** 2 + (xy[:, None, 1] - py[None]) ** 2
-        return ps[np.argmin(d2, axis=1)]
-
 
 @dataclass(frozen=True)
 class SpeedPhase:

@@ -96,6 +96,19 @@ CATEGORIES = (
 )
 
 
+def jsonable(value: Any) -> Any:
+    """Plain Python (JSON-serialisable) copy of nested stats (numpy scalars / arrays -> float / list)."""
+    if isinstance(value, dict):
+        return {str(k): jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
 class Path(Protocol):
     """Anything with a world pose over time (a moving object's trajectory)."""
 
@@ -154,9 +167,6 @@ class Surface:
         """The same surface with vertices mapped by the 4x4 transform T."""
         v = self.vertices @ T[:3, :3].T + T[:3, 3]
         return Surface(name or self.name, v, self.faces, self.uv, self.texture, self.category)
-
-    def to_trimesh(self) -> trimesh.Trimesh:
-        return trimesh.Trimesh(vertices=self.vertices, faces=self.faces, process=False)
 
 
 @dataclass(frozen=True, eq=False)

@@ -19,7 +19,10 @@ import pytest
 from scipy.integrate import quad
 from scipy.spatial.transform import Rotation
 
-from synth.scene import PRESETS, SCENES_DIR, PresetError, analytic_world, build_world, load_preset
+from fdn.schema import ConfigError
+from synth.analytic import analytic_world
+from synth.presets import PRESETS, SCENES_DIR, load_preset
+from synth.scene import build_world
 from synth.textures import CATALOGUE, MIN_WAVELENGTH_M, make_textures
 from synth.trajectory import Centreline, PathFollower, SpeedPhase, SpeedProfile
 from synth.world import MovingObject, Surface, World
@@ -540,26 +543,42 @@ def _write(tmp_path: Path, text: str) -> Path:
     return path
 
 
+def _preset_error(preset) -> str:
+    with pytest.raises(ConfigError) as err:
+        load_preset(preset)
+    return str(err.value)
+
+
 def test_bad_preset_errors_name_file_and_field(tmp_path):
-    with pytest.raises(PresetError, match=r"nowhere\.toml.*unknown preset 'nowhere'"):
-        load_preset("nowhere")
+    """Each kind of mistake gives the one-line form ``FILE: section.field: what (got VALUE)``."""
+    assert _preset_error("nowhere") == (f"{SCENES_DIR / 'nowhere.toml'}: unknown preset \"nowhere\" (known: city, "
+                                        "residential, suburban; or pass a path to a .toml file)")
     path = _write(tmp_path, 'extends = "city"\n[street]\nlane_width_m = "wide"\n')
-    with pytest.raises(PresetError) as err:
+    with pytest.raises(ConfigError) as err:
         build_world(path, 0)
-    assert str(path) in str(err.value) and "street.lane_width_m" in str(err.value)
-    path = _write(tmp_path, 'extends = "city"\n[traffic]\noncoming_carz = 3\n')
-    with pytest.raises(PresetError, match=r"bad\.toml: field 'traffic\.oncoming_carz': unknown field"):
-        load_preset(path)
-    path = _write(tmp_path, 'extends = "city"\n[buildings]\nheight_m = [30.0, 10.0]\n')
-    with pytest.raises(PresetError, match=r"bad\.toml: field 'buildings\.height_m'"):
-        load_preset(path)
+    assert str(err.value) == f'{path}: street.lane_width_m: must be a number in [2.5, 4.5] (got "wide")'
+    cases = {
+        "[traffic]\noncoming_carz = 3": "traffic.oncoming_carz: unknown key (known: parked_occupancy, "
+                                        "driveway_parking, oncoming_cars, cross_cars, speed_kmh)",
+        "[buildings]\nheight_m = [30.0, 10.0]":
+            "buildings.height_m: must be [min, max] with 2.5 <= min <= max <= 120 (got [30.0, 10.0])",
+        "[street]\nlanes_per_direction = 2.0": "street.lanes_per_direction: must be an integer in [1, 3] (got 2.0)",
+        "[street]\nlanes_per_direction = 4": "street.lanes_per_direction: must be an integer in [1, 3] (got 4)",
+        '[buildings]\nroof = "dome"': 'buildings.roof: must be one of "flat", "pitched" (got "dome")',
+        "[buildings]\nshopfronts = 1": "buildings.shopfronts: must be true or false (got 1)",
+        "[ego]\nlead_gap_m = 5.0": "ego.lead_gap_m: must be 0 (no lead car) or >= 10 (got 5.0)",
+        "[street]\ncorner_radius_m = 3.0":
+            "street.corner_radius_m: must be at least street.sidewalk_m + 0.5 = 4.5 (got 3.0)",
+        "street = 1": "street: must be a table (got 1)",
+    }
+    for body, message in cases.items():
+        path = _write(tmp_path, f'extends = "city"\n{body}\n')
+        assert _preset_error(path) == f"{path}: {message}"
     cfg = _preset_file("suburban")
     del cfg["ego"]["brake_s"]
-    with pytest.raises(PresetError, match=r"<preset dict>: field 'ego\.brake_s': missing"):
-        load_preset(cfg)
+    assert _preset_error(cfg) == "<preset dict>: ego.brake_s: missing"
     path = _write(tmp_path, "[street\n")
-    with pytest.raises(PresetError, match=r"bad\.toml: not valid TOML"):
-        load_preset(path)
+    assert _preset_error(path).startswith(f"{path}: not valid TOML (")
 
 
 def test_preset_path_and_extends(tmp_path):

@@ -324,7 +324,7 @@ def test_dataset_manifest_and_config_errors(tmp_path):
     with pytest.raises(ConfigError, match=r"bad\.toml.*splits\.test\.city.*seed 2"):
         load_config(bad)
     bad.write_text('frames = "two"\n[splits.train]\ncity = [1]\n')
-    with pytest.raises(ConfigError, match=r"bad\.toml.*'frames'"):
+    with pytest.raises(ConfigError, match=r"bad\.toml: frames: must be an integer"):
         load_config(bad)
     bad.write_text('frames = 2\n[splits.train]\nnowhere = [1]\n')
     with pytest.raises(ConfigError, match=r"splits\.train\.nowhere"):

@@ -40,13 +40,13 @@ def test_config_errors_name_file_and_key(tmp_path):
     with pytest.raises(ConfigError, match=r"bad\.toml.*train\.batch_size.*integer"):
         load_config(bad)
     bad.write_text("[modle]\nnorm = 'group'\n")
-    with pytest.raises(ConfigError, match=r"bad\.toml.*unknown section 'modle'"):
+    with pytest.raises(ConfigError, match=r"bad\.toml: modle: unknown section"):
         load_config(bad)
     with pytest.raises(ConfigError, match=r"model\.upsample.*bilinear"):
         load_config("smoke", ["model.upsample=bilinear"])
     with pytest.raises(ConfigError, match=r"unknown preset 'nope'"):
         load_config("nope")
-    with pytest.raises(ConfigError, match=r"data\.width/height.*multiples of 32"):
+    with pytest.raises(ConfigError, match=r"data\.width: .*multiple of 32"):
         load_config("smoke", ["data.width=100"])
 
 

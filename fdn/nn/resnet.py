@@ -117,6 +117,7 @@ _SPECS: dict[int, tuple[type[nn.Module], tuple[int, int, int, int]]] = {
     18: (BasicBlock, (2, 2, 2, 2)),
     50: (Bottleneck, (3, 4, 6, 3)),
 }
+NUM_LAYERS: tuple[int, ...] = tuple(sorted(_SPECS))  # the depths with a block table (fdn.config's choices)
 
 
 def count_deformable(module: nn.Module) -> int:
