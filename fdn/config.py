@@ -8,9 +8,11 @@ defaults below, which are the paper's settings where the paper gives one).
     cfg = load_config("cpu", ["train.batch_size=2", "loss.csdcl=false"])
 
 Overrides are ``section.key=value`` with a TOML value (``true``, ``3``,
-``1e-4``, ``"nearest"`` or bare ``nearest``, ``[0, 0, 64, 48]``). Unknown
-sections/keys and values of the wrong type or outside their allowed range
-raise :class:`ConfigError` naming the file (or ``override``) and the key.
+``1e-4``, ``"nearest"`` or bare ``nearest``, ``[0, 0, 64, 48]``). Every field is
+checked by :mod:`fdn.schema` (its type from the dataclass, its range or choices from
+``RULES``, where the network options are read from fdn.nn); unknown sections/keys and
+bad values raise :class:`fdn.schema.ConfigError`, one line naming the file (or the
+override) and the key: ``FILE: model.num_layers: must be one of 18, 50 (got 34)``.
 
 Ablation switches (paper Table 2): ``loss.backward_sequence``,
 ``model.upsample=nearest`` (no super-resolution), ``loss.csdcl``,
@@ -28,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from fdn.atomic import atomic_write_text
+# fdn.nn imports torch (~2 s); every user of fdn.config (train, evaluate, predict, data) imports it anyway
 from fdn.nn.decoder import NUM_CH_DEC, DistanceDecoder
 from fdn.nn.networks import DistanceNet
 from fdn.nn.resnet import NUM_LAYERS, NormKind

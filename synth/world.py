@@ -49,8 +49,8 @@ Contract (stable; the renderer reads this file)
 ``(surface, T_world_object [4,4], object_id)`` (identity and 0 for static ones).
 ``World.static_mesh()`` merges the static geometry into one trimesh (scene.ply).
 
-Details the builders guarantee (synth.scene)
---------------------------------------------
+Details the builders guarantee (synth.scene with synth.streets, synth.analytic)
+------------------------------------------------------------------------------
 * Static surfaces are merged per (category, texture) and named ``static/<category>/<texture>``
   (about 30 per world); a moving car has ~4 surfaces named ``carNN_<role>/vehicle/<texture>``
   (role: lead, beside, oncoming, ahead, waiting, north).
@@ -76,13 +76,12 @@ T_world_vehicle)`` (ego from given poses), ``StaticPath(T)`` and ``PosesPath(tim
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, Protocol
+from typing import Any, Protocol
 
 import numpy as np
 import trimesh
 
-if TYPE_CHECKING:  # pragma: no cover
-    from synth.trajectory import EgoTrajectory
+from synth.trajectory import EgoTrajectory
 
 CATEGORIES = (
     "road",        # asphalt, lane markings
@@ -203,7 +202,7 @@ class World:
     moving: list[MovingObject]
     textures: dict[str, np.ndarray]
     texture_tile_metres: dict[str, float]
-    ego: "EgoTrajectory"
+    ego: EgoTrajectory  # or a PosesEgo (analytic worlds): the same interface
     sun_direction: np.ndarray
     preset: str
     seed: int
