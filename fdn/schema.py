@@ -109,7 +109,6 @@ class Field:
     keys: tuple[str, ...] | None = None
     default: Any = _MISSING
     convert: Callable[[Any], Any] | None = None
-    doc: str = ""
 
     @property
     def required(self) -> bool:
@@ -321,9 +320,8 @@ def check(table: Mapping[str, Any], fields: Mapping[str, Field], source: str, pr
     out: dict[str, Any] = {}
     for key in table:
         if key not in fields:
-            what = "unknown section" if not prefix and all(f.kind == "table" for f in fields.values()) else "unknown key"
             raise config_error(source, f"{prefix}.{key}" if prefix else str(key),
-                               f"{what} (known: {', '.join(fields)})")
+                               f"unknown key (known: {', '.join(fields)})")
     for key, spec in fields.items():
         name = f"{prefix}.{key}" if prefix else key
         if key in table:

@@ -29,7 +29,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-from fdn.schema import Bool, Choice, ConfigError, Dict, Field, Float, Int, List, Str, check, config_error, read_toml
+from fdn.schema import Bool, Choice, ConfigError, Dict, Field, Float, Int, List, Str, check, config_error, read_toml, show
 from synth.io import write_json
 from synth.presets import PRESETS, load_preset
 from synth.sequence import SequenceError, parse_size, render_sequence
@@ -42,7 +42,7 @@ DATASET_SCHEMA: dict[str, Field] = {
     "name": Str(default=None),  # default: the file's stem
     "description": Str(default=None),
     "frames": Int(1, default=60),
-    "size": Field("any", default="640x483", convert=lambda v: list(parse_size(v))),
+    "size": Field("any", default="640x483", convert=lambda v: _size(v)),
     "fps": Float(0.0, lo_open=True, default=30.0),
     "spp": Int(1, default=None),  # None: the renderer's default
     "shading": Choice("path", "albedo", default="path"),
@@ -53,6 +53,13 @@ DATASET_SCHEMA: dict[str, Field] = {
     # [splits.<split>] <preset> = [seeds]
     "splits": Dict(Dict(List(Int(0), min_length=1, unique=True)), keys=SPLITS, min_length=1),
 }
+
+
+def _size(value: Any) -> list[int]:
+    try:
+        return list(parse_size(value))
+    except SequenceError:
+        raise ValueError(f'must be "WIDTHxHEIGHT" or [width, height], positive integers (got {show(value)})') from None
 
 
 def load_config(config_path: str | os.PathLike) -> dict[str, Any]:

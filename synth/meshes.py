@@ -62,10 +62,12 @@ class Parts:
 
 
 def transform(points: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """Points [..., 3] mapped by the 4x4 transform T (local -> world)."""
     return points @ T[:3, :3].T + T[:3, 3]
 
 
 def pose(x: float, y: float, z: float = 0.0, heading: float = 0.0) -> np.ndarray:
+    """4x4 frame at (x, y, z) rotated by `heading` (rad) about z (synth.trajectory.pose_matrices)."""
     return pose_matrices(np.array([x]), np.array([y]), np.array([heading]), z)[0]
 
 

@@ -74,6 +74,7 @@ def car_parts(parts: Parts, T: np.ndarray, length: float, width: float, height: 
 
 def car_surfaces(name: str, tiles: dict[str, float], length: float, width: float, height: float,
                  paint: str) -> tuple[Surface, ...]:
+    """A moving car's surfaces in its own frame (see car_parts), named ``<name>/vehicle/<texture>``."""
     parts = Parts(tiles)
     car_parts(parts, np.eye(4), length, width, height, paint)
     return tuple(parts.surfaces(prefix=f"{name}/"))
@@ -81,6 +82,7 @@ def car_surfaces(name: str, tiles: dict[str, float], length: float, width: float
 
 def add_tree(parts: Parts, rng: np.random.Generator, x: float, y: float, z: float, scale: float = 1.0,
               foliage: str = "foliage", max_crown_r: float = 10.0) -> None:
+    """A street or yard tree at (x, y, z): trunk + bumpy icosphere crown (radius <= max_crown_r)."""
     trunk_h = rng.uniform(2.5, 3.4) * scale   # clear height under the crown (>= 2.5 m for street trees)
     trunk_r = rng.uniform(0.12, 0.2) * scale
     crown_r = min(rng.uniform(1.6, 2.6) * scale, max_crown_r)
@@ -96,7 +98,7 @@ def add_tree(parts: Parts, rng: np.random.Generator, x: float, y: float, z: floa
     parts.add_soup("vegetation", foliage, transform(tris, T), box_uv(tris))
 
 
-def add_street_light(parts: Parts, rng, x: float, y: float, z: float, towards_road: float) -> None:
+def add_street_light(parts: Parts, rng: np.random.Generator, x: float, y: float, z: float, towards_road: float) -> None:
     """Pole with an arm reaching over the road in direction `towards_road` (heading, rad)."""
     T = pose(x, y, z, towards_road)
     h = rng.uniform(6.5, 8.0)
@@ -119,6 +121,7 @@ def add_sign(parts: Parts, x: float, y: float, z: float, facing: float) -> None:
 
 
 def add_traffic_light(parts: Parts, x: float, y: float, z: float, facing: float) -> None:
+    """Pole with a signal head whose front faces heading `facing`."""
     T = pose(x, y, z, facing)
     add_cylinder(parts, "pole", "metal", T, 0.07, 3.6)
     add_box(parts, "pole", "paint_black", T, (0.3, 0.35, 0.95), offset=(0.05, -0.175, 2.6))
@@ -126,7 +129,7 @@ def add_traffic_light(parts: Parts, x: float, y: float, z: float, facing: float)
 
 # ----------------------------------------------------------------------------- buildings
 
-def _facade_openings(parts: Parts, rng, T: np.ndarray, x0: float, x1: float, y: float, normal_sign: float,
+def _facade_openings(parts: Parts, rng: np.random.Generator, T: np.ndarray, x0: float, x1: float, y: float, normal_sign: float,
                      height: float, floor_h: float, shopfront: bool, door: bool, sills: bool = False) -> None:
     """Windows (and a door / shopfronts) on the wall y = const of a building frame, spanning x0..x1.
 
@@ -180,7 +183,7 @@ def _facade_openings(parts: Parts, rng, T: np.ndarray, x0: float, x1: float, y: 
         parts.add_soup("building", texture, transform(tris, T), uv, uv_is_tiles=True)
 
 
-def add_building(parts: Parts, rng, T: np.ndarray, frontage: float, depth: float, height: float,
+def add_building(parts: Parts, rng: np.random.Generator, T: np.ndarray, frontage: float, depth: float, height: float,
                   cfg: dict) -> None:
     """Building in its frame T: x along the street, y away from it (front wall y = 0 faces -y)."""
     facade = cfg["facades"][int(rng.integers(len(cfg["facades"])))]
@@ -218,11 +221,13 @@ def add_building(parts: Parts, rng, T: np.ndarray, frontage: float, depth: float
 
 
 def random_car_shape(rng: np.random.Generator) -> tuple[float, float, float, str]:
+    """(length, width, height) in metres and a paint texture, drawn in this order."""
     return (rng.uniform(4.0, 4.8), rng.uniform(1.72, 1.86), rng.uniform(1.40, 1.55),
             CAR_PAINTS[int(rng.integers(len(CAR_PAINTS)))])
 
 
-def parked_car(parts: Parts, rng, xy: np.ndarray, z: float, heading: float) -> None:
+def parked_car(parts: Parts, rng: np.random.Generator, xy: np.ndarray, z: float, heading: float) -> None:
+    """A random car standing at xy [2] on height z, facing `heading` (rad)."""
     L, W, H, paint = random_car_shape(rng)
     car_parts(parts, pose(xy[0], xy[1], z, heading), L, W, H, paint)
 

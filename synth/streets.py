@@ -100,6 +100,8 @@ def _solve_turn(displacement: float, transition_m: float) -> tuple[float, list[t
 
 
 def ego_and_layout(cfg: dict, duration_s: float) -> tuple[EgoTrajectory, Layout, dict[str, float]]:
+    """The ego's plan (cruise, brake to the stop line, wait, launch, right turn, exit) and the junction
+    layout that fits it; events: the plan's times (s) and turn radius (m), ``cover_s`` included."""
     st, eg = cfg["street"], cfg["ego"]
     w, p = st["lane_width_m"], st["parking_lane_m"]
     ha = st["lanes_per_direction"] * w + p
@@ -466,6 +468,7 @@ def populate(parts: Parts, rng: np.random.Generator, lay: Layout, frontages: lis
 
 def build_traffic(rng: np.random.Generator, lay: Layout, ego: EgoTrajectory, cfg: dict, tiles: dict,
              cover_s: float) -> list[MovingObject]:
+    """The moving cars (lead, beside, oncoming, cross street), object ids 1, 2, ... in that order."""
     tcfg, eg = cfg["traffic"], cfg["ego"]
     w, xj, ha, hb, a = lay.lane_w, lay.xj, lay.ha, lay.hb, lay.a
     kmh = 1 / 3.6

@@ -132,7 +132,7 @@ def test_every_scene_preset_validates(path):
 def test_every_dataset_config_validates(path):
     cfg = synth_dataset.load_config(path)
     synth_dataset._check_presets(cfg, path)
-    assert cfg["splits"] and all(len(v) == 2 for v in [cfg["size"]])
+    assert cfg["splits"] and len(cfg["size"]) == 2 and all(n > 0 for n in cfg["size"])
 
 
 # ----------------------------------------------------------------------------- config <-> networks
@@ -196,3 +196,44 @@ def test_config_validate_catches_programmatic_values():
     cfg.model.num_layers = 34
     with pytest.raises(ConfigError, match=r"^x: model\.num_layers: must be one of 18, 50 \(got 34\)$"):
         validate(cfg, "x")
+
+
+def test_training_config_file_errors(tmp_path):
+    bad = tmp_path / "bad.toml"
+    cases = {
+        "[model]\nnum_layerz = 18": "model.num_layerz: unknown key (known: deformable, init_distance, "
+                                    "max_distance, min_distance, norm, num_layers, output, upsample)",
+        "[modle]\nnorm = 'group'": "modle: unknown section (known: model, data, loss, optim, train)",
+        "[train]\nbatch_size = 'four'": 'train.batch_size: must be an integer >= 1 (got "four")',
+        "[loss]\npercentile = 0": "loss.percentile: must be a number in (0, 100] (got 0)",
+        "[model]\nnorm = 'layer'": 'model.norm: must be one of "group", "batch" (got "layer")',
+        "[data]\ncrop = [0, 0, 64]": "data.crop: must be a list of 0 or 4 items (each an integer >= 0) (got [0, 0, 64])",
+    }
+    for body, message in cases.items():
+        bad.write_text(body + "\n")
+        with pytest.raises(ConfigError) as err:
+            load_config(bad)
+        assert str(err.value) == f"{bad}: {message}"
+
+
+def test_dataset_config_errors(tmp_path):
+    bad = tmp_path / "bad.toml"
+    cases = {
+        "frame = 2": "frame: unknown key (known: name, description, frames, size, fps, spp, shading, calib, "
+                     "start_time, max_depth, denoise, splits)",
+        'frames = "two"': 'frames: must be an integer >= 1 (got "two")',
+        "fps = 0": "fps: must be a number > 0 (got 0)",
+        'shading = "flat"': 'shading: must be one of "path", "albedo" (got "flat")',
+        'size = "12"': 'size: must be "WIDTHxHEIGHT" or [width, height], positive integers (got "12")',
+        "[splits.trian]\ncity = [1]": "splits.trian: unknown key (known: train, val, test)",
+        "[splits.val]\ncity = [1, -2]": "splits.val.city[1]: must be an integer >= 0 (got -2)",
+        "[splits.val]\ncity = [1]\n[splits.test]\ncity = [1]":
+            "splits.test.city: scene city seed 1 is also in split 'val' (splits are by scene, a scene may be "
+            "in one split only)",
+    }
+    for body, message in cases.items():
+        splits = "" if "[splits." in body else "\n[splits.train]\ncity = [1]"
+        bad.write_text(body + splits + "\n")
+        with pytest.raises(ConfigError) as err:
+            synth_dataset.load_config(bad)
+        assert str(err.value) == f"{bad}: {message}"

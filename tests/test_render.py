@@ -417,7 +417,7 @@ def test_denoiser_reduces_error_without_blurring_texture(front):
 
 
 def test_analytic_world_plane_from_scene_builder(front):
-    """synth.scene.analytic_world('plane') (the scene builder's validation world) renders the closed form."""
+    """synth.analytic.analytic_world('plane') (the scene builder's validation world) renders the closed form."""
     from synth.analytic import analytic_world
 
     cam = front.resized(160, 120)
