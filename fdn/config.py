@@ -226,14 +226,24 @@ def _check_device(value: str) -> str:
     raise ValueError(f'must be "auto", "cpu", "cuda" or "cuda:N" (got "{value}")')
 
 
-_BY_TYPE: dict[Any, Field] = {int: Int(), float: Float(), bool: Bool(), str: Str(),
-                              list[int]: List(Int()), list[str]: List(Str())}
+_BY_TYPE: dict[Any, Field] = {int: Int(), float: Float(), bool: Bool(), str: Str()}
+
+
+def _type_field(typ: Any) -> Field:
+    """The plain check of a dataclass field type (int, float, bool, str, list[...])."""
+    if typing.get_origin(typ) is list:
+        (item,) = typing.get_args(typ)
+        return List(_type_field(item))
+    if typ not in _BY_TYPE:
+        raise TypeError(f"fdn.config: no TOML check for field type {typ!r}; add a rule to RULES")
+    return _BY_TYPE[typ]
 
 
 def field_schema(section: str) -> dict[str, Field]:
-    """{key: Field} of one section: its rule, or the dataclass type's plain check (a new field)."""
-    hints = typing.get_type_hints(_SECTIONS[section])
-    return {f.name: RULES.get((section, f.name)) or _BY_TYPE[hints[f.name]] for f in dataclasses.fields(_SECTIONS[section])}
+    """{key: Field} of one section: its rule in RULES, or its dataclass type's plain check."""
+    cls = _SECTIONS[section]
+    hints = typing.get_type_hints(cls)
+    return {f.name: RULES.get((section, f.name)) or _type_field(hints[f.name]) for f in dataclasses.fields(cls)}
 
 
 def available_presets() -> list[str]:

@@ -7,8 +7,10 @@ from the ``fdn`` command (exit status 2, no traceback).
 
 from __future__ import annotations
 
+import dataclasses
 import subprocess
 import sys
+import typing
 from pathlib import Path
 
 import pytest
@@ -19,7 +21,7 @@ from fdn.config import Config, ConfigError, load_config, validate
 from fdn.errors import UserError
 from fdn.nn.decoder import DistanceDecoder
 from fdn.nn.resnet import ResNetEncoder
-from fdn.schema import Bool, Choice, Dict, Float, Int, List, Range, Str, Subset, Table, check, read_toml
+from fdn.schema import Bool, Choice, Dict, Float, Int, List, Range, Str, Subset, Table, check, check_value, read_toml
 from fdn.train import build_networks
 from synth import dataset as synth_dataset
 from synth.presets import load_preset
@@ -237,3 +239,18 @@ def test_dataset_config_errors(tmp_path):
         with pytest.raises(ConfigError) as err:
             synth_dataset.load_config(bad)
         assert str(err.value) == f"{bad}: {message}"
+
+
+def test_every_field_has_a_check_that_agrees_with_its_type():
+    """A field added to a dataclass gets its type's check; a rule must be of the field's type."""
+    kinds = {int: "int", float: "float", bool: "bool", str: "str"}
+    for section, cls in fdn_config._SECTIONS.items():
+        hints = typing.get_type_hints(cls)
+        fields = fdn_config.field_schema(section)
+        assert list(fields) == [f.name for f in dataclasses.fields(cls)]
+        for name, spec in fields.items():
+            hint = hints[name]
+            expected = "list" if typing.get_origin(hint) is list else kinds[hint]
+            assert spec.kind == expected, (section, name, spec.kind, hint)
+            default = getattr(cls(), name)
+            assert check_value(spec, default, "defaults", f"{section}.{name}") == default
