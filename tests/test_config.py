@@ -22,7 +22,7 @@ from fdn.errors import UserError
 from fdn.nn.decoder import DistanceDecoder
 from fdn.nn.resnet import ResNetEncoder
 from fdn.schema import Bool, Choice, Dict, Float, Int, List, Range, Str, Subset, Table, check, check_value, read_toml
-from fdn.train import build_networks
+from fdn.checkpoint import build_networks
 from synth import dataset as synth_dataset
 from synth.presets import load_preset
 
@@ -184,13 +184,13 @@ def test_every_accepted_value_builds_the_networks():
         assert build_networks(cfg)[0](torch.rand(1, 3, 32, 64))[0].shape == (1, 1, 32, 64)
 
 
-def test_cli_rejects_what_the_network_cannot_build():
+def test_cli_rejects_what_the_network_cannot_build(tmp_path):
     run = subprocess.run([sys.executable, "-m", "fdn_cli", "train", "--config", "smoke", "model.num_layers=34",
-                          "--out", "never_written"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+                          "--out", str(tmp_path / "run")], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert run.returncode == 2, run.stderr
     assert run.stderr == ("fdn train: error: override 'model.num_layers=34': model.num_layers: "
                           "must be one of 18, 50 (got 34)\n")
-    assert "Traceback" not in run.stdout and not (ROOT / "never_written").exists()
+    assert "Traceback" not in run.stdout and not (tmp_path / "run" / "checkpoints").exists()
 
 
 def test_config_validate_catches_programmatic_values():
