@@ -307,13 +307,11 @@ def check_value(spec: Field, value: Any, source: str, name: str) -> Any:
     return out
 
 
-def check(table: Mapping[str, Any], fields: Mapping[str, Field], source: str, prefix: str = "",
-          partial: bool = False) -> dict[str, Any]:
+def check(table: Mapping[str, Any], fields: Mapping[str, Field], source: str, prefix: str = "") -> dict[str, Any]:
     """Check a table against its fields -> {key: normalised value} (defaults filled in).
 
-    `prefix` names the table in messages ("model" -> "model.num_layers"). With `partial`,
-    only the keys present are checked and returned (a file that changes a few defaults).
-    Unknown keys, missing required keys and invalid values raise ConfigError.
+    `prefix` names the table in messages ("model" -> "model.num_layers"). Unknown keys,
+    missing required keys and invalid values raise ConfigError.
     """
     if not isinstance(table, Mapping):
         raise config_error(source, prefix, f"must be a table (got {show(table)})")
@@ -326,8 +324,6 @@ def check(table: Mapping[str, Any], fields: Mapping[str, Field], source: str, pr
         name = f"{prefix}.{key}" if prefix else key
         if key in table:
             out[key] = check_value(spec, table[key], source, name)
-        elif partial:
-            continue
         elif spec.required:
             raise config_error(source, name, "missing" + (" table" if spec.kind == "table" else ""))
         else:
