@@ -49,8 +49,8 @@ Contract (stable; the renderer reads this file)
 ``(surface, T_world_object [4,4], object_id)`` (identity and 0 for static ones).
 ``World.static_mesh()`` merges the static geometry into one trimesh (scene.ply).
 
-Details the builders guarantee (synth.scene)
---------------------------------------------
+Details the builders guarantee (synth.scene with synth.streets, synth.analytic)
+------------------------------------------------------------------------------
 * Static surfaces are merged per (category, texture) and named ``static/<category>/<texture>``
   (about 30 per world); a moving car has ~4 surfaces named ``carNN_<role>/vehicle/<texture>``
   (role: lead, beside, oncoming, ahead, waiting, north).
@@ -76,13 +76,12 @@ T_world_vehicle)`` (ego from given poses), ``StaticPath(T)`` and ``PosesPath(tim
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, Protocol
+from typing import Any, Protocol
 
 import numpy as np
 import trimesh
 
-if TYPE_CHECKING:  # pragma: no cover
-    from synth.trajectory import EgoTrajectory
+from synth.trajectory import EgoTrajectory
 
 CATEGORIES = (
     "road",        # asphalt, lane markings
@@ -94,6 +93,19 @@ CATEGORIES = (
     "vehicle",     # parked and moving cars
     "marker",      # analytic validation objects
 )
+
+
+def jsonable(value: Any) -> Any:
+    """Plain Python (JSON-serialisable) copy of nested stats (numpy scalars / arrays -> float / list)."""
+    if isinstance(value, dict):
+        return {str(k): jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
 
 
 class Path(Protocol):
@@ -155,9 +167,6 @@ class Surface:
         v = self.vertices @ T[:3, :3].T + T[:3, 3]
         return Surface(name or self.name, v, self.faces, self.uv, self.texture, self.category)
 
-    def to_trimesh(self) -> trimesh.Trimesh:
-        return trimesh.Trimesh(vertices=self.vertices, faces=self.faces, process=False)
-
 
 @dataclass(frozen=True, eq=False)
 class MovingObject:
@@ -193,7 +202,7 @@ class World:
     moving: list[MovingObject]
     textures: dict[str, np.ndarray]
     texture_tile_metres: dict[str, float]
-    ego: "EgoTrajectory"
+    ego: EgoTrajectory  # or a PosesEgo (analytic worlds): the same interface
     sun_direction: np.ndarray
     preset: str
     seed: int
