@@ -99,6 +99,13 @@ def _first_line(exc: BaseException) -> str:
     return text[0] if text else type(exc).__name__
 
 
+def _unpickling_detail(exc: BaseException) -> str:
+    """The specific line of torch's weights_only error (it opens with a generic paragraph)."""
+    lines = [ln.strip() for ln in str(exc).splitlines()[1:] if ln.strip()]
+    lines = [ln for ln in lines if not ln.startswith(("Please file an issue", "Check the documentation"))]
+    return lines[0] if lines else _first_line(exc)
+
+
 def load_checkpoint(path: str | os.PathLike[str], map_location: Any = "cpu") -> dict[str, Any]:
     """Read a checkpoint (tensors and plain types only); a one-line UserError naming the file otherwise."""
     path = Path(path)
@@ -107,9 +114,12 @@ def load_checkpoint(path: str | os.PathLike[str], map_location: Any = "cpu") -> 
     try:
         state = torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as exc:
-        # weights_only refuses every global that is not a tensor or a plain type, before calling it
-        raise UserError(f"checkpoint {path}: refused: it holds objects other than tensors and plain types "
-                        f"({_first_line(exc)})") from exc  # fmt: skip
+        detail = _unpickling_detail(exc)
+        if "GLOBAL" in detail:
+            # weights_only refuses every global that is not a tensor or a plain type, before calling it
+            raise UserError(f"checkpoint {path}: refused: it holds objects other than tensors and plain types "
+                            f"({detail}); fdn never unpickles code") from exc  # fmt: skip
+        raise UserError(f"checkpoint {path}: cannot be read (not a torch checkpoint: {detail})") from exc
     except Exception as exc:  # noqa: BLE001 - any other read failure is a bad file
         raise UserError(f"checkpoint {path}: cannot be read ({_first_line(exc)})") from exc
     if not isinstance(state, dict):

@@ -147,6 +147,7 @@ class TrainConfig:
     image_log_every: int = 500  # TensorBoard images every this many steps (0 = never)
     progress: bool = True  # tqdm progress bar
     threads: int = 0  # torch.set_num_threads on CPU (0 = leave torch's default)
+    checkpoint_every_s: float = 300.0  # > 0: also checkpoint mid-epoch after this many seconds (0 = epoch ends only)
 
 
 @dataclass

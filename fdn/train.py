@@ -35,7 +35,9 @@ import copy
 import math
 import os
 import random
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any, Sequence
@@ -154,6 +156,7 @@ class Trainer:
         self.history: list[dict[str, float]] = []
         self.last_outputs: dict[str, torch.Tensor] = {}
         self._writer = None
+        self._interrupted: int | None = None  # signal number of a SIGINT/SIGTERM received while training
         if resume:
             path = self.checkpoint_path if resume is True else Path(resume)
             self.load(path)
@@ -288,7 +291,7 @@ class Trainer:
     # ------------------------------------------------------------------ logging
     def _tb(self):
         if self._writer is None:
-            # optional heavy import (tensorboard, ~1 s): only when the first scalar is logged
+            # measured 0.6 s on this 2-core CPU (on top of torch): only when the first scalar is logged
             from torch.utils.tensorboard import SummaryWriter
 
             self._writer = SummaryWriter(log_dir=str(self.out_dir / "tensorboard"))
@@ -330,9 +333,12 @@ class Trainer:
         if t.time_budget_s > 0 and t.epochs <= 0:
             max_epochs = sys.maxsize
         start_step = self.step
+        previous = self._install_signal_handlers()
         try:
             reason = self._run_epochs(t0, reason, max_epochs)
         finally:
+            for signum, handler in previous.items():
+                signal.signal(signum, handler)
             if self._writer is not None:
                 self._writer.flush()
                 self._writer.close()
@@ -346,10 +352,28 @@ class Trainer:
             "checkpoint": str(self.checkpoint_path),
             "final_loss": self.history[-1]["loss"] if self.history else float("nan"),
             "snippets": len(self.dataset),
+            "interrupted": self._interrupted,
         }
+
+    def _install_signal_handlers(self) -> dict[int, Any]:
+        """SIGINT/SIGTERM: finish the current step, checkpoint, stop (a second signal acts as usual)."""
+        if threading.current_thread() is not threading.main_thread():
+            return {}  # signal handlers can only be set from the main thread
+        self._interrupted = None
+        previous: dict[int, Any] = {}
+
+        def handler(signum: int, frame: Any) -> None:
+            self._interrupted = signum
+            for sig, old in previous.items():  # the next Ctrl-C is not swallowed
+                signal.signal(sig, old)
+
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            previous[signum] = signal.signal(signum, handler)
+        return previous
 
     def _run_epochs(self, t0: float, reason: str | None, max_epochs: int) -> str:
         t = self.cfg.train
+        last_save = time.monotonic()
         while reason is None and self.epoch < max_epochs:
             self.dataset.set_epoch(self.epoch)
             batches = self.epoch_batches(self.epoch)[self.step_in_epoch :]
@@ -357,8 +381,20 @@ class Trainer:
                                 num_workers=t.num_workers)  # fmt: skip
             bar = tqdm(total=self.steps_per_epoch, initial=self.step_in_epoch, desc=f"epoch {self.epoch}",
                        disable=not t.progress, leave=False, dynamic_ncols=True)  # fmt: skip
+            batch_iter = iter(loader)
             try:
-                for batch in loader:
+                while True:
+                    try:
+                        batch = next(batch_iter)
+                    except StopIteration:
+                        break
+                    except RuntimeError:
+                        # Ctrl-C reaches the loader's worker processes too: they exit, and the
+                        # next fetch fails; the signal, not the loader, is the reason to stop
+                        if self._interrupted is None:
+                            raise
+                        reason = f"interrupted by {signal.Signals(self._interrupted).name}"
+                        break
                     if (t.time_budget_s > 0 and self.schedule.drop_step is None and self.cfg.optim.final_fraction > 0
                             and self.elapsed_s + time.monotonic() - t0 >= (1 - self.cfg.optim.final_fraction) * t.time_budget_s):
                         self.schedule.drop_step = self.step  # fmt: skip
@@ -370,15 +406,24 @@ class Trainer:
                     bar.update(1)
                     bar.set_postfix({k: f"{record[k]:.4f}" for k in ("loss", *losses.TERM_NAMES) if k in record})
                     reason = self._stop_reason(t0)
+                    if self._interrupted is not None:
+                        reason = f"interrupted by {signal.Signals(self._interrupted).name}"
                     if reason is not None:
                         break
+                    every = t.checkpoint_every_s
+                    if every > 0 and time.monotonic() - last_save >= every:
+                        # mid-epoch checkpoint: the position (epoch, step_in_epoch) resumes bit-identically
+                        now = time.monotonic()
+                        self.elapsed_s += now - t0
+                        t0 = last_save = now
+                        self.save()
             finally:
                 bar.close()
             if reason is None:
                 self.epoch += 1
                 self.step_in_epoch = 0
             self.elapsed_s += time.monotonic() - t0
-            t0 = time.monotonic()
+            t0 = last_save = time.monotonic()
             self.save()
             if reason is None and self.epoch >= max_epochs:
                 reason = f"finished {max_epochs} epochs"
@@ -422,6 +467,9 @@ def main(argv: Sequence[str] | None = None, prog: str = "fdn train") -> int:
         return 1
     print(f"{prog}: {summary['reason']}: epoch {summary['epoch']}, step {summary['step']}, "
           f"loss {summary['final_loss']:.4f}, {summary['elapsed_s']:.0f} s; checkpoint {summary['checkpoint']}")
+    if summary["interrupted"] is not None:
+        print(f"{prog}: continue with: {prog} --resume --out {out}", file=sys.stderr)
+        return 128 + int(summary["interrupted"])  # the shell's convention for a signal
     return 0
 
 

@@ -4,6 +4,9 @@ sequence (the loss goes down), exact resume, finite losses at zero speed, a clea
 from __future__ import annotations
 
 import json
+import os
+import signal
+import threading
 from pathlib import Path
 
 import pytest
@@ -159,3 +162,60 @@ def test_dataset_of_the_config(tiny_sequence):
     s = ds[0]
     assert s["images"].shape == (3, 3, 64, 96) and s["has_distance"]
     assert s["dx"][0, 1] > 0
+
+
+def _small(seq: Path, *extra: str) -> list[str]:
+    return [f"data.sequences={json.dumps([str(seq)])}", "data.static_speed_kmh=0.5", "train.epochs=5",
+            "train.progress=false", "model.deformable=false", "data.width=64", "data.height=32",
+            "train.batch_size=1", *extra]  # 3 snippets: 3 steps/epoch  # fmt: skip
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(threading.current_thread() is not threading.main_thread(), reason="signals need the main thread")
+def test_interrupt_checkpoints_and_resumes_bit_identically(tiny_sequence, tmp_path, monkeypatch):
+    """SIGTERM after k = 2 steps (mid-epoch): a checkpoint, then --resume to step 4 gives the
+    weights of an uninterrupted 4-step run, bit for bit (CPU)."""
+    overrides = _small(tiny_sequence, "train.max_steps=4", "train.checkpoint_every_s=0")
+    out = tmp_path / "run"
+    trainer = Trainer(load_config("smoke", overrides), out)
+    real_step = trainer.train_step
+
+    def step_then_signal(batch):
+        record = real_step(batch)
+        if trainer.step + 1 == 2:  # the handler only sets a flag: this step completes
+            os.kill(os.getpid(), signal.SIGTERM)
+        return record
+
+    monkeypatch.setattr(trainer, "train_step", step_then_signal)
+    before = signal.getsignal(signal.SIGTERM)
+    summary = trainer.train()
+    assert signal.getsignal(signal.SIGTERM) is before  # handlers restored
+    assert summary["interrupted"] == signal.SIGTERM and "SIGTERM" in summary["reason"] and summary["step"] == 2
+    state = load_checkpoint(out / "checkpoints" / "last.pt")
+    assert (state["epoch"], state["step"], state["step_in_epoch"]) == (0, 2, 2)
+    resumed = Trainer(load_config("smoke", overrides), out, resume=True)
+    assert resumed.train()["step"] == 4
+    reference = Trainer(load_config("smoke", overrides), tmp_path / "ref")
+    reference.train()
+    assert [h["loss"] for h in resumed.history] == [h["loss"] for h in reference.history[2:]]
+    for name in ("distance_net", "pose_net"):
+        ref_state = getattr(reference, name).state_dict()
+        for key, value in getattr(resumed, name).state_dict().items():
+            assert torch.equal(value, ref_state[key]), f"{name}.{key} differs after the interrupted run"
+
+
+def test_step_interval_checkpoints(tiny_sequence, tmp_path, monkeypatch):
+    saved: list[tuple[int, int]] = []
+    for every, expected in ((1e-9, [(1, 1), (2, 2)]), (300.0, [(2, 2)])):
+        saved.clear()
+        cfg = load_config("smoke", _small(tiny_sequence, "train.max_steps=2", f"train.checkpoint_every_s={every}"))
+        trainer = Trainer(cfg, tmp_path / f"run{every}")
+        real_save = trainer.save
+
+        def recording_save(path=None, trainer=trainer, real_save=real_save):
+            saved.append((trainer.step, trainer.step_in_epoch))
+            return real_save(path)
+
+        monkeypatch.setattr(trainer, "save", recording_save)
+        trainer.train()
+        assert saved == expected, (every, saved)
