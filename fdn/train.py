@@ -68,10 +68,22 @@ from fdn.errors import UserError
 
 # build_networks, load_checkpoint, save_model_checkpoint, resolve_device: fdn.checkpoint
 # (imported here too, for callers of the old names)
-__all__ = ["NonFiniteLossError", "StepDropSchedule", "Trainer", "main"]
+__all__ = ["NonFiniteLossError", "StepDropSchedule", "Trainer", "TrainingInterrupted", "main"]
 
 class NonFiniteLossError(RuntimeError):
     """The loss or a gradient became NaN/inf; the message names epoch, step and snippets."""
+
+
+class TrainingInterrupted(KeyboardInterrupt):
+    """SIGINT/SIGTERM stopped training after the step in progress; the checkpoint is written.
+
+    A KeyboardInterrupt, so that callers (fdn demo, scripts) stop as they did on Ctrl-C.
+    ``signum`` is the signal, ``summary`` what :meth:`Trainer.train` would have returned.
+    """
+
+    def __init__(self, signum: int, summary: dict[str, Any]):
+        super().__init__(f"interrupted by {signal.Signals(signum).name}; checkpoint {summary['checkpoint']}")
+        self.signum, self.summary = signum, summary
 
 
 class StepDropSchedule:
@@ -323,7 +335,11 @@ class Trainer:
         return None
 
     def train(self) -> dict[str, Any]:
-        """Run to the end (epochs, time budget or max_steps); returns a summary dict."""
+        """Run to the end (epochs, time budget or max_steps); returns a summary dict.
+
+        SIGINT/SIGTERM: the step in progress completes, the checkpoint is written, then
+        :class:`TrainingInterrupted` is raised (``--resume`` continues bit-identically).
+        """
         t = self.cfg.train
         self.out_dir.mkdir(parents=True, exist_ok=True)
         save_config(self.cfg, self.out_dir / "config.toml")
@@ -343,7 +359,7 @@ class Trainer:
                 self._writer.flush()
                 self._writer.close()
                 self._writer = None
-        return {
+        summary = {
             "reason": reason,
             "epoch": self.epoch,
             "step": self.step,
@@ -352,8 +368,10 @@ class Trainer:
             "checkpoint": str(self.checkpoint_path),
             "final_loss": self.history[-1]["loss"] if self.history else float("nan"),
             "snippets": len(self.dataset),
-            "interrupted": self._interrupted,
         }
+        if self._interrupted is not None:
+            raise TrainingInterrupted(self._interrupted, summary)
+        return summary
 
     def _install_signal_handlers(self) -> dict[int, Any]:
         """SIGINT/SIGTERM: finish the current step, checkpoint, stop (a second signal acts as usual)."""
@@ -465,11 +483,11 @@ def main(argv: Sequence[str] | None = None, prog: str = "fdn train") -> int:
     except NonFiniteLossError as err:
         print(f"{prog}: stopped: {err}", file=sys.stderr)
         return 1
+    except TrainingInterrupted as stop:
+        print(f"{prog}: {stop}; continue with: {prog} --resume --out {out}", file=sys.stderr)
+        return 128 + stop.signum  # the shell's convention for a signal
     print(f"{prog}: {summary['reason']}: epoch {summary['epoch']}, step {summary['step']}, "
           f"loss {summary['final_loss']:.4f}, {summary['elapsed_s']:.0f} s; checkpoint {summary['checkpoint']}")
-    if summary["interrupted"] is not None:
-        print(f"{prog}: continue with: {prog} --resume --out {out}", file=sys.stderr)
-        return 128 + int(summary["interrupted"])  # the shell's convention for a signal
     return 0
 
 

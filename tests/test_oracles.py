@@ -34,7 +34,6 @@ from fdn.config import load_config
 from fdn.data import SnippetDataset
 from fdn.metrics import distance_metrics
 from fdn.pose import euler_to_matrix, make_transform
-from fdn.warp import inverse_warp
 
 SIZE = (128, 96)
 STRIDE = 3  # frames between target and sources: 0.75 m baseline at 27 km/h and 30 fps
@@ -164,6 +163,10 @@ def oracle_snippet(tmp_path_factory):
     return s, dynamic
 
 
+# no automask (the identity warp is no competitor for a free map) and no clipping
+FREE_MAP_OPTIONS = objective.ObjectiveOptions(automask=False, percentile=None)
+
+
 def _gaussian_blur(image: torch.Tensor, sigma: float) -> torch.Tensor:
     """Separable Gaussian blur [B,C,H,W] (replicate padding): a scale space at full resolution."""
     if sigma <= 0:
@@ -184,12 +187,13 @@ def _optimise_free_map(s, keep: torch.Tensor, poses: list[torch.Tensor], start: 
     flat paint: measured, it drifts even when started at the truth). Stages blur the
     images (sigma 4, 2, 1 px) so that the constant start is inside the basin of the
     photometric loss (its gradient only sees about a pixel around the current match);
-    stage 1 moves P8 only. Loss: reprojection_loss (per-pixel minimum over the sources,
-    Eq. 8) over ``keep`` + 0.05 smoothness (Eq. 11).
+    stage 1 moves P8 only. Loss: fdn.objective.photometric_forward (per-pixel minimum over
+    the sources, Eq. 8) over ``keep`` + 0.05 smoothness (Eq. 11).
     """
     camera = s["camera"]
     images = s["images"][None]
     h, w = images.shape[-2:]
+    T_source_target = {(k, ORACLE_TARGET): T for k, T in zip(ORACLE_SOURCES, poses)}
     params = [torch.zeros(1, 1, math.ceil(h / f), math.ceil(w / f), requires_grad=True) for f in (8, 4)]
 
     def log_distance() -> torch.Tensor:
@@ -200,14 +204,10 @@ def _optimise_free_map(s, keep: torch.Tensor, poses: list[torch.Tensor], start: 
         optimiser = torch.optim.Adam(params[: stage + 1], lr=0.1)
         for _ in range(40):
             distance = log_distance().exp()
-            warped, valid = [], []
-            for k, T in zip(ORACLE_SOURCES, poses):
-                wk, vk = inverse_warp(blurred[:, k], distance, T, camera)
-                warped.append(wk)
-                valid.append(vk & keep)
-            target = blurred[:, ORACLE_TARGET]
-            loss, _ = losses.reprojection_loss(target, warped, valid, sources=None, clip_percentile=None)
-            loss = loss + 0.05 * losses.smoothness_loss(distance, target)
+            # the training objective's forward term (ego mask & keep, per-pixel minimum, Eq. 8)
+            loss, _, _ = objective.photometric_forward(blurred, distance, T_source_target, camera, ORACLE_TARGET,
+                                                       ORACLE_SOURCES, FREE_MAP_OPTIONS, keep={ORACLE_TARGET: keep})  # fmt: skip
+            loss = loss + 0.05 * losses.smoothness_loss(distance, blurred[:, ORACLE_TARGET])
             optimiser.zero_grad()
             loss.backward()
             optimiser.step()

@@ -15,7 +15,7 @@ import torch
 from fdn.checkpoint import load_checkpoint
 from fdn.config import ConfigError, available_presets, config_from_dict, config_to_dict, load_config, save_config
 from fdn.data import SnippetDataset, collate_snippets
-from fdn.train import NonFiniteLossError, Trainer, main
+from fdn.train import NonFiniteLossError, Trainer, TrainingInterrupted, main
 
 
 # ----------------------------------------------------------------------------- configuration
@@ -188,9 +188,11 @@ def test_interrupt_checkpoints_and_resumes_bit_identically(tiny_sequence, tmp_pa
 
     monkeypatch.setattr(trainer, "train_step", step_then_signal)
     before = signal.getsignal(signal.SIGTERM)
-    summary = trainer.train()
+    with pytest.raises(TrainingInterrupted) as stop:  # a KeyboardInterrupt: callers stop as on Ctrl-C
+        trainer.train()
     assert signal.getsignal(signal.SIGTERM) is before  # handlers restored
-    assert summary["interrupted"] == signal.SIGTERM and "SIGTERM" in summary["reason"] and summary["step"] == 2
+    summary = stop.value.summary
+    assert stop.value.signum == signal.SIGTERM and "SIGTERM" in summary["reason"] and summary["step"] == 2
     state = load_checkpoint(out / "checkpoints" / "last.pt")
     assert (state["epoch"], state["step"], state["step_in_epoch"]) == (0, 2, 2)
     resumed = Trainer(load_config("smoke", overrides), out, resume=True)
@@ -219,3 +221,16 @@ def test_step_interval_checkpoints(tiny_sequence, tmp_path, monkeypatch):
         monkeypatch.setattr(trainer, "save", recording_save)
         trainer.train()
         assert saved == expected, (every, saved)
+
+
+def test_the_loss_never_reads_the_ground_truth(tiny_sequence, tmp_path):
+    """Poisoned ground truth in the batch (NaN distance and poses) leaves the loss bit-identical."""
+    trainer = Trainer(_cfg(tiny_sequence, "model.deformable=false"), tmp_path / "run")
+    ds = SnippetDataset.from_config(trainer.cfg, augment=False, load_distance=True, load_pose=True)
+    batch = collate_snippets([ds[0]])
+    assert batch["has_distance"].all() and batch["has_pose"].all()
+    clean, _ = trainer.compute_losses(batch)
+    for key in ("distance", "T_gt", "T_world_camera"):
+        batch[key] = torch.full_like(batch[key], float("nan"))
+    poisoned, _ = trainer.compute_losses(batch)
+    assert torch.isfinite(clean) and torch.equal(clean, poisoned)
