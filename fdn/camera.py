@@ -158,6 +158,51 @@ class CameraModel(ABC):
         return int(width), int(height)
 
 
+#: A loaded calibration must see at least this much: a fraction of its pixels inside
+#: the model's image circle, and this field of view across each image axis.
+MIN_VALID_FRACTION = 0.05
+MIN_FOV_DEG = 1.0
+
+
+def check_field_of_view(camera: "FisheyeCamera") -> "FisheyeCamera":
+    """``camera`` if its calibration has a usable field of view, else CalibrationError naming the field.
+
+    Rejects what the per-field checks let through and would render or train on no
+    valid pixel: a principal point outside the image, fewer than MIN_VALID_FRACTION
+    of the pixels inside the image circle rho(theta_max) (e.g. k1 = 1e-9 px/rad, or
+    aspect_ratio = 1e-6), or under MIN_FOV_DEG across an image axis (aspect_ratio =
+    1e6). Evaluated on a 64x64 subgrid of pixel centres: microseconds, no ray table.
+    """
+    src, W, H = camera.source, camera.width, camera.height
+    for axis, c, n, fname in (("x", camera.cx, W, "cx_offset"), ("y", camera.cy, H, "cy_offset")):
+        if not -0.5 <= c <= n - 0.5:
+            raise CalibrationError(
+                f"{src}: field 'intrinsic.{fname}': the principal point {axis} = {c:.6g} px lies outside the image "
+                f"[-0.5, {n - 0.5}]"
+            )
+    u = np.linspace(0.0, W - 1.0, min(W, 64)) - camera.cx
+    v = np.linspace(0.0, H - 1.0, min(H, 64)) - camera.cy
+    inside = np.hypot(u[None, :], v[:, None] / camera.aspect_ratio) <= camera.rho_limit
+    inside_square = np.hypot(u[None, :], v[:, None]) <= camera.rho_limit  # the same with square pixels
+    fov = camera.fov_degrees()
+    narrow = min(fov["horizontal"], fov["vertical"])
+    if inside.mean() >= MIN_VALID_FRACTION and narrow >= MIN_FOV_DEG:
+        return camera
+    # Blame the aspect ratio when square pixels would have been fine, else the polynomial.
+    square = camera._copy(aspect_ratio=1.0).fov_degrees()
+    if inside_square.mean() >= MIN_VALID_FRACTION and min(square["horizontal"], square["vertical"]) >= MIN_FOV_DEG:
+        field = f"'intrinsic.aspect_ratio' = {camera.aspect_ratio:.6g}"
+    else:
+        field = f"'intrinsic.k1'..'intrinsic.k4' (k1 = {camera.k1:.6g} px/rad)"
+    if inside.mean() < MIN_VALID_FRACTION:
+        found = (f"{100 * inside.mean():.2g}% of the pixels lie inside the image circle (radius {camera.rho_limit:.4g} px "
+                 f"at theta_max = {math.degrees(camera.theta_max):.1f} deg), need >= {100 * MIN_VALID_FRACTION:g}%")  # fmt: skip
+    else:
+        found = (f"the image spans {fov['horizontal']:.3g} x {fov['vertical']:.3g} deg, need >= {MIN_FOV_DEG:g} deg "
+                 "across each axis")  # fmt: skip
+    raise CalibrationError(f"{src}: field {field}: no usable field of view: {found}")
+
+
 class FisheyeCamera(CameraModel):
     """WoodScape "radial_poly" fisheye camera (paper Eqs. 1-5).
 
@@ -294,11 +339,12 @@ class FisheyeCamera(CameraModel):
                 for item in value:
                     if isinstance(item, bool) or not isinstance(item, (int, float)) or not math.isfinite(item):
                         raise CalibrationError(f"{src}: field 'extrinsic.{fname}' has a bad value {item!r}")
-        return cls(
+        camera = cls(
             width, height, k, cx_offset, cy_offset, aspect,
             quaternion=quaternion, translation=translation,
             name=str(data.get("name", "")), source=source,
         )  # fmt: skip
+        return check_field_of_view(camera)
 
     def to_woodscape(self) -> dict:
         """The calibration as a WoodScape JSON dict (round-trips through from_woodscape)."""

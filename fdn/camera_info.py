@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 from pathlib import Path
 
 import cv2
@@ -17,10 +18,30 @@ import numpy as np
 
 from fdn.camera import FisheyeCamera
 from fdn.errors import UserError
+from fdn.io_woodscape import load_calibration
 from fdn.paths import default_calibration, default_image
 from fdn.viz import draw_theta_isolines, save_png
 
-__all__ = ["describe", "draw_theta_isolines", "main"]
+__all__ = ["check_output_path", "describe", "draw_theta_isolines", "main"]
+
+
+def check_output_path(path: Path, option: str = "--out") -> None:
+    """UserError (naming ``option`` and ``path``) unless a file can be written at ``path``.
+
+    Checked before any work: ``path`` must not be a folder, and its nearest existing
+    ancestor must be a writable folder (not a file used as a folder).
+    """
+    if path.is_dir():
+        raise UserError(f"{option} {path}: is a folder, expected a file name")
+    parent = path.parent
+    while not parent.exists():
+        if parent == parent.parent:
+            break
+        parent = parent.parent
+    if parent.exists() and not parent.is_dir():
+        raise UserError(f"{option} {path}: {parent} is a file, not a folder")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise UserError(f"{option} {path}: folder {parent} is not writable")
 
 
 def describe(camera: FisheyeCamera) -> dict[str, float]:
@@ -50,10 +71,11 @@ def main(argv: list[str], prog: str = "fdn camera") -> int:
     parser.add_argument("--step", type=float, default=15.0, help="isoline step in degrees (default 15)")
     parser.add_argument("--out", type=Path, default=Path("camera_isolines.png"), help="picture to write")
     args = parser.parse_args(argv)
-    if args.step <= 0:
-        parser.error(f"--step must be > 0, got {args.step}")
+    if not (math.isfinite(args.step) and 0 < args.step <= 180):
+        parser.error(f"--step must be a number of degrees in (0, 180], got {args.step}")
+    check_output_path(args.out)
     calib = args.calib or default_calibration()
-    camera = FisheyeCamera.from_woodscape(calib)
+    camera = load_calibration(calib)  # a folder, non-UTF-8, bad fields: CalibrationError naming the file
     image_path = args.image if args.image is not None else (default_image() if args.calib is None else None)
     if image_path is not None:
         bgr = cv2.imread(str(image_path), cv2.IMREAD_COLOR)
@@ -72,6 +94,9 @@ def main(argv: list[str], prog: str = "fdn camera") -> int:
           f"image corners at {info['image_corner_radius_px']:.1f} px; rho monotonic up to "
           f"{info['theta_max_deg']:.1f} deg ({info['model_circle_radius_px']:.1f} px)")  # fmt: skip
     print(f"  {100 * info['fraction_pixels_beyond_90deg']:.1f}% of the pixels see beyond 90 deg")
-    save_png(args.out, draw_theta_isolines(rgb, camera, args.step))
+    try:
+        save_png(args.out, draw_theta_isolines(rgb, camera, args.step))
+    except OSError as e:  # the checks above cannot foresee everything (disk full, a race)
+        raise UserError(f"--out {args.out}: cannot write ({e.strerror or e})") from None
     print(f"  wrote {args.out}")
     return 0

@@ -301,6 +301,7 @@ class _Sequence:
     def __init__(self, path: Path, cfg: DataConfig, camera_cache: dict[str, Any]):
         self.path = path
         self.folder = open_sequence(path, cfg.format)
+        self.folder.validate()  # image sizes vs calibration, vehicle data: before any work starts
         # What the folder's ground truth stores: "distance" (WoodScape schema) or "depth" (KITTI).
         self.ground_truth: str = getattr(self.folder, "ground_truth", "distance")
         self.frames = [int(f) for f in self.folder.frames]

@@ -16,7 +16,9 @@ Conversions at this border (CONVENTIONS.md):
   rectified pixel coordinates put pixel centres on integers, like this project.
   The translation column of P_rect_02 (stereo baseline) is not used.
 * ``vehicle(i)``: ``{"timestamp": us, "ego_speed": km/h, "yaw_rate": deg/s}``
-  with ego_speed = 3.6 vf (oxts field 8, forward velocity in m/s) and yaw_rate =
+  with ego_speed = 3.6 vf (oxts field 8, forward velocity in m/s; a standing
+  car's measurement noise, vf in [-0.1, 0) m/s, reads as 0; faster backwards
+  driving is an error: the scale from speed needs forward motion) and yaw_rate =
   degrees(wu) (field 22, rad/s about the vehicle's up axis). The timestamp is
   the camera's (image_02/timestamps.txt: the exposure the image belongs to),
   or the oxts one when the camera has none; integer microseconds since the
@@ -30,7 +32,9 @@ Conversions at this border (CONVENTIONS.md):
 
 Malformed files raise :class:`fdn.io_woodscape.FormatError` (calibration:
 :class:`fdn.camera.CalibrationError`), missing ones :class:`MissingDataError`;
-messages name the file, the line and the field.
+messages name the file, the line and the field. :meth:`KittiDrive.validate`
+checks a whole drive before training or evaluation starts (image sizes from the
+PNG headers, one timestamp per frame, the vehicle data as a series).
 """
 
 from __future__ import annotations
@@ -45,7 +49,7 @@ import numpy as np
 import torch
 
 from fdn.camera import CalibrationError, PinholeCamera, depth_to_distance
-from fdn.io_woodscape import FormatError, MissingDataError
+from fdn.io_woodscape import FormatError, MissingDataError, check_vehicle_series, image_size
 
 __all__ = [
     "OXTS_FIELDS",
@@ -66,6 +70,8 @@ OXTS_FIELDS: tuple[str, ...] = (
 )  # fmt: skip
 _VF = OXTS_FIELDS.index("vf")  # 8
 _WU = OXTS_FIELDS.index("wu")  # 22
+#: |vf| below this (m/s) on a standing car is measurement noise: a negative vf that small reads as 0.
+VF_NOISE_MPS = 0.1
 
 _TIMESTAMP = re.compile(r"^(\d{4})-(\d{2})-(\d{2}) (\d{2}):(\d{2}):(\d{2})(?:\.(\d{1,9}))?$")
 _FRAME_NAME = re.compile(r"^(\d+)\.png$", re.IGNORECASE)
@@ -293,13 +299,46 @@ class KittiDrive:
         return read_oxts(self.path / "oxts" / "data" / f"{self._name(i)}.txt")
 
     def vehicle(self, i: int) -> dict:
-        """{"timestamp": us (int), "ego_speed": km/h (3.6 vf), "yaw_rate": deg/s (wu)} of frame i."""
+        """{"timestamp": us (int), "ego_speed": km/h (3.6 vf), "yaw_rate": deg/s (wu)} of frame i.
+
+        vf in [-VF_NOISE_MPS, 0) (a standing car's noise) gives 0; below that, FormatError.
+        """
         o = self.oxts(i)
+        vf = float(o[_VF])
+        if vf < -VF_NOISE_MPS:
+            raise FormatError(
+                f"{self.path / 'oxts' / 'data' / (self._name(i) + '.txt')}: line 1: field 'vf' is {vf!r} m/s: "
+                "driving backwards is not supported (the metric scale needs forward motion)"
+            )
         return {
             "timestamp": self.timestamp_us(i),
-            "ego_speed": float(o[_VF]) * 3.6,
+            "ego_speed": max(vf, 0.0) * 3.6,
             "yaw_rate": math.degrees(float(o[_WU])),
         }
+
+    def validate(self) -> None:
+        """Check the whole drive before work starts; raises a UserError naming the file and the field.
+
+        The calibration; every image's size against S_rect_02 (PNG headers, nothing
+        decoded); every depth PNG present has that size too; one timestamp per frame;
+        the vehicle data as a series (fdn.io_woodscape.check_vehicle_series).
+        """
+        cam = self.camera
+        for i in self.frames:
+            p = self._rgb[i]
+            w, h = image_size(p)
+            if (w, h) != (cam.width, cam.height):
+                raise FormatError(
+                    f"{p}: image is {w}x{h} but {self.calibration_path}: field 'S_rect_02' says {cam.width}x{cam.height}"
+                )
+            d = self.path / DEPTH_DIR / p.name
+            if d.is_file() and image_size(d) != (cam.width, cam.height):
+                w, h = image_size(d)
+                raise FormatError(f"{d}: depth map is {w}x{h}, the camera ({self.calibration_path}: 'S_rect_02') is {cam.width}x{cam.height}")
+        records = [self.vehicle(i) for i in self.frames]
+        sensor = "image_02" if self._timestamps("image_02") is not None else "oxts"
+        where = [f"{self.path / sensor / 'timestamps.txt'}: line {int(i) + 1}" for i in self.frames]
+        check_vehicle_series([r["timestamp"] for r in records], [r["ego_speed"] for r in records], where, self.frames)
 
     @property
     def has_depth(self) -> bool:

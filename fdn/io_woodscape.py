@@ -13,22 +13,46 @@ A real WoodScape recording has rgb + vehicle_data + calibration only; asking
 for a missing optional item raises :class:`MissingDataError` (a
 FileNotFoundError). Malformed files raise :class:`FormatError`; both name the
 file and the field. fdn never imports synth: this module is the only reader.
+
+:meth:`SequenceFolder.validate` checks a whole folder before training or
+evaluation starts (fdn.data calls it): every image's size against the
+calibration (headers only, nothing decoded), every ground-truth file's shape,
+and the vehicle data as a series (:func:`check_vehicle_series`): timestamps in
+microseconds, strictly increasing, 1 ms to 10 s apart; speeds finite and >= 0.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 
 from fdn.camera import CalibrationError, FisheyeCamera
 from fdn.errors import UserError
 
-__all__ = ["FormatError", "MissingDataError", "load_calibration", "read_json", "SequenceFolder"]
+__all__ = [
+    "FormatError",
+    "MissingDataError",
+    "MIN_FRAME_INTERVAL_US",
+    "MAX_FRAME_INTERVAL_US",
+    "check_vehicle_series",
+    "image_size",
+    "load_calibration",
+    "npy_shape",
+    "read_json",
+    "SequenceFolder",
+]
+
+#: Consecutive frames must be 1 ms to 10 s apart (1000 to 0.1 frames/s): closer
+#: stamps are seconds (or milliseconds) written as microseconds, farther ones
+#: nanoseconds, or frames of different recordings.
+MIN_FRAME_INTERVAL_US = 1_000
+MAX_FRAME_INTERVAL_US = 10_000_000
 
 _RGB_DIRS = ("rgb", "rgb_images")
 _IMAGE_EXT = (".png", ".jpg", ".jpeg")
@@ -50,8 +74,12 @@ def read_json(path: str | os.PathLike) -> Any:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise MissingDataError(f"{path}: file not found") from None
+    except IsADirectoryError:
+        raise FormatError(f"{path}: is a folder, expected a JSON file") from None
     except OSError as e:
         raise FormatError(f"{path}: cannot read ({e.strerror})") from None
+    except UnicodeDecodeError as e:
+        raise FormatError(f"{path}: not a UTF-8 text file (byte {e.start}: {e.reason}); expected JSON") from None
     try:
         return json.loads(text)
     except json.JSONDecodeError as e:
@@ -61,6 +89,8 @@ def read_json(path: str | os.PathLike) -> Any:
 def load_calibration(path: str | os.PathLike) -> FisheyeCamera:
     """WoodScape calibration JSON -> FisheyeCamera (CalibrationError names file and field)."""
     path = Path(path)
+    if path.is_dir():
+        raise CalibrationError(f"{path}: is a folder, expected a calibration JSON file")
     if not path.is_file():
         raise MissingDataError(f"{path}: calibration file not found")
     try:
@@ -75,6 +105,82 @@ def load_calibration(path: str | os.PathLike) -> FisheyeCamera:
         raise
     except (TypeError, ValueError, KeyError) as e:
         raise CalibrationError(f"{path}: {e}") from None
+
+
+def image_size(path: str | os.PathLike) -> tuple[int, int]:
+    """(width, height) of an image file from its header (PIL; the pixels are not decoded)."""
+    from PIL import Image, UnidentifiedImageError  # PIL only here: the readers decode with OpenCV
+
+    try:
+        with Image.open(path) as im:
+            return int(im.size[0]), int(im.size[1])
+    except FileNotFoundError:
+        raise MissingDataError(f"{path}: file not found") from None
+    except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as e:
+        raise FormatError(f"{path}: not a readable image ({e})") from None
+
+
+def npy_shape(path: str | os.PathLike) -> tuple[tuple[int, ...], np.dtype]:
+    """(shape, dtype) of a .npy file from its header (the array is not read)."""
+    try:
+        with open(path, "rb") as f:
+            version = np.lib.format.read_magic(f)
+            read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+            shape, _, dtype = read_header(f)
+    except FileNotFoundError:
+        raise MissingDataError(f"{path}: file not found") from None
+    except (OSError, ValueError, SyntaxError) as e:
+        raise FormatError(f"{path}: not a readable .npy array ({e})") from None
+    return tuple(int(n) for n in shape), dtype
+
+
+def _number_field(data: dict, key: str, p: Path) -> float:
+    value = data[key]
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise FormatError(f"{p}: field '{key}' must be a number, got {value!r}")
+    if not math.isfinite(value):
+        raise FormatError(f"{p}: field '{key}' must be a finite number, got {value!r}")
+    return float(value)
+
+
+def check_vehicle_series(
+    timestamps_us: Sequence[float], speeds_kmh: Sequence[float], where: Sequence[str], frames: Sequence[int]
+) -> None:
+    """Vehicle data of one sequence, in frame order, as the metric scale needs it.
+
+    The displacement dx = 0.5 (v_t + v_t') |t_t' - t_t| (paper, "Solving Scale Factor
+    Ambiguity") is wrong without microsecond timestamps that increase from frame to
+    frame at a plausible rate, and speeds that are finite and >= 0. ``where[k]``
+    names the file of frame ``frames[k]`` (a vehicle_data JSON, an oxts line).
+    Raises FormatError naming the file, the field and what was found.
+    """
+    t = np.asarray(timestamps_us, dtype=np.float64)
+    v = np.asarray(speeds_kmh, dtype=np.float64)
+    for k in np.nonzero(~np.isfinite(v) | (v < 0))[0]:
+        what = "not a finite number" if not math.isfinite(v[k]) else "negative (driving backwards is not supported)"
+        raise FormatError(f"{where[k]}: field 'ego_speed' is {float(v[k])!r} km/h: {what}")
+    for k in np.nonzero(~np.isfinite(t) | (t < 0))[0]:
+        raise FormatError(f"{where[k]}: field 'timestamp' is {float(t[k])!r}: expected microseconds >= 0")
+    if t.size < 2:
+        return
+    dt = np.diff(t)
+    bad = np.nonzero((dt < MIN_FRAME_INTERVAL_US) | (dt > MAX_FRAME_INTERVAL_US))[0]
+    if bad.size == 0:
+        return
+    k = int(bad[0])
+    found = f"timestamp {t[k + 1]:.0f} after {t[k]:.0f} of frame {frames[k]} ({where[k]})"
+    if dt[k] == 0:
+        why = "a duplicate timestamp (no time between the frames: dx = 0)"
+    elif dt[k] < 0:
+        why = "time runs backwards"
+    elif dt[k] < MIN_FRAME_INTERVAL_US:
+        median = float(np.median(dt[dt > 0])) if (dt > 0).any() else float(dt[k])
+        why = (f"{dt[k]:g} us between frames (median {median:g} us): timestamps must be microseconds, these look "
+               "like seconds or milliseconds")  # fmt: skip
+    else:
+        why = (f"{dt[k] / 1e6:g} s between frames: more than {MAX_FRAME_INTERVAL_US / 1e6:g} s (nanoseconds written "
+               "as microseconds, or frames of different recordings in one folder)")  # fmt: skip
+    raise FormatError(f"{where[k + 1]}: field 'timestamp': {found}: {why}")
 
 
 def _matrix(value: Any, where: str) -> np.ndarray:
@@ -162,7 +268,16 @@ class SequenceFolder:
         img = cv2.imread(str(p), cv2.IMREAD_COLOR)
         if img is None:
             raise FormatError(f"{p}: not a readable image")
+        self._check_size(p, img.shape[1], img.shape[0], "image")
         return np.ascontiguousarray(img[:, :, ::-1])
+
+    def _check_size(self, p: Path, width: int, height: int, what: str) -> None:
+        cam = self.camera
+        if (width, height) != (cam.width, cam.height):
+            raise FormatError(
+                f"{p}: {what} is {width}x{height} but {self.calibration_path}: fields 'intrinsic.width', "
+                f"'intrinsic.height' say {cam.width}x{cam.height}"
+            )
 
     def distance(self, i: int) -> np.ndarray:
         """float32 [H, W] metres of frame i, 0 = no surface (MissingDataError if absent)."""
@@ -196,11 +311,43 @@ class SequenceFolder:
         for key in ("timestamp", "ego_speed"):
             if key not in data:
                 raise FormatError(f"{p}: missing field '{key}'")
-            if not isinstance(data[key], (int, float)) or isinstance(data[key], bool):
-                raise FormatError(f"{p}: field '{key}' must be a number, got {data[key]!r}")
-        if "yaw_rate" in data and (not isinstance(data["yaw_rate"], (int, float)) or isinstance(data["yaw_rate"], bool)):
-            raise FormatError(f"{p}: field 'yaw_rate' must be a number, got {data['yaw_rate']!r}")
+            _number_field(data, key, p)
+        if "yaw_rate" in data:
+            _number_field(data, "yaw_rate", p)
+        if data["ego_speed"] < 0:
+            raise FormatError(f"{p}: field 'ego_speed' is {data['ego_speed']!r} km/h: negative (driving backwards is not supported)")
+        if data["timestamp"] < 0:
+            raise FormatError(f"{p}: field 'timestamp' is {data['timestamp']!r}: expected microseconds >= 0")
         return data
+
+    # ------------------------------------------------------------------ validation
+    def validate(self) -> None:
+        """Check the whole folder before work starts; raises a UserError naming the file and the field.
+
+        The calibration (loads, usable field of view); every image's size against it
+        (headers only, via PIL); every distance / dynamic file present has that size
+        too (headers only); the vehicle data of every frame, as a series
+        (:func:`check_vehicle_series`). About 0.1 ms per frame: nothing is decoded.
+        """
+        self.camera  # noqa: B018 (loads and checks the calibration: CalibrationError names the field)
+        for i in self.frames:
+            p = self._rgb[i]
+            self._check_size(p, *image_size(p), "image")
+        for i in self.frames:
+            p = self.path / "distance" / f"{self._stem(i)}.npy"
+            if p.is_file():
+                shape, dtype = npy_shape(p)
+                if shape[-1:] == (1,) and len(shape) == 3:
+                    shape = shape[:2]
+                if len(shape) != 2 or dtype.kind != "f":
+                    raise FormatError(f"{p}: expected a float [H, W] array, got {dtype} {shape}")
+                self._check_size(p, shape[1], shape[0], "distance map")
+            p = self.path / "dynamic" / f"{self._stem(i)}.png"
+            if p.is_file():
+                self._check_size(p, *image_size(p), "dynamic mask")
+        where = [str(self.path / "vehicle_data" / f"{self._stem(i)}.json") for i in self.frames]
+        records = [self.vehicle(i) for i in self.frames]
+        check_vehicle_series([r["timestamp"] for r in records], [r["ego_speed"] for r in records], where, self.frames)
 
     # ------------------------------------------------------------------ poses
     @property

@@ -4,17 +4,22 @@
                      [--shading path|albedo] [--calib FILE] [--fps 30] --out DIR
     fdn synth dataset --config FILE --out DIR
 
-Bad input (preset, size, calibration, output path) is reported in one line
-without a traceback; the exit status is 2.
+Bad input (preset, size, numbers, calibration, output path) is reported in one
+line without a traceback; the exit status is 2. SIGTERM stops a render the way
+Ctrl-C does (temp files removed, exit status 143); re-running the same command
+resumes it.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
+import signal
 import sys
 from pathlib import Path
 
 from fdn.errors import UserError
+from synth.sequence import MAX_FPS, MAX_WORLD_DURATION_S, MIN_FPS
 
 __all__ = ["main"]
 
@@ -27,6 +32,22 @@ def _positive_int(text: str) -> int:
     if value < 1:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
     return value
+
+
+def _float_in(lo: float, hi: float, hi_open: bool = False):
+    """argparse type: a finite float in [lo, hi] (or [lo, hi)); inf, nan and out-of-range values are refused."""
+    interval = f"[{lo:g}, {hi:g}{')' if hi_open else ']'}"
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number in {interval}, got {text!r}") from None
+        if not (math.isfinite(value) and lo <= value and (value < hi if hi_open else value <= hi)):
+            raise argparse.ArgumentTypeError(f"expected a finite number in {interval}, got {text!r}")
+        return value
+
+    return parse
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -46,14 +67,16 @@ def _parser(prog: str) -> argparse.ArgumentParser:
     r.add_argument("--seed", type=int, default=0, help="scene seed (also seeds the sampler)")
     r.add_argument("--frames", type=_positive_int, default=60)
     r.add_argument("--size", type=_size, default=(640, 483), help="WIDTHxHEIGHT, default 640x483")
-    r.add_argument("--fps", type=float, default=30.0)
+    r.add_argument("--fps", type=_float_in(MIN_FPS, MAX_FPS), default=30.0,
+                   help=f"frames per second, {MIN_FPS:g} to {MAX_FPS:g} (default 30)")
     r.add_argument("--spp", type=_positive_int, default=None, help="samples per pixel of path shading")
     r.add_argument("--shading", choices=("path", "albedo"), default="path")
     r.add_argument("--albedo-samples", type=_positive_int, default=None,
                    help="albedo shading: sub-pixel rays averaged per pixel, a perfect square "
                         "(default 16; 1 = the pixel-centre ray only)")
     r.add_argument("--calib", default=None, help="WoodScape calibration JSON (default: the packaged real WoodScape front calibration)")
-    r.add_argument("--start-time", type=float, default=0.0, help="time of frame 0 on the trajectory, seconds")
+    r.add_argument("--start-time", type=_float_in(0.0, MAX_WORLD_DURATION_S, hi_open=True), default=0.0,
+                   help=f"time of frame 0 on the trajectory, seconds (0 <= t < {MAX_WORLD_DURATION_S:g})")
     r.add_argument("--no-progress", action="store_true")
     r.add_argument("--out", required=True, help="output sequence folder")
     d = sub.add_parser("dataset", help="render a train/val/test set from a TOML config (resumable)")
@@ -63,17 +86,37 @@ def _parser(prog: str) -> argparse.ArgumentParser:
     return p
 
 
+def _terminated(signum: int, frame: object) -> None:
+    # SystemExit unwinds like Ctrl-C: the atomic writers delete their temp files
+    print("fdn synth: terminated; run the same command again to resume", file=sys.stderr)
+    raise SystemExit(128 + signum)
+
+
 def main(argv: list[str] | None = None, prog: str = "fdn synth") -> int:
     """Entry point; returns the exit status."""
-    args = _parser(prog).parse_args(sys.argv[1:] if argv is None else argv)
+    parser = _parser(prog)
+    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    if args.command == "render" and args.start_time + args.frames / args.fps > MAX_WORLD_DURATION_S:
+        parser.error(
+            f"--start-time + --frames / --fps = {args.start_time:g} + {args.frames} / {args.fps:g} s is more than "
+            f"the {MAX_WORLD_DURATION_S:g} s a world covers"
+        )
+    try:
+        previous = signal.signal(signal.SIGTERM, _terminated)
+    except ValueError:  # not the main thread: leave signals alone
+        previous = None
+    try:
+        return _run(args, prog)
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _run(args: argparse.Namespace, prog: str) -> int:
     try:
         if args.command == "render":
             from synth.sequence import render_sequence
 
-            if args.calib is not None and not Path(args.calib).is_file():
-                raise UserError(f"calibration file {args.calib} does not exist")
-            if not args.fps > 0:
-                raise UserError(f"--fps must be > 0, got {args.fps}")
             res = render_sequence(
                 args.out,
                 args.preset,
@@ -103,6 +146,9 @@ def main(argv: list[str] | None = None, prog: str = "fdn synth") -> int:
         return 2
     except PermissionError as e:
         print(f"{prog}: error: {e.filename or args.out}: not writable ({e.strerror})", file=sys.stderr)
+        return 2
+    except OSError as e:  # disk full, read-only file system, ...: name the file, no traceback
+        print(f"{prog}: error: {e.filename or args.out}: {e.strerror or e}", file=sys.stderr)
         return 2
     return 0
 

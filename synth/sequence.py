@@ -10,11 +10,17 @@ Layout (docs/ARCHITECTURE.md, "Data on disk")::
     poses.json                [{"frame", "timestamp", "T_world_camera", "T_world_vehicle"}, ...]
     scene.ply                 static geometry, world frame, metres (binary PLY, double xyz)
     meta.json                 preset, seed, options, software versions
-    .complete/000000.json     per-frame completion marker: byte size of each of its files
+    .complete/000000.json     per-frame completion marker: byte size and BLAKE2b hash of each of its files
+    .complete/scene.json      the same for scene.ply
 
 Every file is written atomically (temp + os.replace). A frame is complete when
-its marker exists and every file it lists exists with the recorded size; a
-re-run skips complete frames and re-renders the others. A re-run with
+its marker exists and every file it lists exists with the recorded size and
+content hash (so a file corrupted in place, even at the same size, or a
+truncated scene.ply is rendered again); a re-run skips complete frames and
+re-renders the others. A render holds an exclusive lock on the folder (flock
+on the directory; a second render into it fails at once) and starts by deleting
+the temp files a killed run left (``.<name>.<random>.tmp``), so it resumes
+whatever moment the previous run was killed at. A re-run with
 different options (anything in meta.json "options"; ``frames`` is not one)
 raises :class:`SequenceError`; a larger ``frames`` extends the sequence (the
 world is built with the duration recorded in meta.json, so it is the same
@@ -22,13 +28,18 @@ world), a smaller one leaves the extra frames in place.
 
 Frame i is rendered at t_i = timestamp_i / 1e6 s with timestamp_i =
 round((start_time + i / fps) * 1e6) us, so the pose, the vehicle data and the
-picture refer to exactly the recorded timestamp.
+picture refer to exactly the recorded timestamp. fps lies in [0.1, 1000] (the
+frame intervals fdn.io_woodscape accepts), start_time in [0, 600) s and
+start_time + frames / fps <= 600 s (the longest world synth.scene builds).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import fcntl
+import hashlib
 import json
+import math
 import os
 import platform
 import time
@@ -37,7 +48,9 @@ from typing import Any
 
 import numpy as np
 
+from fdn.atomic import remove_stale_temps
 from fdn.errors import UserError
+from fdn.io_woodscape import MAX_FRAME_INTERVAL_US, MIN_FRAME_INTERVAL_US
 from fdn.paths import default_calibration
 from fdn.schema import ConfigError
 from synth.io import write_json, write_npy, write_ply, write_png
@@ -55,6 +68,13 @@ __all__ = [
 
 SEQUENCE_FORMAT_VERSION = 1
 _MARKERS = ".complete"
+_SCENE_MARKER = "scene.json"
+_SUBDIRS = ("rgb", "distance", "dynamic", "vehicle_data", _MARKERS)
+#: Frame rates whose intervals the readers accept (fdn.io_woodscape: 1 ms to 10 s).
+MIN_FPS = 1e6 / MAX_FRAME_INTERVAL_US
+MAX_FPS = 1e6 / MIN_FRAME_INTERVAL_US
+#: synth.scene.build_world covers at most 600 s of trajectory.
+MAX_WORLD_DURATION_S = 600.0
 
 
 class SequenceError(UserError):
@@ -160,37 +180,85 @@ def _frame_files(i: int) -> dict[str, str]:
     }
 
 
-def frame_complete(out_dir: str | os.PathLike, i: int) -> bool:
-    """True when frame i's marker exists and all its files exist with the recorded byte sizes."""
-    out_dir = Path(out_dir)
-    marker = out_dir / _MARKERS / f"{i:06d}.json"
+def _file_hash(path: Path) -> str:
+    """BLAKE2b-256 hex digest of a file (read in 1 MiB blocks)."""
+    h = hashlib.blake2b(digest_size=32)
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _record(out_dir: Path, rels: list[str]) -> dict[str, dict[str, Any]]:
+    """{rel: {"size", "blake2b"}} of files just written (read back: the hash is of what is on disk)."""
+    return {rel: {"size": (out_dir / rel).stat().st_size, "blake2b": _file_hash(out_dir / rel)} for rel in rels}
+
+
+def _marker_holds(out_dir: Path, marker: Path, expected: set[str]) -> bool:
+    """Whether ``marker`` lists exactly ``expected`` and every file matches its size and hash."""
     try:
-        sizes = json.loads(marker.read_text())["files"]
-    except (OSError, ValueError, KeyError, TypeError):
-        return False
-    if set(sizes) != set(_frame_files(i).values()):
-        return False
-    for rel, size in sizes.items():
-        try:
-            if (out_dir / rel).stat().st_size != size:
-                return False
-        except OSError:
+        files = json.loads(marker.read_text())["files"]
+        if set(files) != expected:
             return False
+        for rel, rec in files.items():
+            p = out_dir / rel
+            if p.stat().st_size != rec["size"] or _file_hash(p) != rec["blake2b"]:
+                return False  # size first: cheap rejection before reading the file
+    except (OSError, ValueError, KeyError, TypeError):
+        return False  # missing, unreadable, or an old size-only marker: not complete
     return True
 
 
+def frame_complete(out_dir: str | os.PathLike, i: int) -> bool:
+    """True when frame i's marker exists and all its files match the recorded sizes and BLAKE2b hashes."""
+    out_dir = Path(out_dir)
+    return _marker_holds(out_dir, out_dir / _MARKERS / f"{i:06d}.json", set(_frame_files(i).values()))
+
+
+class _FolderLock:
+    """Exclusive flock on an output folder for the duration of one render (released by close)."""
+
+    def __init__(self) -> None:
+        self.fd: int | None = None
+
+    def acquire(self, folder: Path) -> None:
+        if self.fd is not None:
+            return
+        fd = os.open(folder, os.O_RDONLY | os.O_DIRECTORY)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            raise SequenceError(f"output folder {folder} is being rendered by another process") from None
+        except OSError:
+            pass  # a file system without flock: render unlocked
+        self.fd = fd
+        # Nobody else writes here now: temp files are a killed run's leftovers.
+        for sub in ("", *_SUBDIRS):
+            remove_stale_temps(folder / sub)
+
+    def close(self) -> None:
+        if self.fd is not None:
+            os.close(self.fd)
+            self.fd = None
+
+
+def _check_float(value: Any, name: str, lo: float, hi: float, hi_open: bool = False) -> float:
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        raise SequenceError(f"{name} must be a number, got {value!r}") from None
+    if not (math.isfinite(x) and lo <= x and (x < hi if hi_open else x <= hi)):
+        raise SequenceError(f"{name} must be a finite number in [{lo:g}, {hi:g}{')' if hi_open else ']'}, got {value!r}")
+    return x
+
+
 def _load_camera(calib: str | os.PathLike | None, size: tuple[int, int]):
-    from fdn.camera import CalibrationError, FisheyeCamera
+    from fdn.camera import CalibrationError
+    from fdn.io_woodscape import load_calibration
 
     path = Path(calib) if calib is not None else default_calibration_path()
-    if not path.is_file():
-        raise SequenceError(f"calibration file {path} does not exist")
-    try:
-        camera = FisheyeCamera.from_woodscape(path)
-    except CalibrationError:
-        raise
-    except (OSError, ValueError) as e:
-        raise CalibrationError(f"{path}: cannot read calibration ({e})") from None
+    camera = load_calibration(path)  # a missing file, a folder, non-UTF-8, bad fields: one line naming it
     if not camera.has_extrinsic:
         raise CalibrationError(f"{path}: missing field 'extrinsic' (needed to place the camera on the vehicle)")
     return path, camera.resized(*size)
@@ -233,15 +301,20 @@ def render_sequence(
         square, default synth.render.DEFAULT_ALBEDO_SAMPLES; 1 = pixel-centre lookup).
     Returns {"out_dir", "frames", "rendered": [indices], "skipped": [indices], "seconds"}.
     """
-    from synth.render import DEFAULT_ALBEDO_SAMPLES, DEFAULT_SPP, Renderer, select_variant, subpixel_offsets
+    from synth.render import DEFAULT_ALBEDO_SAMPLES, DEFAULT_SPP, subpixel_offsets
 
     out_dir = Path(out_dir)
     width, height = parse_size(size)
     frames = int(frames)
     if frames < 1:
         raise SequenceError(f"frames must be >= 1, got {frames}")
-    if not float(fps) > 0:
-        raise SequenceError(f"fps must be > 0, got {fps}")
+    fps = _check_float(fps, "fps", MIN_FPS, MAX_FPS)
+    start_time = _check_float(start_time, "start_time", 0.0, MAX_WORLD_DURATION_S, hi_open=True)
+    if start_time + frames / fps > MAX_WORLD_DURATION_S:
+        raise SequenceError(
+            f"start_time + frames / fps = {start_time:g} + {frames} / {fps:g} = {start_time + frames / fps:g} s: "
+            f"more than the {MAX_WORLD_DURATION_S:g} s a world covers"
+        )
     if shading not in ("path", "albedo"):
         raise SequenceError(f"shading must be 'path' or 'albedo', got {shading!r}")
     spp_resolved = int(DEFAULT_SPP if spp is None else spp)
@@ -255,6 +328,27 @@ def render_sequence(
     calib_path, camera = _load_camera(calib, (width, height))
     if out_dir.exists() and not out_dir.is_dir():
         raise SequenceError(f"output path {out_dir} exists and is not a folder")
+    lock = _FolderLock()
+    try:
+        if out_dir.is_dir():
+            lock.acquire(out_dir)  # before meta.json is read: a killed run may have left its temp file
+        return _render_locked(
+            out_dir, lock, preset, seed, frames, (width, height), fps, spp_resolved, shading, calib_path, camera,
+            start_time, progress, max_depth, denoise, sensor, albedo_samples_resolved,
+        )  # fmt: skip
+    finally:
+        lock.close()
+
+
+def _render_locked(
+    out_dir: Path, lock: _FolderLock, preset: Any, seed: int, frames: int, size: tuple[int, int], fps: float,
+    spp_resolved: int, shading: str, calib_path: Path, camera: Any, start_time: float, progress: bool,
+    max_depth: int, denoise: bool, sensor: Any, albedo_samples_resolved: int,
+) -> dict[str, Any]:  # fmt: skip
+    """render_sequence after its arguments are checked; takes the folder lock once the folder exists."""
+    from synth.render import Renderer, select_variant
+
+    width, height = size
     # The world's layout may depend on its duration: keep the builder's default (10 s)
     # unless the sequence is longer, and on resume the duration the folder was
     # rendered with, so that a re-run (more or fewer frames) sees the same world.
@@ -271,6 +365,7 @@ def render_sequence(
         duration_s = old_duration
     world = _build_world(preset, seed, duration_s)  # a bad preset fails before anything is written
     _prepare_out_dir(out_dir)
+    lock.acquire(out_dir)
 
     preset_name = preset if isinstance(preset, str) else getattr(preset, "preset", "custom")
     seed_value = int(seed) if isinstance(preset, str) else int(getattr(preset, "seed", seed))
@@ -336,8 +431,12 @@ def render_sequence(
             for i in range(frames_total)
         ],
     )
-    if not (out_dir / "scene.ply").exists():
+    scene_marker = out_dir / _MARKERS / _SCENE_MARKER
+    if not _marker_holds(out_dir, scene_marker, {"scene.ply"}):  # missing, truncated or corrupted
+        if scene_marker.exists():
+            scene_marker.unlink()
         _write_scene_ply(out_dir / "scene.ply", world)
+        write_json(scene_marker, {"files": _record(out_dir, ["scene.ply"])}, indent=None)
 
     todo = [i for i in range(frames) if not frame_complete(out_dir, i)]
     skipped = [i for i in range(frames) if i not in set(todo)]
@@ -390,5 +489,4 @@ def _render_frame(out_dir: Path, renderer: Any, i: int, time_s: float, timestamp
         out_dir / files["vehicle_data"],
         {"timestamp": int(timestamp_us), "ego_speed": float(speed_mps) * 3.6, "yaw_rate": float(yaw_rate_dps)},
     )
-    sizes = {rel: (out_dir / rel).stat().st_size for rel in files.values()}
-    write_json(marker, {"frame": i, "files": sizes}, indent=None)
+    write_json(marker, {"frame": i, "files": _record(out_dir, list(files.values()))}, indent=None)
