@@ -23,7 +23,7 @@ import torch.nn.functional as F
 
 from fdn.camera import CalibrationError, PinholeCamera
 from fdn.config import ConfigError, load_config
-from fdn.io_kitti import KittiDrive, is_kitti_drive, parse_timestamp_us, read_oxts
+from fdn.io_kitti import DEPTH_DIR, OXTS_FIELDS, KittiDrive, is_kitti_drive, parse_timestamp_us, read_oxts
 from fdn.io_woodscape import FormatError
 from fdn.metrics import METRIC_NAMES, distance_metrics
 
@@ -201,6 +201,54 @@ def test_malformed_files_name_the_file_and_the_field(tmp_path):
         KittiDrive(drive).vehicle(0)
     with pytest.raises(ConfigError, match="data.format"):
         load_config("kitti", ["data.format=nuscenes"])
+
+
+def _set_oxts(drive: Path, k: int, **fields: float) -> None:
+    p = drive / "oxts" / "data" / f"{k:010d}.txt"
+    values = p.read_text().split()
+    for name, value in fields.items():
+        values[OXTS_FIELDS.index(name)] = f"{value:.6f}"
+    p.write_text(" ".join(values) + "\n")
+
+
+def test_validate_before_work(tmp_path):
+    """KittiDrive.validate: image sizes against S_rect_02, timestamps, speeds (what fdn.data runs first)."""
+    drive = write_drive(tmp_path / "a")
+    KittiDrive(drive).validate()
+    # a standing car's velocity noise reads as 0 km/h; backwards driving is an error naming the file and 'vf'
+    _set_oxts(drive, 2, vf=-0.05)
+    assert KittiDrive(drive).vehicle(2)["ego_speed"] == 0.0
+    KittiDrive(drive).validate()
+    _set_oxts(drive, 2, vf=-1.5)
+    with pytest.raises(FormatError, match=r"oxts/data/0000000002\.txt: line 1: field 'vf' is -1\.5 m/s: driving backwards"):
+        KittiDrive(drive).validate()
+    _set_oxts(drive, 2, vf=VF[2])
+    # one image of another size: named with the calibration field it contradicts
+    img = drive / "image_02" / "data" / "0000000003.png"
+    cv2.imwrite(str(img), np.zeros((H, W + 2, 3), np.uint8))
+    with pytest.raises(FormatError, match=rf"{img}: image is {W + 2}x{H} but .*calib_cam_to_cam\.txt: field 'S_rect_02'"):
+        KittiDrive(drive).validate()
+    cv2.imwrite(str(img), render_frame(_positions()[3])[0][:, :, ::-1])
+    depth = drive / DEPTH_DIR / "0000000001.png"
+    cv2.imwrite(str(depth), np.zeros((H // 2, W // 2), np.uint16))
+    with pytest.raises(FormatError, match=rf"{depth}: depth map is {W // 2}x{H // 2}"):
+        KittiDrive(drive).validate()
+    depth.unlink()
+    # duplicate and backwards timestamps, and too few lines
+    stamps = drive / "image_02" / "timestamps.txt"
+    for lines, match in (
+        ([*IMAGE_STAMPS[:2], IMAGE_STAMPS[1], *IMAGE_STAMPS[3:]], r"line 3: field 'timestamp'.*duplicate"),
+        ([*IMAGE_STAMPS[:2], IMAGE_STAMPS[0], *IMAGE_STAMPS[3:]], r"line 3: field 'timestamp'.*backwards"),
+        (IMAGE_STAMPS[:4], r"no line for frame 4"),
+    ):
+        stamps.write_text("\n".join(lines) + "\n")
+        with pytest.raises(FormatError, match=rf"{stamps}: {match}"):
+            KittiDrive(drive).validate()
+    # the data path validates before any work
+    from fdn.data import SnippetDataset
+
+    with pytest.raises(FormatError, match=rf"{stamps}"):
+        SnippetDataset.from_config(_kitti_cfg(drive), augment=False)
 
 
 # ----------------------------------------------------------------------------- the data path
