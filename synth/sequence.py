@@ -10,7 +10,7 @@ Layout (docs/ARCHITECTURE.md, "Data on disk")::
     poses.json                [{"frame", "timestamp", "T_world_camera", "T_world_vehicle"}, ...]
     scene.ply                 static geometry, world frame, metres (binary PLY, double xyz)
     meta.json                 preset, seed, options, software versions
-    .complete/000000.json     per-frame completion marker: byte size and BLAKE2b hash of each of its files
+    .complete/000000.json     per-frame completion marker: byte size and SHA-256 hash of each of its files
     .complete/scene.json      the same for scene.ply
 
 Every file is written atomically (temp + os.replace). A frame is complete when
@@ -181,8 +181,8 @@ def _frame_files(i: int) -> dict[str, str]:
 
 
 def _file_hash(path: Path) -> str:
-    """BLAKE2b-256 hex digest of a file (read in 1 MiB blocks)."""
-    h = hashlib.blake2b(digest_size=32)
+    """SHA-256 hex digest of a file (read in 1 MiB blocks)."""
+    h = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
@@ -190,8 +190,8 @@ def _file_hash(path: Path) -> str:
 
 
 def _record(out_dir: Path, rels: list[str]) -> dict[str, dict[str, Any]]:
-    """{rel: {"size", "blake2b"}} of files just written (read back: the hash is of what is on disk)."""
-    return {rel: {"size": (out_dir / rel).stat().st_size, "blake2b": _file_hash(out_dir / rel)} for rel in rels}
+    """{rel: {"size", "sha256"}} of files just written (read back: the hash is of what is on disk)."""
+    return {rel: {"size": (out_dir / rel).stat().st_size, "sha256": _file_hash(out_dir / rel)} for rel in rels}
 
 
 def _marker_holds(out_dir: Path, marker: Path, expected: set[str]) -> bool:
@@ -202,7 +202,7 @@ def _marker_holds(out_dir: Path, marker: Path, expected: set[str]) -> bool:
             return False
         for rel, rec in files.items():
             p = out_dir / rel
-            if p.stat().st_size != rec["size"] or _file_hash(p) != rec["blake2b"]:
+            if p.stat().st_size != rec["size"] or _file_hash(p) != rec["sha256"]:
                 return False  # size first: cheap rejection before reading the file
     except (OSError, ValueError, KeyError, TypeError):
         return False  # missing, unreadable, or an old size-only marker: not complete
@@ -210,7 +210,7 @@ def _marker_holds(out_dir: Path, marker: Path, expected: set[str]) -> bool:
 
 
 def frame_complete(out_dir: str | os.PathLike, i: int) -> bool:
-    """True when frame i's marker exists and all its files match the recorded sizes and BLAKE2b hashes."""
+    """True when frame i's marker exists and all its files match the recorded sizes and SHA-256 hashes."""
     out_dir = Path(out_dir)
     return _marker_holds(out_dir, out_dir / _MARKERS / f"{i:06d}.json", set(_frame_files(i).values()))
 

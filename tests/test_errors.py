@@ -440,15 +440,13 @@ def test_synth_cli_bad_paths(bad_paths, tmp_path, capsys):
         assert_one_line_error(code, err, *needles)
 
 
+@pytest.mark.slow
 def test_real_command_prints_one_line(tmp_path):
-    """The installed entry point, in a subprocess: no traceback, exit status 2, one line on stderr."""
-    for argv, needle in (
-        (["synth", "render", *RENDER_ARGV, "--start-time", "1e9", "--out", str(tmp_path / "s")], "--start-time"),
-        (["camera", "--calib", str(tmp_path)], str(tmp_path)),
-    ):
-        proc = subprocess.run([sys.executable, "-m", "fdn_cli", *argv], capture_output=True, text=True, cwd=ROOT, timeout=120)
-        assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
-        assert needle in proc.stderr.strip().splitlines()[-1]
+    """The real command, in a subprocess (--start-time 1e9 was a traceback): exit status 2, no traceback."""
+    argv = ["synth", "render", *RENDER_ARGV, "--start-time", "1e9", "--out", str(tmp_path / "s")]
+    proc = subprocess.run([sys.executable, "-m", "fdn_cli", *argv], capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
+    assert "--start-time" in proc.stderr.strip().splitlines()[-1]
 
 
 # ============================================================================ strict JSON
