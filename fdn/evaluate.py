@@ -113,7 +113,8 @@ def metrics_markdown(results: dict[str, Any], title: str = "This checkpoint") ->
     else:
         for cap, m in PAPER_WOODSCAPE.items():
             lines.append(f"| Paper (WoodScape) | {cap} m | 697 | " + " | ".join(f"{m[k]:.3f}" for k in METRIC_NAMES) + " |")
-    extra = (f"\nScale check median(gt / pred): {results['scale_ratio']:.3f} "
+    scale = "–" if results["scale_ratio"] is None else f"{results['scale_ratio']:.3f}"
+    extra = (f"\nScale check median(gt / pred): {scale} "
              f"(1 = metric); {results['frames']} frames, {results.get('quantity', 'distance')} compared at "
              f"{results['compare_at']} resolution"
              f"{', median scaling' if results['median_scaling'] else ', no median scaling'}"
@@ -239,7 +240,7 @@ def evaluate(
         "network_size": [cfg.data.width, cfg.data.height],
         "metrics": {cap: entry["mean"] for cap, entry in caps_json.items()},
         "caps": caps_json,
-        "scale_ratio": float(np.median(ratios)) if ratios else float("nan"),
+        "scale_ratio": float(np.median(ratios)) if ratios else None,  # no value (strict JSON has no NaN)
         "per_image": [
             {"name": r["name"], "metrics": {_cap_key(c): m for c, m in r["metrics"].items()}} for r in acc.per_image
         ],

@@ -259,7 +259,7 @@ class MetricAccumulator:
                 entry["scale_std"] = float(np.std(ratios / np.median(ratios)))
             else:
                 entry["mean"] = entry["pooled"] = None
-                entry["scale_median"] = entry["scale_std"] = float("nan")
+                entry["scale_median"] = entry["scale_std"] = None  # no value (strict JSON has no NaN)
             out[cap] = entry
         return out
 
