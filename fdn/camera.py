@@ -171,7 +171,7 @@ def check_field_of_view(camera: "FisheyeCamera") -> "FisheyeCamera":
     valid pixel: a principal point outside the image, fewer than MIN_VALID_FRACTION
     of the pixels inside the image circle rho(theta_max) (e.g. k1 = 1e-9 px/rad, or
     aspect_ratio = 1e-6), or under MIN_FOV_DEG across an image axis (aspect_ratio =
-    1e6). Evaluated on a 64x64 subgrid of pixel centres: microseconds, no ray table.
+    1e6). Evaluated on a 64x64 subgrid of pixel centres (under 1 ms, no ray table).
     """
     src, W, H = camera.source, camera.width, camera.height
     for axis, c, n, fname in (("x", camera.cx, W, "cx_offset"), ("y", camera.cy, H, "cy_offset")):

@@ -218,11 +218,9 @@ def test_degenerate_calibrations(front_calibration, tmp_path, capsys, changes, m
     assert not (tmp_path / "c.png").exists()
 
 
-def test_usable_calibrations_still_load(front_calibration, front_camera):
+def test_usable_calibrations_still_load(front_calibration, front_camera, reference_model):
     """The check's thresholds leave real and reasonable cameras alone (an independent count of valid pixels)."""
-    from tests.conftest import RadialPolyReference
-
-    ref = RadialPolyReference(front_calibration["intrinsic"])
+    ref = reference_model(front_calibration["intrinsic"])
     inside = ref.radius(ref.pixel_grid()) <= ref.rho(ref.theta_limit)
     assert inside.mean() > 0.99  # the real camera sees through all of its image
     for changes in ({"aspect_ratio": 1.3}, {"cx_offset": 600.0}, {"scale_k": 0.2}):
