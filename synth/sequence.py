@@ -57,6 +57,7 @@ from synth.io import write_json, write_npy, write_ply, write_png
 
 __all__ = [
     "SequenceError",
+    "check_timing",
     "render_sequence",
     "default_calibration_path",
     "parse_size",
@@ -243,6 +244,19 @@ class _FolderLock:
             self.fd = None
 
 
+def check_timing(frames: int, fps: Any, start_time: Any) -> tuple[float, float]:
+    """(fps, start_time) as floats, or SequenceError naming the value: both finite, fps in
+    [MIN_FPS, MAX_FPS], 0 <= start_time and start_time + frames / fps <= MAX_WORLD_DURATION_S."""
+    fps = _check_float(fps, "fps", MIN_FPS, MAX_FPS)
+    start_time = _check_float(start_time, "start_time", 0.0, MAX_WORLD_DURATION_S, hi_open=True)
+    if start_time + frames / fps > MAX_WORLD_DURATION_S:
+        raise SequenceError(
+            f"start_time + frames / fps = {start_time:g} + {frames} / {fps:g} = {start_time + frames / fps:g} s: "
+            f"more than the {MAX_WORLD_DURATION_S:g} s a world covers"
+        )
+    return fps, start_time
+
+
 def _check_float(value: Any, name: str, lo: float, hi: float, hi_open: bool = False) -> float:
     try:
         x = float(value)
@@ -308,13 +322,7 @@ def render_sequence(
     frames = int(frames)
     if frames < 1:
         raise SequenceError(f"frames must be >= 1, got {frames}")
-    fps = _check_float(fps, "fps", MIN_FPS, MAX_FPS)
-    start_time = _check_float(start_time, "start_time", 0.0, MAX_WORLD_DURATION_S, hi_open=True)
-    if start_time + frames / fps > MAX_WORLD_DURATION_S:
-        raise SequenceError(
-            f"start_time + frames / fps = {start_time:g} + {frames} / {fps:g} = {start_time + frames / fps:g} s: "
-            f"more than the {MAX_WORLD_DURATION_S:g} s a world covers"
-        )
+    fps, start_time = check_timing(frames, fps, start_time)
     if shading not in ("path", "albedo"):
         raise SequenceError(f"shading must be 'path' or 'albedo', got {shading!r}")
     spp_resolved = int(DEFAULT_SPP if spp is None else spp)
