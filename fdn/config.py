@@ -81,6 +81,8 @@ class DataConfig:
     # Layout of the sequence folders: "auto" (detected per folder), "woodscape"
     # (WoodScape schema, fdn.io_woodscape) or "kitti" (raw KITTI drives, fdn.io_kitti).
     format: str = "auto"
+    root: str = ""  # data.format = woodscape-release: the release folder (fdn/io_woodscape_release.py)
+    cameras: list[str] = field(default_factory=list)  # woodscape-release: only these cameras (FV, MVL, MVR, RV); [] = all
     dataset: str = ""  # dataset folder with manifest.json (relative paths resolve against the config file)
     sequences: list[str] = field(default_factory=list)  # explicit sequence folders (instead of a manifest)
     split: str = "train"
@@ -183,7 +185,8 @@ RULES: dict[tuple[str, str], Field] = {
     ("model", "min_distance"): Float(0.0, lo_open=True),
     ("model", "max_distance"): Float(0.0, lo_open=True),
     ("model", "init_distance"): Float(0.0),
-    ("data", "format"): Choice("auto", "woodscape", "kitti"),  # fdn.data.open_sequence
+    ("data", "format"): Choice("auto", "woodscape", "kitti", "woodscape-release"),  # fdn.data.open_sequence, fdn.data_release
+    ("data", "cameras"): List(Choice("FV", "MVL", "MVR", "RV")),  # fdn.io_woodscape_release.CAMERAS
     ("data", "snippet_length"): Int(2),
     ("data", "frame_stride"): Int(1),
     ("data", "crop"): List(Int(0), lengths=(0, 4)),
@@ -340,6 +343,8 @@ def load_config(preset_or_path: str | os.PathLike[str] = "paper", overrides: typ
         base = path.resolve().parent
         if cfg.data.dataset and not os.path.isabs(cfg.data.dataset):
             cfg.data.dataset = str(base / cfg.data.dataset)
+        if cfg.data.root and not os.path.isabs(cfg.data.root):
+            cfg.data.root = str(base / cfg.data.root)
         cfg.data.sequences = [s if os.path.isabs(s) else str(base / s) for s in cfg.data.sequences]
     cfg.source = str(path)
     return apply_overrides(cfg, overrides, origin=str(path))
@@ -355,6 +360,8 @@ def apply_overrides(cfg: Config, overrides: typing.Sequence[str] = (), origin: s
     # Absolute paths: a checkpoint's configuration must not depend on the working directory.
     if cfg.data.dataset:
         cfg.data.dataset = os.path.abspath(cfg.data.dataset)
+    if cfg.data.root:
+        cfg.data.root = os.path.abspath(cfg.data.root)
     cfg.data.sequences = [os.path.abspath(s) for s in cfg.data.sequences]
     validate(cfg, origin if not overrides else f"{origin} (+ overrides)")
     return cfg

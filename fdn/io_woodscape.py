@@ -207,6 +207,9 @@ class SequenceFolder:
         self.path = Path(path)
         if not self.path.is_dir():
             raise MissingDataError(f"{self.path}: sequence folder not found")
+        from fdn.io_woodscape_release import reject_release  # here: that module imports this one
+
+        reject_release(self.path, "a sequence folder (calibration.json, rgb/, vehicle_data/)")
         rgb_dir = next((self.path / d for d in _RGB_DIRS if (self.path / d).is_dir()), None)
         if rgb_dir is None:
             raise MissingDataError(f"{self.path}: no rgb/ (or rgb_images/) folder")

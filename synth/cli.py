@@ -83,6 +83,11 @@ def _parser(prog: str) -> argparse.ArgumentParser:
     d.add_argument("--config", required=True, help="dataset TOML (see synth/configs/small.toml)")
     d.add_argument("--out", required=True)
     d.add_argument("--no-progress", action="store_true")
+    d.add_argument("--layout", choices=("sequences", "woodscape-release"), default="sequences",
+                   help="sequence folders with a manifest (default), or the WoodScape release's pairs (synth/release.py)")
+    d.add_argument("--cameras", default="FV", help="woodscape-release: cameras to render, e.g. FV,MVL,MVR,RV")
+    d.add_argument("--camera-calib", action="append", default=[], metavar="CAM=FILE",
+                   help="woodscape-release: a real calibration for a rig camera (default: synthetic stand-ins)")
     return p
 
 
@@ -135,6 +140,10 @@ def _run(args: argparse.Namespace, prog: str) -> int:
                 f"{res['out_dir']}: {len(res['rendered'])} frames rendered, {len(res['skipped'])} kept "
                 f"({res['seconds']:.1f} s)"
             )
+        elif args.layout == "woodscape-release":
+            from synth.release import main_release
+
+            main_release(args)
         else:
             from synth.dataset import render_dataset
 

@@ -1,0 +1,263 @@
+"""The WoodScape release as published: the synthetic writer (synth/release.py), the reader
+(fdn/io_woodscape_release.py) and the N = 2 training pairs (fdn/data_release.py), end to end
+on rendered data with exact ground truth.
+
+References are independent of the reader: the raw JSON files parsed here, the rendered
+poses and distance, cv2 reads of the image files, and the photometric error of a
+ground-truth warp (which only comes out small when image pairing, per-image calibration
+and pose all agree).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from fdn.config import ConfigError, DataConfig, load_config
+from fdn.data import collate_snippets
+from fdn.data_release import ReleasePairDataset
+from fdn.io_woodscape import FormatError, MissingDataError, SequenceFolder
+from fdn.io_woodscape_release import CAMERAS, WoodScapeRelease, read_split_file
+from fdn.warp import inverse_warp
+
+SIZE = (128, 96)  # rendered = network size (multiples of 32): no resampling between GT and images
+
+
+def _config(tmp: Path, frames: int = 3) -> Path:
+    p = tmp / "release.toml"
+    p.write_text(
+        f'frames = {frames}\nsize = "{SIZE[0]}x{SIZE[1]}"\nfps = 10\nshading = "albedo"\n'
+        "[splits.train]\ncity = [3]\n[splits.val]\nresidential = [2]\n"
+    )
+    return p
+
+
+@pytest.fixture(scope="module")
+def release(tmp_path_factory) -> Path:
+    from synth.release import render_release_dataset
+
+    tmp = tmp_path_factory.mktemp("release")
+    out = tmp / "ws"
+    render_release_dataset(_config(tmp), out, cameras=CAMERAS, progress=False, albedo_samples=4)
+    return out
+
+
+def _data_cfg(**kw) -> DataConfig:
+    base = dict(format="woodscape-release", snippet_length=2, crop=[], width=SIZE[0], height=SIZE[1],
+                color_augmentation=False)  # fmt: skip
+    base.update(kw)
+    return DataConfig(**base)
+
+
+def _json(p: Path) -> dict:
+    return json.loads(p.read_text())
+
+
+# ----------------------------------------------------------------------------- the layout on disk
+
+
+@pytest.mark.slow
+def test_writer_lays_out_the_release_as_published(release: Path) -> None:
+    rgb = sorted((release / "rgb_images").iterdir())
+    # 2 scenes x 4 cameras x 2 pairs (3 frames)
+    assert len(rgb) == 16
+    numbers, cams = [], []
+    for p in rgb:
+        frame, cam = p.stem.split("_")
+        numbers.append(int(frame))
+        cams.append(cam)
+        assert len(frame) == 5
+        assert (release / "previous_images" / f"{p.stem}_prev.png").is_file()
+        assert (release / "vehicle_data" / "rgb_images" / f"{p.stem}.json").is_file()
+        assert (release / "vehicle_data" / "previous_images" / f"{p.stem}.json").is_file()
+        assert (release / "calibration_data" / "calibration" / f"{p.stem}.json").is_file()
+    assert sorted(set(cams)) == sorted(CAMERAS)
+    assert len(set(numbers)) == len(numbers)  # unique across cameras
+    assert max(numbers) - min(numbers) + 1 > len(numbers)  # with gaps
+    # neighbouring numbers are not one camera's consecutive frames
+    assert any(a != b for a, b in zip(cams, cams[1:]))
+    # split files in OmniDet's format, disjoint, covering everything
+    train = (release / "train.txt").read_text().split()
+    val = (release / "val.txt").read_text().split()
+    assert not set(train) & set(val) and len(train) + len(val) == 16
+    assert all(line.endswith(".png") and line[:5].isdigit() for line in train)
+
+
+@pytest.mark.slow
+def test_reader_pairs_vehicle_data_and_calibration_per_sample(release: Path) -> None:
+    ws = WoodScapeRelease(release, release / "train.txt")
+    listed = (release / "train.txt").read_text().split()
+    assert [f"{s.id}.png" for s in ws.samples] == sorted(listed)
+    manifest = {e["id"]: e for e in _json(release / "synthetic" / "manifest.json")["samples"]}
+    for s in ws.samples:
+        # vehicle data: the two files of this sample, parsed independently
+        prev = _json(release / "vehicle_data" / "previous_images" / f"{s.id}.json")
+        cur = _json(release / "vehicle_data" / "rgb_images" / f"{s.id}.json")
+        dx = 0.5 * (prev["ego_speed"] + cur["ego_speed"]) / 3.6 * (cur["timestamp"] - prev["timestamp"]) / 1e6
+        assert ws.displacement(s) == pytest.approx(dx, rel=1e-12)
+        assert 0.5 < dx < 1.0  # ~27 km/h over 0.1 s, not the hundreds of metres of unrelated frames
+        # against the rendered truth: the rear axle moved that far (straight start of the scene)
+        poses = _json(release / "synthetic" / "ground_truth" / "poses" / f"{s.id}.json")
+        moved = np.linalg.norm(np.array(poses["T_world_vehicle"])[:3, 3] - np.array(poses["T_world_vehicle_previous"])[:3, 3])
+        assert ws.displacement(s) == pytest.approx(moved, rel=2e-3)
+        # calibration: this sample's own file, of its camera
+        calib = _json(release / "calibration_data" / "calibration" / f"{s.id}.json")
+        cam = ws.camera(s)
+        assert calib["name"] == s.camera == manifest[s.id]["camera"]
+        assert cam.k1 == pytest.approx(calib["intrinsic"]["k1"]) and cam.cx_offset == pytest.approx(calib["intrinsic"]["cx_offset"])
+        assert (cam.width, cam.height) == SIZE
+        # images: previous and current of the same rendered sequence, frames i-1 and i
+        seq = release / "synthetic" / "sequences" / manifest[s.id]["sequence"]
+        i0, i1 = manifest[s.id]["frames"]
+        assert i1 == i0 + 1
+        want_prev = cv2.imread(str(seq / "rgb" / f"{i0:06d}.png"))[:, :, ::-1]
+        np.testing.assert_array_equal(ws.rgb(s, previous=True), want_prev)
+        np.testing.assert_array_equal(ws.rgb(s), cv2.imread(str(seq / "rgb" / f"{i1:06d}.png"))[:, :, ::-1])
+    # the four cameras have four different calibrations
+    cams = {s.camera: ws.camera(s).to_woodscape() for s in WoodScapeRelease(release).samples}
+    assert len(cams) == 4 and len({json.dumps(c, sort_keys=True) for c in cams.values()}) == 4
+
+
+def _warp_error(sample: dict, camera=None) -> float:
+    """Mean |I_t - warp(I_{t-1})| over valid pixels, with the rendered distance and pose."""
+    images, dist, T = sample["images"], sample["distance"], sample["T_gt"]
+    cam = camera if camera is not None else sample["camera"]
+    # T_gt[0, 1] = T_{t-1}_{t}: current camera -> previous camera (the paper's T_{t->t-1})
+    warped, valid = inverse_warp(images[0:1], dist[1:2], T[0, 1][None], cam)
+    valid = valid & (dist[1:2] > 0)
+    err = (warped - images[1:2]).abs().mean(1, keepdim=True)
+    return float(err[valid].mean())
+
+
+@pytest.mark.slow
+def test_pairs_warp_with_their_own_calibration_and_ground_truth(release: Path) -> None:
+    ds = ReleasePairDataset(release, _data_cfg(), split="all")
+    assert len(ds) == 16 and ds.num_static_dropped == 0
+    front = next(ds[i]["camera"] for i in range(len(ds)) if ds[i]["camera_name"] == "FV")
+    for i in range(len(ds)):
+        s = ds[i]
+        assert s["images"].shape == (2, 3, SIZE[1], SIZE[0]) and s["has_distance"] and s["has_pose"]
+        # index 0 is previous_images/, index 1 rgb_images/ (read independently here)
+        raw = cv2.imread(str(release / "previous_images" / f"{s['sample']}_prev.png"))[:, :, ::-1] / 255.0
+        np.testing.assert_allclose(s["images"][0].permute(1, 2, 0).numpy(), raw, atol=1e-6)
+        assert s["camera_name"] == s["sample"].split("_")[1] and s["camera"].name == s["camera_name"]
+        good = _warp_error(s)
+        assert good < 0.05, (s["sample"], good)
+        if s["camera_name"] != "FV":
+            # the front calibration for another camera (the old reader's bug) warps measurably
+            # worse (measured 1.2-2.4x with the stand-in rig)
+            assert _warp_error(s, front) > 1.15 * good, s["sample"]
+    # the wrong previous image (another sample's) does not warp onto the current one
+    a, b = ds[0], ds[1]
+    swapped = dict(a, images=torch.stack([b["images"][0], a["images"][1]]))
+    assert _warp_error(swapped) > 3 * _warp_error(a)
+
+
+@pytest.mark.slow
+def test_batches_mix_cameras_and_train_on_pairs(release: Path, tmp_path: Path) -> None:
+    from fdn.train import Trainer
+
+    cfg = load_config("woodscape", [f"data.root={release}", "data.split=train", "data.width=64", "data.height=32",
+                                    "data.crop=[]", "model.deformable=false", "train.batch_size=2",
+                                    "train.max_steps=1", "train.num_workers=0", "train.progress=false",
+                                    "train.device=cpu", "train.image_log_every=0"])  # fmt: skip
+    ds = ReleasePairDataset.from_config(cfg, augment=True, load_distance=False)
+    assert len(ds) == 8 and {p[0].camera for p in ds.pairs} == set(CAMERAS)
+    # the network cameras are each sample's own calibration, resized exactly like its images
+    for i in range(len(ds)):
+        s = ds[i]
+        own = WoodScapeRelease(release).camera(ds.pairs[i][0]).resized(64, 32)
+        assert s["camera"] == own and s["images"].shape == (2, 3, 32, 64)
+    two = [next(i for i, p in enumerate(ds.pairs) if p[0].camera == c) for c in ("FV", "RV")]
+    batch = collate_snippets([ds[i] for i in two])
+    assert isinstance(batch["camera"], list) and [c.name for c in batch["camera"]] == ["FV", "RV"]
+    assert batch["camera_name"] == ["FV", "RV"]
+    trainer = Trainer(cfg, tmp_path / "run", dataset=ds)
+    record = trainer.train_step(batch)
+    # the paper's objective as far as a pair allows: forward, backward, CSDCL, smoothness
+    for key in ("photometric_forward", "photometric_backward", "distance_consistency", "smoothness"):
+        assert any(key in k for k in record), (key, sorted(record))
+    assert np.isfinite(record["loss"])
+
+
+# ----------------------------------------------------------------------------- errors
+
+
+@pytest.mark.slow
+def test_wrong_layouts_are_clear_errors(release: Path, tmp_path: Path) -> None:
+    # the release read as a sequence folder: refused, naming the right format
+    with pytest.raises(FormatError, match="woodscape-release"):
+        SequenceFolder(release)
+    # a sequence folder read as a release: refused, naming the expected layout
+    seq = release / "synthetic" / "sequences" / "train" / "city_0003_FV"
+    with pytest.raises(MissingDataError, match="previous_images"):
+        WoodScapeRelease(seq)
+    with pytest.raises(ConfigError, match="snippet_length = 2"):
+        ReleasePairDataset(release, _data_cfg(snippet_length=3))
+
+
+def _copy_release(release: Path, tmp_path: Path) -> Path:
+    dst = tmp_path / "ws"
+    shutil.copytree(release, dst, ignore=shutil.ignore_patterns("synthetic"))
+    return dst
+
+
+@pytest.mark.slow
+def test_bad_files_name_the_file_and_the_field(release: Path, tmp_path: Path) -> None:
+    ws = _copy_release(release, tmp_path)
+    first = sorted((ws / "rgb_images").iterdir())[0].stem
+    # missing previous image
+    prev = ws / "previous_images" / f"{first}_prev.png"
+    prev.rename(prev.with_suffix(".bak"))
+    with pytest.raises(MissingDataError, match=f"{first}_prev.png"):
+        WoodScapeRelease(ws)
+    prev.with_suffix(".bak").rename(prev)
+    # a split line in another format
+    bad = tmp_path / "bad.txt"
+    bad.write_text(f"{first}.png\nrgb_images/0001-FV.png\n")
+    with pytest.raises(FormatError, match=r"bad.txt: line 2"):
+        read_split_file(bad)
+    with pytest.raises(MissingDataError, match="no split file"):
+        WoodScapeRelease(ws, "nonexistent")
+    # time going backwards within a pair
+    vd = ws / "vehicle_data" / "previous_images" / f"{first}.json"
+    data = _json(vd)
+    data["timestamp"] = 10**9
+    vd.write_text(json.dumps(data))
+    with pytest.raises(FormatError, match="'timestamp'"):
+        ReleasePairDataset(ws, _data_cfg())
+    data["timestamp"], data["ego_speed"] = 0, "fast"
+    vd.write_text(json.dumps(data))
+    with pytest.raises(FormatError, match=f"{first}.json: field 'ego_speed'"):
+        ReleasePairDataset(ws, _data_cfg())
+    # a static pair is dropped, not trained on
+    data["ego_speed"] = 1.0
+    vd.write_text(json.dumps(data))
+    assert ReleasePairDataset(ws, _data_cfg()).num_static_dropped == 1
+    # the calibration of another camera
+    cal = ws / "calibration_data" / "calibration" / f"{first}.json"
+    c = _json(cal)
+    c["name"] = "RV" if not first.endswith("RV") else "FV"
+    cal.write_text(json.dumps(c))
+    with pytest.raises(FormatError, match="field 'name'"):
+        ReleasePairDataset(ws, _data_cfg())
+
+
+def test_cli_writes_the_release_layout(tmp_path: Path) -> None:
+    from synth.cli import main
+
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text('frames = 2\nsize = "32x24"\nfps = 10\nshading = "albedo"\n[splits.train]\ncity = [1]\n')
+    out = tmp_path / "ws"
+    assert main(["dataset", "--config", str(cfg), "--out", str(out), "--layout", "woodscape-release",
+                 "--no-progress"]) == 0  # fmt: skip
+    ws = WoodScapeRelease(out, out / "train.txt")
+    assert [s.camera for s in ws.samples] == ["FV"]
+    assert main(["dataset", "--config", str(cfg), "--out", str(out), "--layout", "woodscape-release",
+                 "--cameras", "FV,XX", "--no-progress"]) == 2  # fmt: skip
