@@ -52,6 +52,7 @@ __all__ = [
     "read_vehicle_file",
     "reject_release",
     "resolve_split_file",
+    "sample_paths",
     "write_split_file",
 ]
 
@@ -102,6 +103,18 @@ class ReleaseSample:
     @property
     def number(self) -> int:
         return int(self.frame)
+
+
+def sample_paths(root: str | os.PathLike, s: ReleaseSample) -> dict[str, Path]:
+    """The five files of a sample: image, previous_image, vehicle, previous_vehicle, calibration."""
+    root = Path(root)
+    return {
+        "image": root / "rgb_images" / f"{s.id}.png",
+        "previous_image": root / "previous_images" / f"{s.id}_prev.png",
+        "vehicle": root / "vehicle_data" / "rgb_images" / f"{s.id}.json",
+        "previous_vehicle": root / "vehicle_data" / "previous_images" / f"{s.id}.json",  # no "_prev" here
+        "calibration": root / "calibration_data" / "calibration" / f"{s.id}.json",
+    }
 
 
 def parse_sample_name(name: str, where: str) -> ReleaseSample:
@@ -260,16 +273,16 @@ class WoodScapeRelease:
 
     # ------------------------------------------------------------------ paths
     def image_path(self, s: ReleaseSample) -> Path:
-        return self.root / "rgb_images" / f"{s.id}.png"
+        return sample_paths(self.root, s)["image"]
 
     def previous_path(self, s: ReleaseSample) -> Path:
-        return self.root / "previous_images" / f"{s.id}_prev.png"
+        return sample_paths(self.root, s)["previous_image"]
 
     def vehicle_path(self, s: ReleaseSample, previous: bool) -> Path:
-        return self.root / "vehicle_data" / ("previous_images" if previous else "rgb_images") / f"{s.id}.json"
+        return sample_paths(self.root, s)["previous_vehicle" if previous else "vehicle"]
 
     def calibration_path(self, s: ReleaseSample) -> Path:
-        return self.root / "calibration_data" / "calibration" / f"{s.id}.json"
+        return sample_paths(self.root, s)["calibration"]
 
     # ------------------------------------------------------------------ data
     def camera(self, s: ReleaseSample) -> FisheyeCamera:

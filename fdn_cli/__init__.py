@@ -23,6 +23,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("fdn.train", "train FisheyeDistanceNet (self-supervised, scale-aware)"),
     "eval": ("fdn.evaluate", "evaluate a checkpoint against ground-truth distance"),
     "predict": ("fdn.predict", "run a checkpoint on images, folders or videos"),
+    "doctor": ("fdn.doctor", "preflight a data folder: layout, calibrations, vehicle data, image sizes"),
 }
 
 
