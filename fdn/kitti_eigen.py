@@ -1,0 +1,425 @@
+"""KITTI as released: the Eigen test split with Velodyne ground truth, and eigen_benchmark.
+
+Two standard test protocols for the paper's pinhole variant, on the folders as
+KITTI distributes them:
+
+``eigen``
+    The Eigen et al. test files (monodepth2's splits/eigen/test_files.txt: 697
+    lines ``2011_09_26/2011_09_26_drive_0002_sync 0000000069 l``). Ground truth is
+    the raw Velodyne scan of the frame projected into image_02 as monodepth2's
+    export_gt_depth.py does it: the velodyne -> camera 0 pose of
+    ``<date>/calib_velo_to_cam.txt`` (R, T), the rectification R_rect_00 and
+    P_rect_02 of ``<date>/calib_cam_to_cam.txt``; points with velodyne x >= 0 (in
+    front of the sensor); pixel (round(u) - 1, round(v) - 1) (numpy rounding, the
+    "-1" of KITTI's MATLAB devkit); the stored depth is the point's velodyne x
+    (the export's ``vel_depth``); several points in a pixel keep the nearest. The
+    export finds duplicates through a linear index row * (W - 1) + col - 1 that
+    also merges pixel (r, W - 1) with (r + 1, 0); here every pixel keeps its own
+    nearest point. The two differ only in columns 0 and W - 1, outside the Eigen
+    crop, so the metrics are the same. Evaluated inside the Garg/Eigen crop on
+    ground truth in (1e-3, 80) m.
+``eigen_benchmark``
+    The 652 test files of monodepth2's splits/eigen_benchmark with the depth
+    benchmark's annotated maps (``proj_depth/groundtruth/image_02/*.png``, uint16 /
+    256 m). The benchmark ships them in its own tree
+    ``data_depth_annotated/{train,val}/<drive>/proj_depth/groundtruth/image_02/``;
+    give that root separately, or merge it into the raw drives. Evaluated on every
+    pixel with ground truth (> 0), no crop.
+
+For both (monodepth2's protocol): the prediction is resized to the ground truth's
+size (bilinear, on the inverse depth), scaled per image by median(gt) /
+median(pred) over the evaluated pixels, clamped to [1e-3, 80] m; the metrics are
+means over images. The paper's KITTI figures (Abs Rel 0.117, RMSE 4.739) were
+measured on ``eigen`` (697 images, Velodyne): reports put them beside that split
+only, and name the split and its size.
+
+    python -m fdn.kitti_eigen --checkpoint CKPT --raw KITTI_RAW --split eigen \
+        --split-file monodepth2/splits/eigen/test_files.txt [--out DIR]
+    ... --split eigen_benchmark --split-file .../eigen_benchmark/test_files.txt \
+        --benchmark data_depth_annotated
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import cv2
+import numpy as np
+
+from fdn.atomic import atomic_write_text, write_json
+from fdn.camera import CalibrationError
+from fdn.errors import UserError
+from fdn.io_kitti import read_calib_cam_to_cam, read_depth_png
+from fdn.io_woodscape import FormatError, MissingDataError
+from fdn.metrics import METRIC_NAMES, distance_metrics, eigen_crop_mask
+
+__all__ = [
+    "KITTI_SPLITS",
+    "PAPER_KITTI_EIGEN",
+    "KittiTestItem",
+    "KittiEigenSplit",
+    "read_test_files",
+    "read_calib_fields",
+    "read_velodyne",
+    "velodyne_depth_map",
+    "evaluate_split",
+    "evaluate_checkpoint",
+    "report_markdown",
+    "main",
+]
+
+#: Standard sizes of the two test splits (monodepth2's splits/<name>/test_files.txt).
+KITTI_SPLITS: dict[str, dict[str, Any]] = {
+    "eigen": {"images": 697, "ground_truth": "Velodyne scans projected (export_gt_depth)"},
+    "eigen_benchmark": {"images": 652, "ground_truth": "depth benchmark proj_depth/groundtruth"},
+}
+#: The paper's pinhole variant on KITTI: Eigen split, 697 images, Velodyne ground truth,
+#: 640x192, median scaling, 80 m cap (no other metric is quoted).
+PAPER_KITTI_EIGEN: dict[str, Any] = {"split": "eigen", "images": 697, "abs_rel": 0.117, "rmse": 4.739}
+MIN_DEPTH, MAX_DEPTH = 1e-3, 80.0
+
+
+@dataclass(frozen=True)
+class KittiTestItem:
+    folder: str  # "2011_09_26/2011_09_26_drive_0002_sync"
+    frame: int
+    line: int  # line number in the split file
+
+    @property
+    def date(self) -> str:
+        return self.folder.split("/")[0]
+
+    @property
+    def drive(self) -> str:
+        return self.folder.split("/")[-1]
+
+    @property
+    def name(self) -> str:
+        return f"{self.frame:010d}"
+
+
+def read_test_files(path: str | os.PathLike) -> list[KittiTestItem]:
+    """monodepth2 split file (``<date>/<drive> <frame> l`` per line) -> items; FormatError names the line."""
+    path = Path(path)
+    if not path.is_file():
+        raise MissingDataError(f"{path}: split file not found")
+    items = []
+    for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+        if not line.strip():
+            continue
+        parts = line.split()
+        if len(parts) not in (2, 3) or "/" not in parts[0] or not parts[1].isdigit():
+            raise FormatError(f"{path}: line {n}: expected '<date>/<drive> <frame> l', got {line.strip()!r}")
+        if len(parts) == 3 and parts[2] != "l":
+            raise FormatError(f"{path}: line {n}: side {parts[2]!r}: only the left colour camera (l, image_02) is evaluated")
+        items.append(KittiTestItem(parts[0].strip("/"), int(parts[1]), n))
+    if not items:
+        raise FormatError(f"{path}: no test files listed")
+    return items
+
+
+def read_calib_fields(path: str | os.PathLike, fields: dict[str, int]) -> dict[str, np.ndarray]:
+    """``KEY: numbers`` lines of a KITTI calibration file -> {key: float64 [count]} for ``fields``."""
+    path = Path(path)
+    if not path.is_file():
+        raise MissingDataError(f"{path}: calibration file not found")
+    found: dict[str, np.ndarray] = {}
+    for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+        key, sep, value = line.partition(":")
+        key = key.strip()
+        if not sep or key not in fields:
+            continue
+        try:
+            values = np.array([float(v) for v in value.split()], dtype=np.float64)
+        except ValueError:
+            raise CalibrationError(f"{path}: line {n}: field '{key}' is not a list of numbers") from None
+        if values.size != fields[key] or not np.isfinite(values).all():
+            raise CalibrationError(f"{path}: line {n}: field '{key}' needs {fields[key]} finite numbers, got {values.size}")
+        found[key] = values
+    for key in fields:
+        if key not in found:
+            raise CalibrationError(f"{path}: missing field '{key}'")
+    return found
+
+
+def read_velodyne(path: str | os.PathLike) -> np.ndarray:
+    """velodyne_points/data/*.bin -> float32 [N, 4] (x forward, y left, z up, reflectance)."""
+    path = Path(path)
+    if not path.is_file():
+        raise MissingDataError(f"{path}: file not found")
+    raw = np.fromfile(path, dtype=np.float32)
+    if raw.size % 4:
+        raise FormatError(f"{path}: {raw.size} float32 values, not a multiple of 4 (x, y, z, reflectance)")
+    return raw.reshape(-1, 4)
+
+
+def velodyne_depth_map(
+    points: np.ndarray, T_cam0_velo: np.ndarray, R_rect_00: np.ndarray, P_rect_02: np.ndarray, width: int, height: int
+) -> np.ndarray:
+    """Project Velodyne points into image_02 as the standard export does -> float32 [H, W], 0 = none.
+
+    points [N, >=3] (velodyne frame); T_cam0_velo [4, 4] (calib_velo_to_cam R, T);
+    R_rect_00 [3, 3]; P_rect_02 [3, 4]. Points with x < 0 are dropped; the pixel is
+    (round(u) - 1, round(v) - 1) with (u, v) = dehomogenised P_rect_02 R_rect_00 T X;
+    the depth stored is the point's velodyne x; each pixel keeps its smallest depth.
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    pts = pts[pts[:, 0] >= 0]
+    R = np.eye(4)
+    R[:3, :3] = R_rect_00
+    P = np.asarray(P_rect_02, dtype=np.float64) @ R @ np.asarray(T_cam0_velo, dtype=np.float64)
+    hom = np.concatenate([pts[:, :3], np.ones((len(pts), 1))], axis=1)
+    uvw = hom @ P.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = np.round(uvw[:, 0] / uvw[:, 2]) - 1
+        v = np.round(uvw[:, 1] / uvw[:, 2]) - 1
+    ok = np.isfinite(u) & np.isfinite(v) & (u >= 0) & (v >= 0) & (u < width) & (v < height)
+    depth = np.full((height, width), np.inf)
+    np.minimum.at(depth, (v[ok].astype(np.int64), u[ok].astype(np.int64)), pts[ok, 0])
+    depth[~np.isfinite(depth) | (depth < 0)] = 0.0
+    return depth.astype(np.float32)
+
+
+class KittiEigenSplit:
+    """The test images and ground truth of ``split`` ("eigen" or "eigen_benchmark").
+
+    ``raw``: the KITTI raw root (``<date>/<date>_drive_<id>_sync/image_02/data``);
+    ``benchmark``: the depth benchmark's data_depth_annotated root (eigen_benchmark;
+    None: looked for inside the raw drives). Every file is checked when the split
+    opens: a missing one fails naming the file (and the split-file line).
+    """
+
+    def __init__(
+        self,
+        raw: str | os.PathLike,
+        split: str,
+        split_file: str | os.PathLike,
+        benchmark: str | os.PathLike | None = None,
+    ) -> None:
+        if split not in KITTI_SPLITS:
+            raise UserError(f"--split: unknown KITTI split {split!r} (splits: {', '.join(KITTI_SPLITS)})")
+        self.raw, self.split, self.split_file = Path(raw), split, Path(split_file)
+        self.benchmark = Path(benchmark) if benchmark is not None else None
+        if not self.raw.is_dir():
+            raise MissingDataError(f"{self.raw}: KITTI raw folder not found")
+        if self.benchmark is not None and not self.benchmark.is_dir():
+            raise MissingDataError(f"{self.benchmark}: depth benchmark folder not found")
+        self.items = read_test_files(self.split_file)
+        self._calib: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray, tuple[int, int]]] = {}
+        for it in self.items:
+            where = f"{self.split_file}: line {it.line}"
+            if not self.image_path(it).is_file():
+                raise MissingDataError(f"{self.image_path(it)}: image not found ({where})")
+            self.ground_truth_path(it)  # raises naming what it looked for
+
+    @property
+    def standard_size(self) -> int:
+        return int(KITTI_SPLITS[self.split]["images"])
+
+    def image_path(self, it: KittiTestItem) -> Path:
+        base = self.raw / it.folder / "image_02" / "data"
+        png = base / f"{it.name}.png"
+        jpg = base / f"{it.name}.jpg"  # monodepth2 users often convert to jpg
+        return png if png.is_file() or not jpg.is_file() else jpg
+
+    def ground_truth_path(self, it: KittiTestItem) -> Path:
+        where = f"{self.split_file}: line {it.line}"
+        if self.split == "eigen":
+            p = self.raw / it.folder / "velodyne_points" / "data" / f"{it.name}.bin"
+            if not p.is_file():
+                raise MissingDataError(f"{p}: Velodyne scan not found ({where}; the eigen split needs velodyne_points)")
+            return p
+        rel = Path("proj_depth") / "groundtruth" / "image_02" / f"{it.name}.png"
+        candidates = []
+        if self.benchmark is not None:
+            candidates += [self.benchmark / s / it.drive / rel for s in ("train", "val")]
+            candidates += [self.benchmark / it.drive / rel]
+        candidates.append(self.raw / it.folder / rel)
+        for c in candidates:
+            if c.is_file():
+                return c
+        raise MissingDataError(
+            f"{where}: no depth-benchmark ground truth for {it.folder} {it.name} (looked for "
+            f"{', '.join(str(c) for c in candidates)}); give the data_depth_annotated root with --benchmark"
+        )
+
+    def _calibration(self, it: KittiTestItem) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[int, int]]:
+        if it.date not in self._calib:
+            cam = read_calib_fields(self.raw / it.date / "calib_cam_to_cam.txt",
+                                    {"R_rect_00": 9, "P_rect_02": 12, "S_rect_02": 2})  # fmt: skip
+            velo = read_calib_fields(self.raw / it.date / "calib_velo_to_cam.txt", {"R": 9, "T": 3})
+            T = np.eye(4)
+            T[:3, :3], T[:3, 3] = velo["R"].reshape(3, 3), velo["T"]
+            size = (int(cam["S_rect_02"][0]), int(cam["S_rect_02"][1]))
+            self._calib[it.date] = (T, cam["R_rect_00"].reshape(3, 3), cam["P_rect_02"].reshape(3, 4), size)
+        return self._calib[it.date]
+
+    def camera(self, it: KittiTestItem) -> Any:
+        """The rectified image_02 PinholeCamera of the item's date (K = P_rect_02[:, :3], S_rect_02)."""
+        return read_calib_cam_to_cam(self.raw / it.date / "calib_cam_to_cam.txt", "02")
+
+    def ground_truth(self, it: KittiTestItem) -> np.ndarray:
+        """float32 [H, W] depth in metres, 0 = none (Velodyne projection or benchmark map)."""
+        path = self.ground_truth_path(it)
+        if self.split == "eigen":
+            T, R, P, (w, h) = self._calibration(it)
+            return velodyne_depth_map(read_velodyne(path), T, R, P, w, h)
+        return read_depth_png(path)
+
+    def rgb(self, it: KittiTestItem) -> np.ndarray:
+        """uint8 [H, W, 3] RGB of the test image."""
+        p = self.image_path(it)
+        img = cv2.imread(str(p), cv2.IMREAD_COLOR)
+        if img is None:
+            raise FormatError(f"{p}: not a readable image")
+        return np.ascontiguousarray(img[:, :, ::-1])
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+
+def _image_metrics(pred: np.ndarray, gt: np.ndarray, split: str) -> dict[str, float] | None:
+    """monodepth2's per-image protocol; None when the image has no evaluated pixel."""
+    if split == "eigen":
+        mask = (gt > MIN_DEPTH) & (gt < MAX_DEPTH) & eigen_crop_mask(*gt.shape)
+    else:
+        mask = gt > 0
+    if not mask.any():
+        return None
+    p, g = pred[mask].astype(np.float64), gt[mask].astype(np.float64)
+    ratio = float(np.median(g) / np.median(p))
+    p = np.clip(p * ratio, MIN_DEPTH, MAX_DEPTH)
+    # the clamp is done; a cap above every gt value keeps fdn.metrics from masking or clamping again
+    m = distance_metrics(p, g, cap=max(MAX_DEPTH, float(g.max())), min_distance=min(MIN_DEPTH, float(g.min())) / 2)
+    m["scale"] = ratio
+    return m
+
+
+def evaluate_split(
+    split: KittiEigenSplit, predict: Callable[[np.ndarray, KittiTestItem], np.ndarray], max_images: int = 0
+) -> dict[str, Any]:
+    """Evaluate ``predict(rgb uint8 [H, W, 3], item) -> depth [h, w]`` metres (any h, w) on the split.
+
+    The depth is resized to the ground truth's size bilinearly on its inverse (as
+    monodepth2 resizes disparities). Returns {"split", "images", "standard_images",
+    "skipped", "metrics" (means over images), "scale_median", "scale_std", "per_image"}.
+    """
+    items = split.items if not max_images else split.items[:max_images]
+    per_image, skipped = [], 0
+    for it in items:
+        gt = split.ground_truth(it)
+        depth = np.asarray(predict(split.rgb(it), it), dtype=np.float32)
+        if not (np.isfinite(depth).all() and (depth > 0).all()):
+            raise ValueError(f"{split.image_path(it)}: the prediction has non-positive or non-finite depths")
+        disp = cv2.resize(1.0 / depth, (gt.shape[1], gt.shape[0]), interpolation=cv2.INTER_LINEAR)
+        m = _image_metrics(1.0 / disp, gt, split.split)
+        if m is None:
+            skipped += 1
+            continue
+        per_image.append({"image": f"{it.folder} {it.name}", **m})
+    if not per_image:
+        raise UserError(f"{split.split_file}: no image with ground truth to evaluate")
+    scales = np.array([m["scale"] for m in per_image])
+    return {
+        "split": split.split,
+        "ground_truth": KITTI_SPLITS[split.split]["ground_truth"],
+        "images": len(per_image),
+        "standard_images": split.standard_size,
+        "listed": len(split.items),
+        "skipped": skipped,
+        "metrics": {k: float(np.mean([m[k] for m in per_image])) for k in METRIC_NAMES},
+        "scale_median": float(np.median(scales)),
+        "scale_std": float(np.std(scales / np.median(scales))),
+        "per_image": per_image,
+    }
+
+
+_TITLES = ("Abs Rel", "Sq Rel", "RMSE", "RMSE log", "δ<1.25", "δ<1.25²", "δ<1.25³")
+
+
+def report_markdown(results: dict[str, Any], title: str = "This checkpoint") -> str:
+    """The metrics table; the paper's KITTI row appears only beside a result on the eigen split."""
+    split, n, std = results["split"], results["images"], results["standard_images"]
+    lines = ["| Method | Split (ground truth) | Images | " + " | ".join(_TITLES) + " |",
+             "|---|---|---|" + "---|" * len(_TITLES)]  # fmt: skip
+    m = results["metrics"]
+    lines.append(f"| {title} | {split} ({results['ground_truth']}) | {n} | "
+                 + " | ".join(f"{m[k]:.3f}" for k in METRIC_NAMES) + " |")  # fmt: skip
+    notes = [f"Split `{split}`: {n} images evaluated of {results['listed']} listed (standard size {std}); "
+             f"per-image median scaling (median ratio {results['scale_median']:.3f}, std {results['scale_std']:.3f}), "
+             f"depth clamped to [{MIN_DEPTH:g}, {MAX_DEPTH:g}] m, means over images."]  # fmt: skip
+    if split == PAPER_KITTI_EIGEN["split"]:
+        p = PAPER_KITTI_EIGEN
+        lines.append(f"| Paper (FisheyeDistanceNet, pinhole) | eigen (Velodyne) | {p['images']} | "
+                     + " | ".join(f"{p[k]:.3f}" if k in p else "–" for k in METRIC_NAMES) + " |")  # fmt: skip
+        if n != p["images"]:
+            notes.append(f"The paper's row is on all {p['images']} images; this result is on {n}: not the same set.")
+    else:
+        notes.append("The paper reports KITTI only on the eigen split (697 images, Velodyne ground truth); "
+                     "no paper figure is comparable to this split.")  # fmt: skip
+    return "\n".join(lines) + "\n\n" + "\n".join(notes) + "\n"
+
+
+def evaluate_checkpoint(
+    checkpoint: str | os.PathLike,
+    raw: str | os.PathLike,
+    split: str,
+    split_file: str | os.PathLike,
+    benchmark: str | os.PathLike | None = None,
+    device: str = "auto",
+    max_images: int = 0,
+) -> dict[str, Any]:
+    """A depth (or distance) checkpoint on a KITTI test split (image cropped / resized as in training)."""
+    import torch
+
+    from fdn.data import network_camera, preprocess_image, scaled_crop
+    from fdn.evaluate import predict_frame
+    from fdn.train import load_distance_net, resolve_device
+
+    data = KittiEigenSplit(raw, split, split_file, benchmark)
+    net, cfg, _ = load_distance_net(checkpoint, resolve_device(device))
+
+    def predict(rgb: np.ndarray, it: KittiTestItem) -> np.ndarray:
+        cam = data.camera(it)
+        crop = scaled_crop(cfg.data, cam.width, cam.height)
+        image = preprocess_image(rgb, crop, cfg.data.width, cfg.data.height)
+        with torch.no_grad():
+            depth = predict_frame(net, image, network_camera(cam, crop, cfg.data.width, cfg.data.height), cfg, "depth")
+        return depth.numpy()
+
+    results = evaluate_split(data, predict, max_images)
+    results["checkpoint"] = str(checkpoint)
+    return results
+
+
+def main(argv: Sequence[str] | None = None, prog: str = "python -m fdn.kitti_eigen") -> int:
+    parser = argparse.ArgumentParser(prog=prog, description="Evaluate a checkpoint on a KITTI test split "
+                                     "(eigen: Velodyne ground truth; eigen_benchmark: depth-benchmark maps).")  # fmt: skip
+    parser.add_argument("--checkpoint", required=True)
+    parser.add_argument("--raw", required=True, help="KITTI raw root (<date>/<date>_drive_<id>_sync/...)")
+    parser.add_argument("--split", required=True, choices=sorted(KITTI_SPLITS))
+    parser.add_argument("--split-file", required=True, help="monodepth2's splits/<split>/test_files.txt")
+    parser.add_argument("--benchmark", help="eigen_benchmark: the depth benchmark's data_depth_annotated root")
+    parser.add_argument("--out", help="write metrics.json and metrics.md here")
+    parser.add_argument("--device", default="auto")
+    parser.add_argument("--max-images", type=int, default=0, help="only the first N (0 = all)")
+    args = parser.parse_args(list(argv) if argv is not None else None)
+    results = evaluate_checkpoint(args.checkpoint, args.raw, args.split, args.split_file, args.benchmark,
+                                  args.device, args.max_images)  # fmt: skip
+    text = report_markdown(results)
+    print(text)
+    if args.out:
+        out = Path(args.out)
+        write_json(out / "metrics.json", results)
+        atomic_write_text(out / "metrics.md", text)
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    import sys
+
+    sys.exit(main())
