@@ -66,6 +66,7 @@ from fdn.config import Config, DataConfig
 from fdn.errors import UserError
 from fdn.io_kitti import KittiDrive, is_kitti_drive
 from fdn.io_woodscape import SequenceFolder
+from fdn.io_woodscape_release import reject_release
 from fdn.pose import vehicle_displacement
 
 __all__ = [
@@ -262,6 +263,7 @@ def sequences_for_split(cfg: DataConfig, split: str) -> list[Path]:
             raise DataError("data.dataset: no dataset folder (or data.sequences) configured")
         root = Path(cfg.dataset)
         manifest = root / "manifest.json"
+        reject_release(root, "a dataset (manifest.json) or sequence folder")
         if not manifest.is_file():
             # A single sequence folder (or KITTI drive) works as a dataset of one.
             if (root / "calibration.json").is_file() or is_kitti_drive(root):
@@ -446,6 +448,10 @@ class SnippetDataset(Dataset):
         load_pose: bool = True,
     ) -> "SnippetDataset":
         """The snippets of ``split`` (default data.split); jitter on for the training split by default."""
+        if cfg.data.format == "woodscape-release":  # pairs, not sequences (import here: it imports this module)
+            from fdn.data_release import ReleasePairDataset
+
+            return ReleasePairDataset.from_config(cfg, split, augment, load_distance, load_pose)  # type: ignore[return-value]
         split = split or cfg.data.split
         if augment is None:
             augment = split == cfg.data.split

@@ -67,7 +67,8 @@ class ReleasePairDataset(Dataset):
     ``root`` is data.root; ``split`` a split file or "all"; samples of
     ``cfg.cameras`` only when that is set. Pairs with a speed under
     ``cfg.static_speed_kmh`` are dropped (``num_static_dropped``). ``augment``,
-    ``seed``, ``set_epoch`` and ``load_distance`` behave as in SnippetDataset.
+    ``seed``, ``set_epoch``, ``load_distance`` and ``load_pose`` behave as in SnippetDataset
+    (ground truth exists only in a rendered release).
     """
 
     def __init__(
@@ -78,6 +79,7 @@ class ReleasePairDataset(Dataset):
         augment: bool = False,
         seed: int = 0,
         load_distance: bool = True,
+        load_pose: bool = True,
     ) -> None:
         if cfg.snippet_length != 2:
             raise ConfigError(
@@ -93,6 +95,7 @@ class ReleasePairDataset(Dataset):
         self.seed = int(seed)
         self.epoch = 0
         self.load_distance = bool(load_distance) and self.release.has_ground_truth
+        self.load_pose = bool(load_pose) and self.release.has_ground_truth
         self._net_cams: dict[int, Any] = {}  # id(recorded camera) -> network camera
         self._crops: dict[int, Any] = {}
         self.pairs: list[tuple[ReleaseSample, np.ndarray, np.ndarray]] = []  # sample, speeds [2], stamps [2]
@@ -117,7 +120,12 @@ class ReleasePairDataset(Dataset):
 
     @classmethod
     def from_config(
-        cls, cfg: Config, split: str | None = None, augment: bool | None = None, load_distance: bool = True
+        cls,
+        cfg: Config,
+        split: str | None = None,
+        augment: bool | None = None,
+        load_distance: bool = True,
+        load_pose: bool = True,
     ) -> "ReleasePairDataset":
         """The pairs of ``split`` (default data.split) under data.root; jitter on for the training split."""
         if not cfg.data.root:
@@ -126,7 +134,7 @@ class ReleasePairDataset(Dataset):
         if augment is None:
             augment = split == cfg.data.split
         return cls(cfg.data.root, cfg.data, split=split, augment=augment, seed=cfg.train.seed,
-                   load_distance=load_distance)  # fmt: skip
+                   load_distance=load_distance, load_pose=load_pose)  # fmt: skip
 
     # ------------------------------------------------------------------ cameras
     def _network_camera(self, s: ReleaseSample) -> Any:
@@ -191,12 +199,14 @@ class ReleasePairDataset(Dataset):
         gt = self._ground_truth(s, crop) if self.load_distance else None
         sample["distance"] = gt if gt is not None else torch.zeros(2, 1, cfg.height, cfg.width)
         sample["has_distance"] = gt is not None
-        if self.release.has_ground_truth:
+        if self.load_pose:
             T = np.stack([self.release.T_world_camera(s, True), self.release.T_world_camera(s, False)])
             # T_gt[a, b] = T_{a}_{b} = inv(T_world_a) @ T_world_b: camera b -> camera a.
             sample["T_gt"] = torch.as_tensor(np.einsum("aij,bjk->abik", np.linalg.inv(T), T), dtype=torch.float32)
+            sample["T_world_camera"] = torch.as_tensor(T, dtype=torch.float64)
             sample["has_pose"] = True
         else:
             sample["T_gt"] = torch.eye(4).expand(2, 2, 4, 4).clone()
+            sample["T_world_camera"] = torch.eye(4, dtype=torch.float64).expand(2, 4, 4).clone()
             sample["has_pose"] = False
         return sample

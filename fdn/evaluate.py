@@ -107,9 +107,9 @@ def metrics_markdown(results: dict[str, Any], title: str = "This checkpoint") ->
         values = ["–"] * len(METRIC_NAMES) if m is None else [f"{m[k]:.3f}" for k in METRIC_NAMES]
         lines.append(f"| {title} | {cap} m | {entry['images']} | " + " | ".join(values) + " |")
     if results.get("quantity") == "depth":
-        for cap, m in PAPER_KITTI.items():
-            lines.append(f"| Paper (KITTI Eigen) | {cap} m | 697 | "
-                         + " | ".join(f"{m[k]:.3f}" if k in m else "–" for k in METRIC_NAMES) + " |")  # fmt: skip
+        # The paper's KITTI row is the eigen split (697 images, Velodyne): comparable only there (fdn.kitti_eigen).
+        lines.append("\nThe paper's KITTI figures (eigen split, 697 images, Velodyne ground truth) are not comparable "
+                     "with these folders; evaluate that split with `fdn eval --kitti-split eigen` (fdn/kitti_eigen.py).")
     else:
         for cap, m in PAPER_WOODSCAPE.items():
             lines.append(f"| Paper (WoodScape) | {cap} m | 697 | " + " | ".join(f"{m[k]:.3f}" for k in METRIC_NAMES) + " |")
@@ -253,6 +253,11 @@ def evaluate(
 
 
 def main(argv: Sequence[str] | None = None, prog: str = "fdn eval") -> int:
+    argv = list(argv) if argv is not None else sys.argv[1:]
+    if any(a.split("=")[0] == "--kitti-split" for a in argv):  # a KITTI test split as released: fdn/kitti_eigen.py
+        from fdn.kitti_eigen import main as kitti_main  # here: it imports this module
+
+        return kitti_main(argv, prog)
     parser = argparse.ArgumentParser(prog=prog, description="Evaluate a checkpoint against ground-truth distance (or depth, for a depth network).")
     parser.add_argument("--checkpoint", required=True, help="checkpoint written by fdn train (.pt)")
     parser.add_argument("--data", required=True, help="dataset folder with manifest.json, or one sequence folder")
@@ -269,7 +274,10 @@ def main(argv: Sequence[str] | None = None, prog: str = "fdn eval") -> int:
     parser.add_argument("--save-predictions", action="store_true", help="write predictions/*.npy")
     parser.add_argument("--max-frames", type=int, default=0, help="evaluate an evenly spaced subset (0 = all)")
     parser.add_argument("--device", default="auto", help="auto, cpu, cuda")
-    args = parser.parse_args(list(argv) if argv is not None else None)
+    parser.add_argument("--kitti-split", choices=("eigen", "eigen_benchmark"),
+                        help="KITTI test split as released (--data RAW --split-file FILE [--benchmark DIR]); "
+                             "see fdn/kitti_eigen.py")  # fmt: skip
+    args = parser.parse_args(argv)
     check_output_dir(args.out)  # before the evaluation, not after it
     result = evaluate(args.checkpoint, args.data, args.split, args.out, args.caps, args.compare_at,
                       args.median_scaling, args.pictures, args.device, args.save_predictions, args.max_frames,

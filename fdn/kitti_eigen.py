@@ -33,9 +33,9 @@ means over images. The paper's KITTI figures (Abs Rel 0.117, RMSE 4.739) were
 measured on ``eigen`` (697 images, Velodyne): reports put them beside that split
 only, and name the split and its size.
 
-    python -m fdn.kitti_eigen --checkpoint CKPT --raw KITTI_RAW --split eigen \
+    fdn eval --checkpoint CKPT --kitti-split eigen --data KITTI_RAW \
         --split-file monodepth2/splits/eigen/test_files.txt [--out DIR]
-    ... --split eigen_benchmark --split-file .../eigen_benchmark/test_files.txt \
+    fdn eval ... --kitti-split eigen_benchmark --split-file .../eigen_benchmark/test_files.txt \
         --benchmark data_depth_annotated
 """
 
@@ -49,10 +49,14 @@ from typing import Any, Callable, Sequence
 
 import cv2
 import numpy as np
+import torch
 
 from fdn.atomic import atomic_write_text, write_json
 from fdn.camera import CalibrationError
+from fdn.checkpoint import load_distance_net, resolve_device
+from fdn.data import network_camera, preprocess_image, scaled_crop
 from fdn.errors import UserError
+from fdn.evaluate import predict_frame
 from fdn.io_kitti import read_calib_cam_to_cam, read_depth_png
 from fdn.io_woodscape import FormatError, MissingDataError
 from fdn.metrics import METRIC_NAMES, distance_metrics, eigen_crop_mask
@@ -374,12 +378,6 @@ def evaluate_checkpoint(
     max_images: int = 0,
 ) -> dict[str, Any]:
     """A depth (or distance) checkpoint on a KITTI test split (image cropped / resized as in training)."""
-    import torch
-
-    from fdn.data import network_camera, preprocess_image, scaled_crop
-    from fdn.evaluate import predict_frame
-    from fdn.train import load_distance_net, resolve_device
-
     data = KittiEigenSplit(raw, split, split_file, benchmark)
     net, cfg, _ = load_distance_net(checkpoint, resolve_device(device))
 
@@ -400,8 +398,9 @@ def main(argv: Sequence[str] | None = None, prog: str = "python -m fdn.kitti_eig
     parser = argparse.ArgumentParser(prog=prog, description="Evaluate a checkpoint on a KITTI test split "
                                      "(eigen: Velodyne ground truth; eigen_benchmark: depth-benchmark maps).")  # fmt: skip
     parser.add_argument("--checkpoint", required=True)
-    parser.add_argument("--raw", required=True, help="KITTI raw root (<date>/<date>_drive_<id>_sync/...)")
-    parser.add_argument("--split", required=True, choices=sorted(KITTI_SPLITS))
+    parser.add_argument("--raw", "--data", dest="raw", required=True,
+                        help="KITTI raw root (<date>/<date>_drive_<id>_sync/...)")
+    parser.add_argument("--split", "--kitti-split", dest="split", required=True, choices=sorted(KITTI_SPLITS))
     parser.add_argument("--split-file", required=True, help="monodepth2's splits/<split>/test_files.txt")
     parser.add_argument("--benchmark", help="eigen_benchmark: the depth benchmark's data_depth_annotated root")
     parser.add_argument("--out", help="write metrics.json and metrics.md here")

@@ -387,7 +387,9 @@ def test_evaluation_compares_depth_with_median_scaling_and_eigen_crop(drive, tmp
     for key in METRIC_NAMES:
         assert result["metrics"]["80"][key] == pytest.approx(np.mean([m[key] for m in per_image]), rel=1e-5)
     md = (out / "metrics.md").read_text()
-    assert "Paper (KITTI Eigen)" in md and "0.117" in md and "Eigen crop" in md and "median scaling" in md
+    # proj_depth of raw drives is not the paper's split: no paper row beside it (fdn/kitti_eigen.py has that)
+    assert "Paper (KITTI" not in md and "0.117" not in md and "not comparable" in md
+    assert "Eigen crop" in md and "median scaling" in md
 
 
 def test_trainer_warps_a_depth_network_with_distance(drive, tmp_path, monkeypatch):

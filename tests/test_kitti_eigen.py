@@ -196,15 +196,17 @@ def test_bad_split_files_and_missing_files_name_them(kitti, tmp_path) -> None:
 
 def test_checkpoint_evaluation_end_to_end(kitti, tmp_path) -> None:
     from fdn.config import load_config
-    from fdn.kitti_eigen import evaluate_checkpoint, main
-    from fdn.train import build_networks, save_model_checkpoint
+    from fdn.evaluate import main
+    from fdn.kitti_eigen import evaluate_checkpoint
+    from fdn.checkpoint import build_networks, save_model_checkpoint
 
     cfg = load_config("kitti", ["data.width=64", "data.height=32", "train.device=cpu"])
     net, _ = build_networks(cfg)
     save_model_checkpoint(tmp_path / "ckpt.pt", cfg, net)
     res = evaluate_checkpoint(tmp_path / "ckpt.pt", kitti["raw"], "eigen", kitti["split"], device="cpu")
     assert res["images"] == 3 and all(np.isfinite(v) for v in res["metrics"].values())
-    assert main(["--checkpoint", str(tmp_path / "ckpt.pt"), "--raw", str(kitti["raw"]), "--split", "eigen_benchmark",
+    # through `fdn eval --kitti-split`
+    assert main(["--checkpoint", str(tmp_path / "ckpt.pt"), "--data", str(kitti["raw"]), "--kitti-split", "eigen_benchmark",
                  "--split-file", str(kitti["split"]), "--benchmark", str(kitti["bench"]), "--device", "cpu",
                  "--out", str(tmp_path / "out")]) == 0  # fmt: skip
     assert "eigen_benchmark" in (tmp_path / "out" / "metrics.md").read_text()

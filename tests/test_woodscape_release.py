@@ -178,7 +178,10 @@ def test_batches_mix_cameras_and_train_on_pairs(release: Path, tmp_path: Path) -
     batch = collate_snippets([ds[i] for i in two])
     assert isinstance(batch["camera"], list) and [c.name for c in batch["camera"]] == ["FV", "RV"]
     assert batch["camera_name"] == ["FV", "RV"]
-    trainer = Trainer(cfg, tmp_path / "run", dataset=ds)
+    # `fdn train --config woodscape data.root=ROOT` reads the release through the same hook
+    trainer = Trainer(cfg, tmp_path / "run")
+    assert isinstance(trainer.dataset, ReleasePairDataset) and len(trainer.dataset) == 8
+    assert not trainer.dataset.load_distance and not trainer.dataset.load_pose  # self-supervised: no ground truth
     record = trainer.train_step(batch)
     # the paper's objective as far as a pair allows: forward, backward, CSDCL, smoothness
     for key in ("photometric_forward", "photometric_backward", "distance_consistency", "smoothness"):
