@@ -249,6 +249,7 @@ class WoodScapeRelease:
             raise MissingDataError(f"{split_file or self.root / 'rgb_images'}: no samples of {which}")
         self._check_files()
         self._cameras: dict[str, FisheyeCamera] = {}  # calibration JSON text -> camera
+        self._by_sample: dict[str, FisheyeCamera] = {}  # sample id -> camera (each file read once)
 
     # ------------------------------------------------------------------ listing
     def _scan(self) -> list[ReleaseSample]:
@@ -287,6 +288,8 @@ class WoodScapeRelease:
     # ------------------------------------------------------------------ data
     def camera(self, s: ReleaseSample) -> FisheyeCamera:
         """The sample's own calibration (shared object for identical calibration files)."""
+        if s.id in self._by_sample:
+            return self._by_sample[s.id]
         path = self.calibration_path(s)
         try:
             text = path.read_text(encoding="utf-8")
@@ -298,6 +301,7 @@ class WoodScapeRelease:
             self._cameras[text] = cam
         if cam.name and cam.name != s.camera:
             raise FormatError(f"{path}: field 'name' is {cam.name!r} but the file is of camera {s.camera}")
+        self._by_sample[s.id] = cam
         return cam
 
     def vehicle(self, s: ReleaseSample) -> tuple[dict[str, float], dict[str, float]]:

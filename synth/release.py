@@ -42,7 +42,7 @@ from scipy.spatial.transform import Rotation
 
 from fdn.atomic import atomic_write_bytes
 from fdn.camera import FisheyeCamera
-from fdn.io_woodscape_release import CAMERAS, ReleaseSample, write_split_file
+from fdn.io_woodscape_release import CAMERAS, ReleaseSample, sample_paths, write_split_file
 from fdn.paths import default_calibration
 from synth.dataset import load_config
 from synth.io import write_json, write_npy
@@ -143,6 +143,10 @@ def render_release_dataset(
             raise SequenceError(f"--camera-calib {name}: calibration file {path} does not exist")
     if out.exists() and not out.is_dir():
         raise SequenceError(f"output path {out} exists and is not a folder")
+    old_manifest = out / "synthetic" / "manifest.json"
+    if (out / "rgb_images").is_dir() and not old_manifest.is_file():
+        raise SequenceError(f"output folder {out} holds a release that fdn synth did not write (no "
+                            "synthetic/manifest.json); choose another folder")  # fmt: skip
     rig_dir = out / "synthetic" / "rig"
     front_path = Path(given.get("FV") or cfg["calib"] or default_calibration())
     rig = synthetic_rig(FisheyeCamera.from_woodscape(front_path), names)
@@ -187,8 +191,17 @@ def render_release_dataset(
     for k, e in zip(order, numbers):
         entries[int(k)]["frame"] = f"{int(e):0{width}d}"
 
-    # 3. the release files, and the ground truth beside them
+    # 3. the release files, and the ground truth beside them; samples of an earlier run
+    # with other options (other numbering) are removed, so "all" lists only this run's
     gt = out / "synthetic" / "ground_truth"
+    if old_manifest.is_file():
+        keep = {e["frame"] + "_" + e["camera"] for e in entries}
+        for old in json.loads(old_manifest.read_text()).get("samples", []):
+            if old.get("id") and old["id"] not in keep:
+                for p in (*sample_paths(out, ReleaseSample(*old["id"].split("_"))).values(),
+                          gt / "distance" / "rgb_images" / f"{old['id']}.npy",
+                          gt / "distance" / "previous_images" / f"{old['id']}.npy", gt / "poses" / f"{old['id']}.json"):
+                    p.unlink(missing_ok=True)  # fmt: skip
     pose_tables: dict[str, dict[int, dict]] = {}
     for e in entries:
         s = ReleaseSample(e["frame"], e["camera"])

@@ -262,5 +262,14 @@ def test_cli_writes_the_release_layout(tmp_path: Path) -> None:
                  "--no-progress"]) == 0  # fmt: skip
     ws = WoodScapeRelease(out, out / "train.txt")
     assert [s.camera for s in ws.samples] == ["FV"]
+    # a re-run with another camera set replaces the samples (nothing stale stays in rgb_images/)
+    assert main(["dataset", "--config", str(cfg), "--out", str(out), "--layout", "woodscape-release",
+                 "--cameras", "RV", "--no-progress"]) == 0  # fmt: skip
+    assert [s.camera for s in WoodScapeRelease(out).samples] == ["RV"]
+    # a folder holding a release that synth did not write is never written into
+    foreign = tmp_path / "real"
+    (foreign / "rgb_images").mkdir(parents=True)
+    assert main(["dataset", "--config", str(cfg), "--out", str(foreign), "--layout", "woodscape-release",
+                 "--no-progress"]) == 2  # fmt: skip
     assert main(["dataset", "--config", str(cfg), "--out", str(out), "--layout", "woodscape-release",
                  "--cameras", "FV,XX", "--no-progress"]) == 2  # fmt: skip
