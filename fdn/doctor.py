@@ -206,6 +206,10 @@ class _Checker:
             self.error(f"{where_b}: field 'timestamp' {b['timestamp']:.0f} us goes backwards from {where_a}'s "
                        f"{a['timestamp']:.0f} us")  # fmt: skip
             return
+        if dt < 1e-3:
+            self.error(f"{where_b}: field 'timestamp': {dt * 1e6:g} us after {where_a}: timestamps must be "
+                       "microseconds (these look like seconds or milliseconds)")  # fmt: skip
+            return
         dx = 0.5 * (a["ego_speed"] + b["ego_speed"]) / 3.6 * dt
         limit = self.max_interval_s if typical_s is None else min(self.max_interval_s, self.max_gap * typical_s)
         if dt > limit:

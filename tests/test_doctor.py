@@ -123,6 +123,12 @@ def test_sequence_time_going_backwards_and_speed_units(rendered, tmp_path) -> No
     lines = _lines(diagnose(seq))
     assert any("000002.json: field 'timestamp' 0 us goes backwards" in s for s in lines), lines
     assert any("000001.json: field 'ego_speed': implausible speed" in s for s in lines), lines
+    seq2 = tmp_path / "seconds"
+    shutil.copytree(rendered["sequence"], seq2)
+    for k in range(3):  # timestamps written in seconds
+        _edit(seq2 / "vehicle_data" / f"{k:06d}.json", timestamp=0.1 * k)
+    lines = _lines(diagnose(seq2))
+    assert any("000001.json: field 'timestamp'" in s and "must be microseconds" in s for s in lines), lines
     ds = _copy(rendered["dataset"], tmp_path)
     shutil.rmtree(ds / "train" / "city_0001_MVL")
     lines = _lines(diagnose(ds))
