@@ -47,18 +47,9 @@ from fdn.data import (
 )
 from fdn.io_woodscape_release import ReleaseSample, WoodScapeRelease
 
-__all__ = ["RELEASE_FORMAT", "ReleasePairDataset", "release_split"]
+__all__ = ["RELEASE_FORMAT", "ReleasePairDataset"]
 
 RELEASE_FORMAT = "woodscape-release"
-
-
-def release_split(cfg: DataConfig, split: str | None) -> str:
-    """The split file / "all" that a split name of the configuration means.
-
-    ``data.split`` (training) and ``data.val_split`` hold a split file path (OmniDet's
-    omnidet/data/train.txt), a name looked up as ROOT/<name>[.txt], or "all".
-    """
-    return cfg.split if split is None else split
 
 
 class ReleasePairDataset(Dataset):
@@ -130,7 +121,8 @@ class ReleasePairDataset(Dataset):
         """The pairs of ``split`` (default data.split) under data.root; jitter on for the training split."""
         if not cfg.data.root:
             raise ConfigError("data.root: no WoodScape release folder configured (data.format = woodscape-release)")
-        split = release_split(cfg.data, split)
+        # data.split / data.val_split: a split file, a name looked up as ROOT/<name>[.txt], or "all"
+        split = cfg.data.split if split is None else split
         if augment is None:
             augment = split == cfg.data.split
         return cls(cfg.data.root, cfg.data, split=split, augment=augment, seed=cfg.train.seed,

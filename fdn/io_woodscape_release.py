@@ -181,14 +181,7 @@ def _number(data: dict, key: str, path: Path) -> float:
         raise FormatError(f"{path}: missing field '{key}'")
     value = data[key]
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        # Some exports write numbers as strings; accept those that parse.
-        if isinstance(value, str):
-            try:
-                value = float(value)
-            except ValueError:
-                raise FormatError(f"{path}: field '{key}' must be a number, got {data[key]!r}") from None
-        else:
-            raise FormatError(f"{path}: field '{key}' must be a number, got {value!r}")
+        raise FormatError(f"{path}: field '{key}' must be a number, got {value!r}")
     if not np.isfinite(value):
         raise FormatError(f"{path}: field '{key}' must be finite, got {value!r}")
     return float(value)

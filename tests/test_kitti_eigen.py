@@ -72,7 +72,7 @@ def _write_calib(day: Path) -> None:
     day.mkdir(parents=True, exist_ok=True)
     (day / "calib_cam_to_cam.txt").write_text(
         "calib_time: 09-Jan-2012 13:57:47\ncorner_dist: 9.950000e-02\n"
-        f"R_rect_00: {fmt(R_RECT_00)}\nP_rect_00: {fmt(P_RECT_02 * [[1, 1, 1, 0]] * 1)}\n"
+        f"R_rect_00: {fmt(R_RECT_00)}\nP_rect_00: {fmt(np.hstack([P_RECT_02[:, :3], np.zeros((3, 1))]))}\n"
         f"S_rect_02: {W:.6e} {H:.6e}\nR_rect_02: {fmt(np.eye(3))}\nP_rect_02: {fmt(P_RECT_02)}\n"
     )
     (day / "calib_velo_to_cam.txt").write_text(
