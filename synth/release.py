@@ -44,6 +44,8 @@ from fdn.atomic import atomic_write_bytes
 from fdn.camera import FisheyeCamera
 from fdn.io_woodscape_release import CAMERAS, ReleaseSample, sample_paths, write_split_file
 from fdn.paths import default_calibration
+from fdn.schema import ConfigError
+from synth import scene as scene_module
 from synth.dataset import load_config
 from synth.io import write_json, write_npy
 from synth.sequence import SequenceError, render_sequence
@@ -128,8 +130,6 @@ def render_release_dataset(
     the others to :func:`synthetic_rig`). Every scene needs frames >= 2 (one pair per
     consecutive frames). albedo_samples: as render_sequence's (albedo shading only).
     """
-    from synth import scene as scene_module
-
     config_path, out = Path(config_path), Path(out_dir)
     cfg = load_config(config_path)
     names = _parse_cameras(cameras)
@@ -168,7 +168,7 @@ def render_release_dataset(
             for seed in seeds:
                 try:
                     world = scene_module.build_world(preset, seed, duration_s=duration_s)
-                except scene_module.PresetError as e:
+                except ConfigError as e:
                     raise SequenceError(f"{config_path}: field 'splits.{split}.{preset}': {e}") from None
                 for name in names:
                     rel = f"{split}/{Path(preset).stem}_{seed:04d}_{name}"

@@ -266,6 +266,10 @@ def test_cli_writes_the_release_layout(tmp_path: Path) -> None:
     assert main(["dataset", "--config", str(cfg), "--out", str(out), "--layout", "woodscape-release",
                  "--cameras", "RV", "--no-progress"]) == 0  # fmt: skip
     assert [s.camera for s in WoodScapeRelease(out).samples] == ["RV"]
+    bad = tmp_path / "bad.toml"
+    bad.write_text('frames = 2\nsize = "32x24"\nshading = "albedo"\n[splits.train]\nnowhere = [1]\n')
+    assert main(["dataset", "--config", str(bad), "--out", str(tmp_path / "x"), "--layout", "woodscape-release",
+                 "--no-progress"]) == 2  # fmt: skip
     # a folder holding a release that synth did not write is never written into
     foreign = tmp_path / "real"
     (foreign / "rgb_images").mkdir(parents=True)
