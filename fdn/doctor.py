@@ -12,7 +12,9 @@ root of date folders) and reads, without decoding any image:
   |t_b - t_a| implausible for the frame interval (the signature of unrelated
   images taken as consecutive frames);
 * every image header: it opens, and its size is its calibration's;
-* how many samples training would drop as static (< ``--static-kmh``, paper: 2 km/h).
+* how many training samples would be dropped as static (a frame under ``--static-kmh``,
+  paper: 2 km/h): pairs of a release, N-frame snippets (``--snippet-length``, paper: 3)
+  of a sequence.
 
 It prints a short table and one line per problem naming the file and the field,
 and exits with status 1 when there is an error (0 with warnings only).
@@ -73,8 +75,8 @@ class Report:
     columns: list[str] = field(default_factory=list)
     rows: list[list[str]] = field(default_factory=list)
     problems: list[Problem] = field(default_factory=list)
-    samples: int = 0  # training samples (pairs / frames) examined
-    static: int = 0  # of those, slower than the static threshold
+    samples: int = 0  # training samples: pairs of a release, N-frame snippets of sequences
+    static: int = 0  # of those, dropped as static (a frame under the threshold)
     notes: list[str] = field(default_factory=list)
 
     @property
@@ -110,8 +112,10 @@ def detect_layout(path: str | os.PathLike) -> str:
 
 
 class _Checker:
-    def __init__(self, report: Report, static_kmh: float, max_speed_kmh: float, max_gap: float, max_interval_s: float):
+    def __init__(self, report: Report, static_kmh: float, max_speed_kmh: float, max_gap: float, max_interval_s: float,
+                 snippet_length: int = 3):  # fmt: skip
         self.report = report
+        self.snippet_length = snippet_length
         self.static_kmh = static_kmh
         self.max_speed_kmh = max_speed_kmh
         self.max_gap = max_gap
@@ -221,6 +225,15 @@ class _Checker:
             self.warning(f"{where_b}: field 'ego_speed' changes by {accel:.1f} m/s^2 from {where_a} (> 1.5 g)")
 
 
+def _snippets(static: Sequence[bool], n: int) -> tuple[int, int]:
+    """(N-frame snippets of a sequence, those with a static frame): what SnippetDataset keeps and drops."""
+    flags = np.asarray(static, dtype=np.int64)
+    if len(flags) < n:
+        return 0, 0
+    per_window = np.convolve(flags, np.ones(n, dtype=np.int64), mode="valid")
+    return int(per_window.size), int((per_window > 0).sum())
+
+
 def _camera_cells(cam: Any) -> list[str]:
     if cam is None:
         return ["?", "?", "?", "?"]
@@ -315,24 +328,26 @@ def _sequence(ck: _Checker, path: Path, label: str) -> None:
     if not images:
         ck.error(f"{rgb_dir}: no images")
     records: list[tuple[str, dict]] = []
-    static = 0
+    static_flags = []
     for p in images:
         ck.image(p, (cam.width, cam.height) if cam is not None else None, calib)
         vpath = path / "vehicle_data" / f"{p.stem}.json"
         v = ck.vehicle(vpath)
         if v is not None:
             records.append((str(vpath), v))
-            static += v["ego_speed"] < ck.static_kmh
+        static_flags.append(v is not None and v["ego_speed"] < ck.static_kmh)
     dts = [(b["timestamp"] - a["timestamp"]) * 1e-6 for (_, a), (_, b) in zip(records, records[1:])]
     positive = [d for d in dts if d > 0]
     typical = float(np.median(positive)) if positive else None
     for (wa, a), (wb, b) in zip(records, records[1:]):
         ck.interval(a, b, wa, wb, typical)
-    rep.samples += len(images)
-    rep.static += static
-    rep.columns = ["sequence", "frames", *_CAMERA_COLUMNS, "frame interval ms", "static frames"]
-    rep.rows.append([label, str(len(images)), *_camera_cells(cam),
-                     f"{typical * 1e3:.1f}" if typical else "?", str(static)])  # fmt: skip
+    n, dropped = _snippets(static_flags, ck.snippet_length)
+    rep.samples += n
+    rep.static += dropped
+    rep.columns = ["sequence", "frames", *_CAMERA_COLUMNS, "frame interval ms", "static frames",
+                   f"snippets (N={ck.snippet_length})", "static snippets"]  # fmt: skip
+    rep.rows.append([label, str(len(images)), *_camera_cells(cam), f"{typical * 1e3:.1f}" if typical else "?",
+                     str(sum(static_flags)), str(n), str(dropped)])  # fmt: skip
 
 
 def _dataset(ck: _Checker, root: Path) -> None:
@@ -381,7 +396,7 @@ def _kitti_drive(ck: _Checker, drive: Path) -> None:
         ck.error(f"{drive}: no image_02/timestamps.txt or oxts/timestamps.txt (field 'timestamp')")
     elif len(stamps) < len(images):
         ck.error(f"{stamp_file}: {len(stamps)} lines for {len(images)} images")
-    records, static = [], 0
+    records, static_flags = [], []
     vf = OXTS_FIELDS.index("vf")
     for k, p in enumerate(images):
         ck.image(p, (cam.width, cam.height) if cam is not None else None, calib or "calib_cam_to_cam.txt")
@@ -395,7 +410,7 @@ def _kitti_drive(ck: _Checker, drive: Path) -> None:
         # vf is signed (reversing): the paper's speed is its magnitude
         if not ck.speed(abs(kmh), f"{oxts}: field 'vf'"):
             continue
-        static += abs(kmh) < ck.static_kmh
+        static_flags.append(abs(kmh) < ck.static_kmh)
         if stamps is not None and int(p.stem) < len(stamps):
             records.append((f"{stamp_file}: line {int(p.stem) + 1}", {"timestamp": stamps[int(p.stem)], "ego_speed": abs(kmh)}))
     dts = [(b["timestamp"] - a["timestamp"]) * 1e-6 for (_, a), (_, b) in zip(records, records[1:])]
@@ -403,11 +418,13 @@ def _kitti_drive(ck: _Checker, drive: Path) -> None:
     typical = float(np.median(positive)) if positive else None
     for (wa, a), (wb, b) in zip(records, records[1:]):
         ck.interval(a, b, wa, wb, typical)
-    rep.samples += len(images)
-    rep.static += static
-    rep.columns = ["drive", "frames", *_CAMERA_COLUMNS, "frame interval ms", "static frames"]
+    n, dropped = _snippets(static_flags, ck.snippet_length)
+    rep.samples += n
+    rep.static += dropped
+    rep.columns = ["drive", "frames", *_CAMERA_COLUMNS, "frame interval ms", "static frames",
+                   f"snippets (N={ck.snippet_length})", "static snippets"]  # fmt: skip
     rep.rows.append([drive.name, str(len(images)), *_camera_cells(cam), f"{typical * 1e3:.1f}" if typical else "?",
-                     str(static)])  # fmt: skip
+                     str(sum(static_flags)), str(n), str(dropped)])  # fmt: skip
 
 
 def diagnose(
@@ -417,12 +434,15 @@ def diagnose(
     max_gap: float = 3.0,
     max_interval_s: float = 1.0,
     split: str | os.PathLike | None = None,
+    snippet_length: int = 3,
 ) -> Report:
     """Check a data folder (see the module docstring); the Report lists the problems."""
     root = Path(data)
     layout = detect_layout(root)
     report = Report(layout, root)
-    ck = _Checker(report, static_kmh, max_speed_kmh, max_gap, max_interval_s)
+    if snippet_length < 2:
+        raise UserError(f"--snippet-length must be >= 2, got {snippet_length}")
+    ck = _Checker(report, static_kmh, max_speed_kmh, max_gap, max_interval_s, snippet_length)
     if split is not None and layout != "woodscape-release":
         raise UserError(f"--split: only a WoodScape release has split files, {root} is {LAYOUTS[layout]}")
     if layout == "woodscape-release":
@@ -455,7 +475,7 @@ def format_report(report: Report, max_problems: int = 200) -> str:
             if k == 0:
                 lines.append("  " + "  ".join("-" * w for w in widths))
     lines += report.notes
-    lines.append(f"{report.samples} samples, {report.static} would be dropped as static; "
+    lines.append(f"{report.samples} training samples, {report.static} would be dropped as static; "
                  f"{len(report.errors)} errors, {len(report.warnings)} warnings")  # fmt: skip
     for p in report.problems[:max_problems]:
         lines.append(p.line())
@@ -473,9 +493,10 @@ def main(argv: Sequence[str] | None = None, prog: str = "fdn doctor") -> int:
     parser.add_argument("--max-gap", type=float, default=3.0,
                         help="a frame interval over this many times the typical one is an error")
     parser.add_argument("--max-interval-s", type=float, default=1.0, help="a frame interval over this is an error")
+    parser.add_argument("--snippet-length", type=int, default=3, help="N of the training snippets of sequences (paper: 3)")
     parser.add_argument("--max-problems", type=int, default=200, help="problem lines printed")
     args = parser.parse_args(list(argv) if argv is not None else None)
     report = diagnose(args.data, static_kmh=args.static_kmh, max_speed_kmh=args.max_speed_kmh, max_gap=args.max_gap,
-                      max_interval_s=args.max_interval_s, split=args.split)  # fmt: skip
+                      max_interval_s=args.max_interval_s, split=args.split, snippet_length=args.snippet_length)  # fmt: skip
     print(format_report(report, args.max_problems))
     return 1 if report.errors else 0

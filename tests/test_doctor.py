@@ -130,6 +130,15 @@ def test_sequence_time_going_backwards_and_speed_units(rendered, tmp_path) -> No
     lines = _lines(diagnose(seq2))
     assert any("000001.json: field 'timestamp'" in s and "must be microseconds" in s for s in lines), lines
     ds = _copy(rendered["dataset"], tmp_path)
+    # the static count is what training drops: checked against SnippetDataset itself
+    _edit(ds / "train" / "city_0001_MVL" / "vehicle_data" / "000001.json", ego_speed=1.5)
+    rep = diagnose(ds)
+    from fdn.config import DataConfig
+    from fdn.data import SnippetDataset
+
+    snippets = SnippetDataset([ds / "train" / "city_0001_FV", ds / "train" / "city_0001_MVL"],
+                              DataConfig(crop=[], width=32, height=32, snippet_length=3))  # fmt: skip
+    assert (rep.samples, rep.static) == (len(snippets) + snippets.num_static_dropped, snippets.num_static_dropped) == (2, 1)
     shutil.rmtree(ds / "train" / "city_0001_MVL")
     lines = _lines(diagnose(ds))
     assert any("manifest.json: field 'splits.train'" in s and "city_0001_MVL" in s for s in lines), lines
