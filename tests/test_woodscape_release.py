@@ -277,3 +277,19 @@ def test_cli_writes_the_release_layout(tmp_path: Path) -> None:
                  "--no-progress"]) == 2  # fmt: skip
     assert main(["dataset", "--config", str(cfg), "--out", str(out), "--layout", "woodscape-release",
                  "--cameras", "FV,XX", "--no-progress"]) == 2  # fmt: skip
+
+
+def test_stand_in_rig_looks_where_its_names_say(front_camera) -> None:
+    from synth.release import synthetic_rig
+
+    rig = synthetic_rig(front_camera)
+    assert rig["FV"] is front_camera
+    want = {"FV": (1, 0), "MVL": (0, 1), "MVR": (0, -1), "RV": (-1, 0)}  # ISO 8855: x forward, y left
+    for name, cam in rig.items():
+        axis = cam.T_vehicle_camera[:3, 2]  # optical axis in the vehicle frame
+        horizontal = axis[:2] / np.linalg.norm(axis[:2])
+        np.testing.assert_allclose(horizontal, want[name], atol=0.02)
+        assert axis[2] < -0.3  # pitched down like the front camera (about 23 degrees)
+        assert cam.name == name and (cam.width, cam.height) == (1280, 966)
+    # four different intrinsics: mixing them up is visible
+    assert len({(c.k1, c.cx_offset, c.cy_offset) for c in rig.values()}) == 4
