@@ -55,6 +55,7 @@ from fdn.checkpoint import check_output_dir, load_distance_net, resolve_device
 from fdn.config import Config
 from fdn.data import FrameDataset, resample_nearest, sequences_for_split
 from fdn.errors import UserError
+from fdn.io_woodscape_release import is_woodscape_release
 from fdn.metrics import METRIC_NAMES, MetricAccumulator, eigen_crop_mask
 
 __all__ = ["PAPER_WOODSCAPE", "PAPER_KITTI", "evaluate", "predict_frame", "metrics_markdown", "main"]
@@ -279,9 +280,15 @@ def main(argv: Sequence[str] | None = None, prog: str = "fdn eval") -> int:
                              "see fdn/kitti_eigen.py")  # fmt: skip
     args = parser.parse_args(argv)
     check_output_dir(args.out)  # before the evaluation, not after it
-    result = evaluate(args.checkpoint, args.data, args.split, args.out, args.caps, args.compare_at,
-                      args.median_scaling, args.pictures, args.device, args.save_predictions, args.max_frames,
-                      args.eigen_crop)  # fmt: skip
+    if is_woodscape_release(args.data):  # a rendered WoodScape release (pairs): fdn/eval_release.py
+        from fdn.eval_release import evaluate_release  # here: it imports this module
+
+        result = evaluate_release(args.checkpoint, args.data, args.split, args.out, args.caps, args.device,
+                                  args.max_frames)  # fmt: skip
+    else:
+        result = evaluate(args.checkpoint, args.data, args.split, args.out, args.caps, args.compare_at,
+                          args.median_scaling, args.pictures, args.device, args.save_predictions, args.max_frames,
+                          args.eigen_crop)  # fmt: skip
     print(metrics_markdown(result))
     print(f"{prog}: wrote {Path(args.out) / 'metrics.json'}")
     return 0

@@ -293,3 +293,28 @@ def test_stand_in_rig_looks_where_its_names_say(front_camera) -> None:
         assert cam.name == name and (cam.width, cam.height) == (1280, 966)
     # four different intrinsics: mixing them up is visible
     assert len({(c.k1, c.cx_offset, c.cy_offset) for c in rig.values()}) == 4
+
+
+@pytest.mark.slow
+def test_eval_on_a_rendered_release(release: Path, tmp_path: Path, monkeypatch) -> None:
+    import fdn.eval_release as er
+    from fdn.checkpoint import build_networks, save_model_checkpoint
+    from fdn.evaluate import main as eval_main
+
+    cfg = load_config("woodscape", ["data.crop=[]", "data.width=128", "data.height=96", "model.deformable=false"])
+    save_model_checkpoint(tmp_path / "ckpt.pt", cfg, build_networks(cfg)[0])
+    # a constant prediction: the metrics follow by hand from the rendered distance files
+    monkeypatch.setattr(er, "predict_frame", lambda net, image, camera, cfg, quantity: torch.full(image.shape[1:], 7.0))
+    assert eval_main(["--checkpoint", str(tmp_path / "ckpt.pt"), "--data", str(release), "--split", "val",
+                      "--out", str(tmp_path / "eval")]) == 0  # fmt: skip
+    result = json.loads((tmp_path / "eval" / "metrics.json").read_text())
+    ids = [line[:-4] for line in (release / "val.txt").read_text().split()]
+    rel = []
+    for i in ids:
+        g = np.load(release / "synthetic" / "ground_truth" / "distance" / "rgb_images" / f"{i}.npy").astype(np.float64)
+        g = g[(g > 1e-3) & (g <= 40.0)]
+        rel.append(np.mean(np.abs(g - 7.0) / g))
+    assert result["frames"] == len(ids) == 8 and result["split"] == "val"
+    assert result["metrics"]["40"]["abs_rel"] == pytest.approx(np.mean(rel), rel=1e-6)
+    assert sorted(result["per_camera"]) == sorted(CAMERAS)
+    assert "Paper (WoodScape)" in (tmp_path / "eval" / "metrics.md").read_text()
