@@ -81,6 +81,7 @@ class ReleasePairDataset(Dataset):
             raise ConfigError(f"data.frame_stride = {cfg.frame_stride}: a WoodScape release pair has no stride; set 1")
         self.cfg = cfg
         self.release = WoodScapeRelease(root, split, cameras=tuple(cfg.cameras))
+        self.release.validate()  # calibrations, image sizes, vehicle data: before any work starts
         self.root = self.release.root
         self.augment = bool(augment and cfg.color_augmentation)
         self.seed = int(seed)

@@ -16,7 +16,11 @@ root of date folders) and reads, without decoding any image:
   paper: 2 km/h): pairs of a release, N-frame snippets (``--snippet-length``, paper: 3)
   of a sequence.
 
-It prints a short table and one line per problem naming the file and the field,
+Unlike the readers, which stop at their first problem, it reports every problem
+it finds; on a sequence folder or KITTI drive where it found none it then runs the
+reader's own ``validate()`` (what training runs first), which also checks the sizes
+of distance maps and masks. It prints a short table and one line per problem naming
+the file and the field,
 and exits with status 1 when there is an error (0 with warnings only).
 """
 
@@ -36,8 +40,8 @@ import numpy as np
 from fdn.camera import CalibrationError, FisheyeCamera
 from fdn.camera_info import describe
 from fdn.errors import UserError
-from fdn.io_kitti import CALIB_FILE, OXTS_FIELDS, is_kitti_drive, read_calib_cam_to_cam, read_oxts, read_timestamps
-from fdn.io_woodscape import load_calibration, read_json
+from fdn.io_kitti import CALIB_FILE, OXTS_FIELDS, KittiDrive, is_kitti_drive, read_calib_cam_to_cam, read_oxts, read_timestamps
+from fdn.io_woodscape import MIN_FRAME_INTERVAL_US, SequenceFolder, image_size, load_calibration, read_json
 from fdn.io_woodscape_release import (
     RELEASE_LAYOUT,
     ReleaseSample,
@@ -121,12 +125,29 @@ class _Checker:
         self.max_gap = max_gap
         self.max_interval_s = max_interval_s
         self._calib: dict[str, Any] = {}  # file content -> camera (or None when broken)
+        self._folder_start = 0  # index of the first problem of the folder being checked
 
     def error(self, message: str) -> None:
         self.report.problems.append(Problem("error", message))
 
     def warning(self, message: str) -> None:
         self.report.problems.append(Problem("warning", message))
+
+    def reader_validate(self, check: Any) -> None:
+        """The reader's own preflight (``validate()``, what training runs first), when the checks
+        above found no error in this folder: it also covers what they do not (distance and
+        mask sizes); it stops at its first problem, so it adds at most one line."""
+        before = len(self.report.errors)
+        if any(p.severity == "error" for p in self.report.problems[self._folder_start :]):
+            return
+        try:
+            check()
+        except UserError as e:
+            if len(self.report.errors) == before:
+                self.error(str(e))
+
+    def start_folder(self) -> None:
+        self._folder_start = len(self.report.problems)
 
     # -- calibration
     def calibration(self, path: Path) -> FisheyeCamera | None:
@@ -150,16 +171,10 @@ class _Checker:
 
     # -- images (headers only)
     def image(self, path: Path, size: tuple[int, int] | None, calib: Path | str) -> None:
-        from PIL import Image, UnidentifiedImageError
-
         try:
-            with Image.open(path) as im:  # reads the header; pixels are not decoded
-                got = im.size
-        except FileNotFoundError:
-            self.error(f"{path}: image not found")
-            return
-        except (UnidentifiedImageError, OSError) as e:
-            self.error(f"{path}: not a readable image ({e})")
+            got = image_size(path)  # the header only; pixels are not decoded
+        except UserError as e:
+            self.error(str(e))
             return
         if size is not None and got != size:
             self.error(f"{path}: image is {got[0]}x{got[1]} but {calib} (fields 'intrinsic.width/height' or "
@@ -210,7 +225,7 @@ class _Checker:
             self.error(f"{where_b}: field 'timestamp' {b['timestamp']:.0f} us goes backwards from {where_a}'s "
                        f"{a['timestamp']:.0f} us")  # fmt: skip
             return
-        if dt < 1e-3:
+        if dt * 1e6 < MIN_FRAME_INTERVAL_US:
             self.error(f"{where_b}: field 'timestamp': {dt * 1e6:g} us after {where_a}: timestamps must be "
                        "microseconds (these look like seconds or milliseconds)")  # fmt: skip
             return
@@ -312,6 +327,7 @@ def _release(ck: _Checker, root: Path, split: Path | None) -> None:
 
 def _sequence(ck: _Checker, path: Path, label: str) -> None:
     rep = ck.report
+    ck.start_folder()
     rgb_dir = next((path / d for d in ("rgb", "rgb_images") if (path / d).is_dir()), None)
     calib = path / "calibration.json"
     if not calib.is_file() and (path / "calibration").is_dir():
@@ -341,6 +357,7 @@ def _sequence(ck: _Checker, path: Path, label: str) -> None:
     typical = float(np.median(positive)) if positive else None
     for (wa, a), (wb, b) in zip(records, records[1:]):
         ck.interval(a, b, wa, wb, typical)
+    ck.reader_validate(lambda: SequenceFolder(path).validate())
     n, dropped = _snippets(static_flags, ck.snippet_length)
     rep.samples += n
     rep.static += dropped
@@ -373,6 +390,7 @@ def _dataset(ck: _Checker, root: Path) -> None:
 
 def _kitti_drive(ck: _Checker, drive: Path) -> None:
     rep = ck.report
+    ck.start_folder()
     calib = next((p for p in (drive.parent / CALIB_FILE, drive / CALIB_FILE) if p.is_file()), None)
     cam = None
     if calib is None:
@@ -418,6 +436,7 @@ def _kitti_drive(ck: _Checker, drive: Path) -> None:
     typical = float(np.median(positive)) if positive else None
     for (wa, a), (wb, b) in zip(records, records[1:]):
         ck.interval(a, b, wa, wb, typical)
+    ck.reader_validate(lambda: KittiDrive(drive).validate())
     n, dropped = _snippets(static_flags, ck.snippet_length)
     rep.samples += n
     rep.static += dropped

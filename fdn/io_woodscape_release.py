@@ -39,7 +39,7 @@ import numpy as np
 
 from fdn.atomic import atomic_write_text
 from fdn.camera import FisheyeCamera
-from fdn.io_woodscape import FormatError, MissingDataError, load_calibration, read_json
+from fdn.io_woodscape import FormatError, MissingDataError, image_size, load_calibration, read_json
 
 __all__ = [
     "CAMERAS",
@@ -328,6 +328,20 @@ class WoodScapeRelease:
                 f"(fields 'intrinsic.width/height') is {cam.width}x{cam.height}"
             )
         return np.ascontiguousarray(img[:, :, ::-1])
+
+    def validate(self) -> None:
+        """Check every sample before work starts (as SequenceFolder.validate): its calibration
+        loads, both images have its size (headers only), both vehicle records parse and time
+        goes forward from previous to current. Raises a UserError naming the file and the field.
+        """
+        for s in self.samples:
+            cam = self.camera(s)
+            for p in (self.previous_path(s), self.image_path(s)):
+                w, h = image_size(p)
+                if (w, h) != (cam.width, cam.height):
+                    raise FormatError(f"{p}: image is {w}x{h} but {self.calibration_path(s)} "
+                                      f"(fields 'intrinsic.width/height') is {cam.width}x{cam.height}")  # fmt: skip
+            self.vehicle(s)
 
     # ------------------------------------------------------------------ rendered ground truth
     @property

@@ -123,6 +123,12 @@ def test_sequence_time_going_backwards_and_speed_units(rendered, tmp_path) -> No
     lines = _lines(diagnose(seq))
     assert any("000002.json: field 'timestamp' 0 us goes backwards" in s for s in lines), lines
     assert any("000001.json: field 'ego_speed': implausible speed" in s for s in lines), lines
+    # what only the reader's own validate() checks: a distance map of another size
+    seq3 = tmp_path / "distance"
+    shutil.copytree(rendered["sequence"], seq3)
+    np.save(seq3 / "distance" / "000001.npy", np.ones((5, 7), np.float32))
+    lines = _lines(diagnose(seq3))
+    assert len(lines) == 1 and "000001.npy" in lines[0], lines
     seq2 = tmp_path / "seconds"
     shutil.copytree(rendered["sequence"], seq2)
     for k in range(3):  # timestamps written in seconds

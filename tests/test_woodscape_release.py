@@ -228,6 +228,13 @@ def test_bad_files_name_the_file_and_the_field(release: Path, tmp_path: Path) ->
         read_split_file(bad)
     with pytest.raises(MissingDataError, match="no split file"):
         WoodScapeRelease(ws, "nonexistent")
+    # an image of another size than its calibration: found when the dataset opens, before training
+    img = ws / "rgb_images" / f"{first}.png"
+    keep = img.read_bytes()
+    cv2.imwrite(str(img), np.zeros((10, 12, 3), np.uint8))
+    with pytest.raises(FormatError, match=f"{first}.png: image is 12x10"):
+        ReleasePairDataset(ws, _data_cfg())
+    img.write_bytes(keep)
     # time going backwards within a pair
     vd = ws / "vehicle_data" / "previous_images" / f"{first}.json"
     data = _json(vd)
