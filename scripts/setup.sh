@@ -5,7 +5,10 @@
 #     "LLVM ERROR: Cannot select"), through apt where it is missing;
 #   - torch: kept if the base Python already has one (a CUDA build, say),
 #     otherwise the CPU wheel torch==2.13.0;
-#   - the project itself, editable, with its test extras.
+#   - the project itself, editable, with its test extras;
+#   - the C++ CPU kernel of the deformable convolution (fdn/nn/csrc, g++ against
+#     the installed torch); where it cannot be built a warning says so and fdn
+#     uses its pure-torch path.
 set -euo pipefail
 VENV=${1:-.venv}
 PYTHON=${PYTHON:-python3}
@@ -40,4 +43,5 @@ if ! "$VENV/bin/python" -c "import torch" >/dev/null 2>&1; then
     $PIP install -q torch==2.13.0
 fi
 $PIP install -q -e ".[test]"
+"$VENV/bin/python" -m fdn.nn.build
 echo "[setup] done: $("$VENV/bin/python" -c 'import torch, mitsuba; print("torch", torch.__version__, "mitsuba", mitsuba.__version__)')"

@@ -11,8 +11,9 @@ from __future__ import annotations
 import pytest
 import torch
 import torch.nn.functional as F
-from torch import nn
+from torch import Tensor, nn
 
+from fdn.nn import _ext
 from fdn.nn import (
     DeformConv2d,
     DistanceDecoder,
@@ -22,6 +23,7 @@ from fdn.nn import (
     SubPixelUpsample,
     count_deformable,
     deform_conv2d,
+    deform_conv2d_reference,
     sigmoid_to_depth,
     sigmoid_to_distance,
 )
@@ -68,6 +70,17 @@ def _reference_deform_conv2d(x, offset, weight, bias, stride, padding, dilation,
     return out
 
 
+def _kernel_deform_conv2d(*args, **kwargs):
+    """deform_conv2d through the C++ kernel (skips the test where it is not built)."""
+    if not _ext.available():
+        pytest.skip(f"C++ deformable kernel unavailable: {_ext.why_unavailable()}")
+    return deform_conv2d(*args, **kwargs)
+
+
+# Both implementations face the same independent references.
+_IMPLS = pytest.mark.parametrize("impl", [_kernel_deform_conv2d, deform_conv2d_reference], ids=["kernel", "torch"])
+
+
 # (stride, padding, dilation, groups, offset_groups, kernel, H, W)
 _COMBOS = [
     (1, 1, 1, 1, 1, 3, 7, 9),
@@ -80,8 +93,10 @@ _COMBOS = [
 ]
 
 
+@_IMPLS
 @pytest.mark.parametrize("stride,padding,dilation,groups,offset_groups,k,height,width", _COMBOS)
-def test_zero_offsets_unit_mask_equal_conv2d(stride, padding, dilation, groups, offset_groups, k, height, width):
+def test_zero_offsets_unit_mask_equal_conv2d(stride, padding, dilation, groups, offset_groups, k, height, width,
+                                             impl):
     gen = torch.Generator().manual_seed(1)
     x = torch.randn(2, 8, height, width, generator=gen, dtype=torch.float64)
     w = torch.randn(4, 8 // groups, k, k, generator=gen, dtype=torch.float64)
@@ -90,9 +105,9 @@ def test_zero_offsets_unit_mask_equal_conv2d(stride, padding, dilation, groups, 
     out_h, out_w = ref.shape[-2:]
     offset = torch.zeros(2, 2 * offset_groups * k * k, out_h, out_w, dtype=torch.float64)
     mask = torch.ones(2, offset_groups * k * k, out_h, out_w, dtype=torch.float64)
-    torch.testing.assert_close(deform_conv2d(x, offset, w, b, stride, padding, dilation, mask), ref)
+    torch.testing.assert_close(impl(x, offset, w, b, stride, padding, dilation, mask), ref)
     # mask=None means an all-ones mask (DCNv1).
-    torch.testing.assert_close(deform_conv2d(x, offset, w, b, stride, padding, dilation), ref)
+    torch.testing.assert_close(impl(x, offset, w, b, stride, padding, dilation), ref)
 
 
 @pytest.mark.parametrize("shift_y,shift_x", [(1, -2), (-3, 0), (2, 3)])
@@ -115,7 +130,8 @@ def test_integer_offsets_shift_exactly(shift_y, shift_x):
     torch.testing.assert_close(out, ref, atol=1e-4, rtol=1e-4)
 
 
-def test_fractional_offset_hand_computed_bilinear():
+@_IMPLS
+def test_fractional_offset_hand_computed_bilinear(impl):
     x = torch.tensor([[1.0, 2.0, 4.0], [8.0, 16.0, 32.0]], dtype=torch.float64).view(1, 1, 2, 3)
     w = torch.ones(1, 1, 1, 1, dtype=torch.float64)
     offset = torch.zeros(1, 2, 2, 3, dtype=torch.float64)
@@ -129,7 +145,7 @@ def test_fractional_offset_hand_computed_bilinear():
     offset[0, 0, 0, 1], offset[0, 1, 0, 1] = -0.25, -0.25
     # Output pixel (1, 0) samples (1, -1): a full pixel outside -> 0.
     offset[0, 1, 1, 0] = -1.0
-    out = deform_conv2d(x, offset, w)
+    out = impl(x, offset, w)
     assert out[0, 0, 0, 0].item() == pytest.approx(4.125)
     assert out[0, 0, 1, 2].item() == pytest.approx(16.0)
     assert out[0, 0, 0, 1].item() == pytest.approx(1.3125)
@@ -138,12 +154,13 @@ def test_fractional_offset_hand_computed_bilinear():
     # Mask scales the sample: 0.5 * 4.125.
     mask = torch.ones(1, 1, 2, 3, dtype=torch.float64)
     mask[0, 0, 0, 0] = 0.5
-    assert deform_conv2d(x, offset, w, mask=mask)[0, 0, 0, 0].item() == pytest.approx(2.0625)
+    assert impl(x, offset, w, mask=mask)[0, 0, 0, 0].item() == pytest.approx(2.0625)
 
 
+@_IMPLS
 @pytest.mark.parametrize("stride,padding,dilation,groups,offset_groups,k,height,width", _COMBOS)
 def test_random_offsets_match_gather_reference(stride, padding, dilation, groups, offset_groups, k,
-                                               height, width):
+                                               height, width, impl):
     gen = torch.Generator().manual_seed(3)
     x = torch.randn(2, 8, height, width, generator=gen, dtype=torch.float64)
     w = torch.randn(4, 8 // groups, k, k, generator=gen, dtype=torch.float64)
@@ -154,7 +171,7 @@ def test_random_offsets_match_gather_reference(stride, padding, dilation, groups
     offset = 6 * torch.rand(2, 2 * offset_groups * k * k, out_h, out_w, generator=gen, dtype=torch.float64) - 3
     mask = torch.rand(2, offset_groups * k * k, out_h, out_w, generator=gen, dtype=torch.float64)
     ref = _reference_deform_conv2d(x, offset, w, b, stride, padding, dilation, mask)
-    out = deform_conv2d(x, offset, w, b, stride, padding, dilation, mask)
+    out = impl(x, offset, w, b, stride, padding, dilation, mask)
     torch.testing.assert_close(out, ref)
 
 
@@ -168,7 +185,8 @@ def test_zero_mask_gives_bias_only():
     torch.testing.assert_close(out, b.view(1, 5, 1, 1).expand(2, 5, 6, 6))
 
 
-def test_gradcheck_input_offset_mask_weight():
+@_IMPLS
+def test_gradcheck_input_offset_mask_weight(impl):
     gen = torch.Generator().manual_seed(5)
     x = torch.randn(1, 2, 4, 5, generator=gen, dtype=torch.float64, requires_grad=True)
     w = torch.randn(2, 2, 3, 3, generator=gen, dtype=torch.float64, requires_grad=True)
@@ -181,7 +199,7 @@ def test_gradcheck_input_offset_mask_weight():
     mask = torch.rand(1, 9, 4, 5, generator=gen, dtype=torch.float64, requires_grad=True)
 
     def fn(x_, offset_, mask_, w_, b_):
-        return deform_conv2d(x_, offset_, w_, b_, padding=1, mask=mask_)
+        return impl(x_, offset_, w_, b_, padding=1, mask=mask_)
 
     assert torch.autograd.gradcheck(fn, (x, offset, mask, w, b), eps=1e-6, atol=1e-5)
 
@@ -381,3 +399,164 @@ def test_initial_output_value(output, value):
         torch.testing.assert_close(d, torch.full_like(d, value), rtol=1e-5, atol=1e-5)
     with pytest.raises(ValueError, match="init_value"):
         DistanceNet(deformable=False, output=output, init_value=200.0)
+
+
+# --- the C++ kernel against the pure-torch reference; dispatch; precision ----
+
+@pytest.mark.parametrize("stride,padding,dilation,groups,offset_groups,k,height,width", _COMBOS)
+def test_kernel_gradients_match_reference(stride, padding, dilation, groups, offset_groups, k, height, width):
+    gen = torch.Generator().manual_seed(11)
+    x = torch.randn(2, 8, height, width, generator=gen, dtype=torch.float64, requires_grad=True)
+    w = torch.randn(4, 8 // groups, k, k, generator=gen, dtype=torch.float64, requires_grad=True)
+    b = torch.randn(4, generator=gen, dtype=torch.float64, requires_grad=True)
+    out_h = (height + 2 * padding - dilation * (k - 1) - 1) // stride + 1
+    out_w = (width + 2 * padding - dilation * (k - 1) - 1) // stride + 1
+    # Fractional parts in [0.1, 0.9]: the offset gradient is discontinuous at integers.
+    whole = torch.randint(-3, 3, (2, 2 * offset_groups * k * k, out_h, out_w), generator=gen).to(torch.float64)
+    offset = (whole + 0.1 + 0.8 * torch.rand(whole.shape, generator=gen, dtype=torch.float64)).requires_grad_(True)
+    mask = torch.rand(2, offset_groups * k * k, out_h, out_w, generator=gen, dtype=torch.float64,
+                      requires_grad=True)
+    grad_out = torch.randn(2, 4, out_h, out_w, generator=gen, dtype=torch.float64)
+    inputs = (x, offset, mask, w, b)
+    fast = _kernel_deform_conv2d(x, offset, w, b, stride, padding, dilation, mask)
+    ref = deform_conv2d_reference(x, offset, w, b, stride, padding, dilation, mask)
+    torch.testing.assert_close(fast, ref)
+    for name, g_fast, g_ref in zip(("input", "offset", "mask", "weight", "bias"),
+                                   torch.autograd.grad(fast, inputs, grad_out),
+                                   torch.autograd.grad(ref, inputs, grad_out)):
+        torch.testing.assert_close(g_fast, g_ref, msg=lambda m, name=name: f"grad {name}: {m}")
+
+
+def test_kernel_gradcheck_near_borders_float64():
+    """float64 gradcheck of the explicit backward with samples straddling every border."""
+    gen = torch.Generator().manual_seed(12)
+    x = torch.randn(2, 3, 5, 6, generator=gen, dtype=torch.float64, requires_grad=True)
+    w = torch.randn(2, 3, 3, 3, generator=gen, dtype=torch.float64)
+    whole = torch.randint(-4, 4, (2, 18, 5, 6), generator=gen).to(torch.float64)
+    offset = (whole + 0.15 + 0.7 * torch.rand(whole.shape, generator=gen, dtype=torch.float64)).requires_grad_(True)
+    mask = torch.rand(2, 9, 5, 6, generator=gen, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda a, o, m: _kernel_deform_conv2d(a, o, w, padding=1, mask=m),
+                                    (x, offset, mask), eps=1e-6, atol=1e-6)
+
+
+def test_fallback_without_kernel_warns_once_and_matches(monkeypatch):
+    from fdn.nn import deform
+
+    gen = torch.Generator().manual_seed(13)
+    x = torch.randn(1, 4, 6, 7, generator=gen)
+    w = torch.randn(3, 4, 3, 3, generator=gen)
+    offset = 2 * torch.randn(1, 18, 6, 7, generator=gen)
+    monkeypatch.setattr(deform._ext, "available", lambda: False)
+    monkeypatch.setattr(deform._ext, "why_unavailable", lambda: "not built")
+    monkeypatch.setattr(deform, "_warned", [False])
+    with pytest.warns(RuntimeWarning, match="not built"):
+        out = deform_conv2d(x, offset, w, padding=1)
+    torch.testing.assert_close(out, _reference_deform_conv2d(x, offset, w, None, 1, 1, 1, None))
+
+
+def test_tracing_uses_the_pure_torch_path():
+    """The ONNX-export contract: a traced graph holds grid_sample, never the C++ op."""
+    torch.manual_seed(14)
+    layer = DeformConv2d(4, 3)
+    with torch.no_grad():
+        layer.offset_conv.bias.normal_()
+    x = torch.randn(1, 4, 8, 9)
+    traced = torch.jit.trace(layer, x, check_trace=False)
+    graph = str(traced.inlined_graph)
+    assert "grid_sampler" in graph and "fdn::" not in graph
+    torch.testing.assert_close(traced(x), layer(x), atol=1e-5, rtol=1e-5)
+
+
+def test_kernel_bfloat16_autocast_close_to_float32():
+    gen = torch.Generator().manual_seed(15)
+    x = torch.randn(2, 32, 20, 24, generator=gen)
+    w = 0.1 * torch.randn(16, 32, 3, 3, generator=gen)
+    offset = 2 * torch.randn(2, 18, 20, 24, generator=gen)
+    mask = torch.rand(2, 9, 20, 24, generator=gen)
+    ref = deform_conv2d_reference(x, offset, w, None, 1, 1, 1, mask)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = deform_conv2d(x, offset, w, None, 1, 1, 1, mask)
+    assert out.dtype == torch.bfloat16
+    # bfloat16 keeps 8 bits: relative error of a 288-term sum ~ 2^-8.
+    assert (out.float() - ref).abs().max() <= 0.02 * ref.abs().max()
+
+
+def test_resolve_precision_and_autocast(monkeypatch):
+    from fdn.nn import precision
+
+    assert precision.resolve_precision("float32", "cpu") == torch.float32
+    assert precision.resolve_precision("bfloat16", "cpu") == torch.bfloat16
+    monkeypatch.setattr(precision, "cpu_has_bf16", lambda: True)
+    assert precision.resolve_precision("auto", "cpu") == torch.bfloat16
+    monkeypatch.setattr(precision, "cpu_has_bf16", lambda: False)
+    assert precision.resolve_precision("auto", "cpu") == torch.float32
+    with pytest.raises(ValueError, match="precision"):
+        precision.resolve_precision("half", "cpu")
+    with pytest.raises(ValueError, match="float16"):
+        precision.resolve_precision("float16", "cpu")
+    with precision.autocast("cpu", "float32") as dtype:
+        assert dtype == torch.float32 and not torch.is_autocast_enabled("cpu")
+    with precision.autocast("cpu", "bfloat16") as dtype:
+        assert dtype == torch.bfloat16 and torch.is_autocast_enabled("cpu")
+        y = F.conv2d(torch.randn(1, 2, 4, 4), torch.randn(3, 2, 1, 1))
+    assert y.dtype == torch.bfloat16
+    out = precision.to_float32({0: y, "k": [y, 3], "t": (torch.ones(1, dtype=torch.float64),)})
+    assert out[0].dtype == torch.float32 and out["k"][0].dtype == torch.float32 and out["k"][1] == 3
+    assert out["t"][0].dtype == torch.float64  # float64 is left alone
+
+
+def test_cpu_bf16_flag_read_from_cpuinfo(tmp_path, monkeypatch):
+    from fdn.nn import precision
+
+    real_open = open
+    for flags, expected in (("fpu sse avx512f amx_bf16 amx_tile", True), ("fpu sse avx2 avx512f", False),
+                            ("fpu avx512_bf16", True)):
+        info = tmp_path / "cpuinfo"
+        info.write_text(f"processor\t: 0\nflags\t\t: {flags}\n")
+        monkeypatch.setattr("builtins.open", lambda p, *a, **k: real_open(info if p == "/proc/cpuinfo" else p, *a, **k))
+        precision.cpu_has_bf16.cache_clear()
+        assert precision.cpu_has_bf16() is expected
+    monkeypatch.undo()
+    precision.cpu_has_bf16.cache_clear()
+
+
+def _perturbed(net: nn.Module) -> nn.Module:
+    """Non-zero offsets (about a pixel) and masks, as a trained network has."""
+    gen = torch.Generator().manual_seed(16)
+    for module in net.modules():
+        if isinstance(module, DeformConv2d):
+            with torch.no_grad():
+                module.offset_conv.weight.normal_(0.0, 0.002, generator=gen)
+                module.offset_conv.bias.normal_(0.0, 0.5, generator=gen)
+    return net
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("deformable", [False, True])
+def test_distancenet_bfloat16_close_to_float32(deformable):
+    """Stated tolerances of the bf16 path on fixed inputs: distance relative error median <= 1% and
+    99th percentile <= 4%; parameter gradients with cosine similarity >= 0.98 to the float32 ones.
+
+    (A deformable network with larger random offsets amplifies bfloat16 rounding through its 22
+    layers far more, with the pure-torch path too: precision "float32" is there for such cases.)"""
+    from fdn.nn import precision
+
+    torch.manual_seed(17)
+    net = _perturbed(DistanceNet(18, deformable=deformable, init_value=8.0))
+    image = torch.rand(2, 3, 64, 128, generator=torch.Generator().manual_seed(18))
+
+    def run(prec: str) -> tuple[Tensor, Tensor]:
+        net.zero_grad(set_to_none=True)
+        with precision.autocast("cpu", prec):
+            out = net(image)
+        out = precision.to_float32(out)
+        assert all(o.dtype == torch.float32 for o in out.values())
+        (sum(o.mean() for o in out.values())).backward()
+        grads = torch.cat([p.grad.flatten() for p in net.parameters() if p.grad is not None])
+        return out[0].detach(), grads
+
+    d32, g32 = run("float32")
+    d16, g16 = run("bfloat16")
+    rel = ((d16 - d32).abs() / d32).flatten()
+    assert rel.median() <= 0.01 and torch.quantile(rel, 0.99) <= 0.04
+    assert F.cosine_similarity(g16, g32, dim=0) >= 0.98

@@ -113,7 +113,7 @@ class DistanceDecoder(nn.Module):
         norm: "group", "batch" or "none" after each conv block.
 
     forward(features: list of 5 tensors, feature i [B, num_ch_enc[i], H/2^(i+1), W/2^(i+1)])
-        -> {scale: sigmoid [B, 1, H/2^scale, W/2^scale]}.
+        -> {scale: sigmoid [B, 1, H/2^scale, W/2^scale]}, float32 (also under autocast).
     """
 
     def __init__(
@@ -170,5 +170,10 @@ class DistanceDecoder(nn.Module):
                 x = torch.cat((x, skip), dim=1)
             x = self.blocks1[stage](x)
             if i in self.scales:
-                outputs[i] = torch.sigmoid(self.heads[str(i)](_pad1(x)))
+                # float32 before the sigmoid: under bfloat16 autocast the head's
+                # logits would otherwise map to distance with ~0.2 m resolution.
+                logits = self.heads[str(i)](_pad1(x))
+                if logits.dtype in (torch.bfloat16, torch.float16):
+                    logits = logits.float()
+                outputs[i] = torch.sigmoid(logits)
         return dict(sorted(outputs.items()))

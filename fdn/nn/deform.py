@@ -25,12 +25,17 @@ differentiable in input, offset, mask, weight and bias through autograd.
 from __future__ import annotations
 
 import math
+import warnings
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from torch.autograd.function import once_differentiable
 
-__all__ = ["deform_conv2d", "DeformConv2d"]
+from . import _ext
+
+__all__ = ["deform_conv2d", "deform_conv2d_reference", "DeformConv2d"]
 
 _WHERE = "fdn/nn/deform.py"
 
@@ -84,31 +89,17 @@ def _sampling_grid(
     return grid.view(batch * offset_groups, taps * out_h, out_w, 2)
 
 
-def deform_conv2d(
+def _check(
     input: Tensor,
     offset: Tensor,
     weight: Tensor,
-    bias: Tensor | None = None,
-    stride: int | tuple[int, int] = 1,
-    padding: int | tuple[int, int] = 0,
-    dilation: int | tuple[int, int] = 1,
-    mask: Tensor | None = None,
-) -> Tensor:
-    """Modulated deformable 2-D convolution (DCNv2), torchvision semantics.
-
-    Args:
-        input: [B, C_in, H, W].
-        offset: [B, 2*G*kh*kw, Ho, Wo], (dy, dx) per tap in row-major tap
-            order, G = offset groups (C_in must be divisible by G).
-        weight: [C_out, C_in/groups, kh, kw].
-        bias: [C_out] or None.
-        stride, padding, dilation: int or (h, w) pairs.
-        mask: [B, G*kh*kw, Ho, Wo] modulation scalars, or None (all ones,
-            i.e. DCNv1).
-
-    Returns:
-        [B, C_out, Ho, Wo] with Ho = (H + 2*pad_h - dil_h*(kh-1) - 1)//stride_h + 1.
-    """
+    bias: Tensor | None,
+    stride: int | tuple[int, int],
+    padding: int | tuple[int, int],
+    dilation: int | tuple[int, int],
+    mask: Tensor | None,
+) -> _Geometry:
+    """Validate the arguments of deform_conv2d; return the resolved geometry."""
     if input.dim() != 4:
         raise ValueError(f"{_WHERE}: deform_conv2d: 'input' must be [B, C, H, W], got shape {tuple(input.shape)}")
     if weight.dim() != 4:
@@ -151,7 +142,148 @@ def deform_conv2d(
                          f"{out_h}, {out_w}], got shape {tuple(mask.shape)}")
     if bias is not None and tuple(bias.shape) != (out_ch,):
         raise ValueError(f"{_WHERE}: deform_conv2d: 'bias' must be [{out_ch}], got shape {tuple(bias.shape)}")
+    return _Geometry(stride_hw, padding_hw, dilation_hw, groups, offset_groups, out_h, out_w)
 
+
+class _Geometry(NamedTuple):
+    stride: tuple[int, int]
+    padding: tuple[int, int]
+    dilation: tuple[int, int]
+    groups: int
+    offset_groups: int
+    out_h: int
+    out_w: int
+
+
+def deform_conv2d(
+    input: Tensor,
+    offset: Tensor,
+    weight: Tensor,
+    bias: Tensor | None = None,
+    stride: int | tuple[int, int] = 1,
+    padding: int | tuple[int, int] = 0,
+    dilation: int | tuple[int, int] = 1,
+    mask: Tensor | None = None,
+) -> Tensor:
+    """Modulated deformable 2-D convolution (DCNv2), torchvision semantics.
+
+    Args:
+        input: [B, C_in, H, W].
+        offset: [B, 2*G*kh*kw, Ho, Wo], (dy, dx) per tap in row-major tap
+            order, G = offset groups (C_in must be divisible by G).
+        weight: [C_out, C_in/groups, kh, kw].
+        bias: [C_out] or None.
+        stride, padding, dilation: int or (h, w) pairs.
+        mask: [B, G*kh*kw, Ho, Wo] modulation scalars, or None (all ones,
+            i.e. DCNv1).
+
+    Returns:
+        [B, C_out, Ho, Wo] with Ho = (H + 2*pad_h - dil_h*(kh-1) - 1)//stride_h + 1.
+
+    On CPU with the C++ kernel built (`python -m fdn.nn._ext`, run by `make
+    setup`) the sampling is the kernel's bilinear im2col with an explicit
+    backward, and the contraction one GEMM (bfloat16 under autocast); the
+    output then has channels-last strides. Otherwise, and always while tracing
+    or exporting to ONNX, it is `deform_conv2d_reference` (pure torch).
+    """
+    geo = _check(input, offset, weight, bias, stride, padding, dilation, mask)
+    if _use_kernel(input):
+        return _deform_conv2d_kernel(input, offset, weight, bias, mask, geo)
+    return _deform_conv2d_grid_sample(input, offset, weight, bias, mask, geo)
+
+
+def deform_conv2d_reference(
+    input: Tensor,
+    offset: Tensor,
+    weight: Tensor,
+    bias: Tensor | None = None,
+    stride: int | tuple[int, int] = 1,
+    padding: int | tuple[int, int] = 0,
+    dilation: int | tuple[int, int] = 1,
+    mask: Tensor | None = None,
+) -> Tensor:
+    """The pure-torch deform_conv2d (one grid_sample + one matmul, autograd backward); same arguments.
+
+    Runs on any device, traces and exports to ONNX; the reference the C++
+    kernel is tested against.
+    """
+    geo = _check(input, offset, weight, bias, stride, padding, dilation, mask)
+    return _deform_conv2d_grid_sample(input, offset, weight, bias, mask, geo)
+
+
+_warned: list[bool] = [False]
+
+
+def _use_kernel(input: Tensor) -> bool:
+    """The C++ path: CPU, float32/float64/bfloat16, not tracing or exporting, kernel built."""
+    if input.device.type != "cpu" or input.dtype not in (torch.float32, torch.float64, torch.bfloat16):
+        return False
+    if torch.jit.is_tracing() or torch.jit.is_scripting() or torch.onnx.is_in_onnx_export():
+        return False
+    if _ext.available():
+        return True
+    if not _warned[0]:
+        _warned[0] = True
+        warnings.warn(f"fdn.nn.deform_conv2d: C++ CPU kernel unavailable ({_ext.why_unavailable()}); "
+                      f"using the pure-torch grid_sample path (several times slower)", RuntimeWarning, stacklevel=3)
+    return False
+
+
+class _DeformIm2col(torch.autograd.Function):
+    """columns [B, Ho, Wo, K, C] = bilinear taps of input [B, H, W, C] (C++ kernel), explicit backward."""
+
+    @staticmethod
+    def forward(ctx, image: Tensor, offset: Tensor, mask: Tensor, params: tuple[int, ...]) -> Tensor:  # type: ignore[override]
+        ctx.save_for_backward(image, offset, mask)
+        ctx.params = params
+        return torch.ops.fdn.deform_im2col(image, offset, mask, *params)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_columns: Tensor):  # type: ignore[override]
+        image, offset, mask = ctx.saved_tensors
+        grad_image, grad_offset, grad_mask = torch.ops.fdn.deform_im2col_backward(
+            grad_columns.contiguous(), image, offset, mask, *ctx.params)
+        return grad_image, grad_offset, grad_mask, None
+
+
+def _deform_conv2d_kernel(input: Tensor, offset: Tensor, weight: Tensor, bias: Tensor | None,
+                          mask: Tensor | None, geo: _Geometry) -> Tensor:
+    batch, in_ch = input.shape[:2]
+    out_ch, in_per_group, kh, kw = weight.shape
+    taps = kh * kw
+    dtype = input.dtype
+    # Under CPU autocast the gather runs in bfloat16 too (half the memory
+    # traffic); positions and the modulation stay in the accumulation type.
+    if dtype == torch.float32 and torch.is_autocast_enabled("cpu") \
+            and torch.get_autocast_dtype("cpu") == torch.bfloat16:
+        dtype = torch.bfloat16
+    acc = torch.float64 if dtype == torch.float64 else torch.float32
+    image = input.to(dtype).permute(0, 2, 3, 1).contiguous()  # free when input is channels-last
+    offset = offset.to(acc).contiguous()
+    if mask is None:
+        mask = torch.ones(batch, geo.offset_groups * taps, geo.out_h, geo.out_w, dtype=acc, device=input.device)
+    mask = mask.to(acc).contiguous()
+    params = (kh, kw, *geo.stride, *geo.padding, *geo.dilation)
+    columns = _DeformIm2col.apply(image, offset, mask, params)  # [B, Ho, Wo, K, C]
+    # Weight as [C_out, K*C_in] in the columns' (tap, channel) order; conv
+    # groups become a block-diagonal matrix (exact; groups are 1 in fdn's nets).
+    if geo.groups == 1:
+        matrix = weight.permute(0, 2, 3, 1).reshape(out_ch, taps * in_ch)
+    else:
+        blocks = weight.reshape(geo.groups, out_ch // geo.groups, in_per_group * taps)
+        matrix = torch.block_diag(*blocks.unbind(0)).reshape(out_ch, in_ch, taps).transpose(1, 2)
+        matrix = matrix.reshape(out_ch, taps * in_ch)
+    output = F.linear(columns.reshape(-1, taps * in_ch), matrix, bias)
+    return output.view(batch, geo.out_h, geo.out_w, out_ch).permute(0, 3, 1, 2)
+
+
+def _deform_conv2d_grid_sample(input: Tensor, offset: Tensor, weight: Tensor, bias: Tensor | None,
+                               mask: Tensor | None, geo: _Geometry) -> Tensor:
+    batch, in_ch, height, width = input.shape
+    out_ch, in_per_group, kh, kw = weight.shape
+    taps = kh * kw
+    groups, offset_groups, out_h, out_w = geo.groups, geo.offset_groups, geo.out_h, geo.out_w
     # grid_sample with align_corners=True maps every coordinate of a size-1
     # axis onto its single pixel; append a zero row/column so the divisor is 1
     # and samples between the pixel and "outside" fall off bilinearly, as in
@@ -162,8 +294,8 @@ def deform_conv2d(
         sample_input = F.pad(input, (0, 1 if width == 1 else 0, 0, 1 if height == 1 else 0))
         sample_h, sample_w = sample_input.shape[-2:]
 
-    grid = _sampling_grid(offset.to(input.dtype), sample_h, sample_w, (kh, kw), stride_hw,
-                          padding_hw, dilation_hw, offset_groups)
+    grid = _sampling_grid(offset.to(input.dtype), sample_h, sample_w, (kh, kw), geo.stride,
+                          geo.padding, geo.dilation, offset_groups)
     ch_per_offset_group = in_ch // offset_groups
     sampled = F.grid_sample(
         sample_input.reshape(batch * offset_groups, ch_per_offset_group, sample_h, sample_w),
