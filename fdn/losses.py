@@ -112,6 +112,18 @@ def masked_mean(x: Tensor, mask: Tensor | None = None) -> Tensor:
     return total / count
 
 
+def _box_mean(padded: Tensor, window: int) -> Tensor:
+    """``F.avg_pool2d(padded, window, stride=1)`` as a depthwise convolution with a constant kernel.
+
+    Same values up to float rounding (1e-7); on CPU oneDNN's depthwise conv is ~4x
+    faster than avg_pool2d with stride 1, forward + backward (profile of a training step).
+    """
+    channels = padded.shape[1]
+    kernel = torch.full((channels, 1, window, window), 1.0 / (window * window), dtype=padded.dtype,
+                        device=padded.device)
+    return F.conv2d(padded, kernel, groups=channels)
+
+
 def ssim(x: Tensor, y: Tensor, window: int = 3, mask: Tensor | None = None) -> Tensor:
     """Per-pixel SSIM map (Wang et al. 2004) as in monodepth2, ``[B, C, H, W]``.
 
@@ -135,7 +147,7 @@ def ssim(x: Tensor, y: Tensor, window: int = 3, mask: Tensor | None = None) -> T
         raise ValueError(f"fdn.losses.ssim: image {tuple(x.shape[-2:])} too small for window {window}")
 
     def pool(t: Tensor) -> Tensor:
-        return F.avg_pool2d(F.pad(t, (pad, pad, pad, pad), mode="reflect"), window, stride=1)
+        return _box_mean(F.pad(t, (pad, pad, pad, pad), mode="reflect"), window)
 
     # One pooling call for all five statistics (fewer passes over memory).
     c = x.shape[1]

@@ -335,3 +335,17 @@ def test_multiscale_total_weights():
     assert float(mean_total) == pytest.approx(float(total) / 4)
     with pytest.raises(ValueError, match="unknown term"):
         L.multiscale_total({0: {"photometric": torch.tensor(1.0)}})
+
+
+@pytest.mark.parametrize("window", [1, 3, 5])
+def test_box_mean_equals_avg_pool_values_and_gradients(window):
+    """The SSIM window mean (depthwise conv) against torch's avg_pool2d, float64, with gradients."""
+    gen = torch.Generator().manual_seed(21)
+    x = torch.rand(2, 5, 9, 11, generator=gen, dtype=torch.float64, requires_grad=True)
+    weights = torch.rand(2, 5, 9 - window + 1, 11 - window + 1, generator=gen, dtype=torch.float64)
+    ref = torch.nn.functional.avg_pool2d(x, window, stride=1)
+    out = L._box_mean(x, window)
+    torch.testing.assert_close(out, ref, rtol=1e-12, atol=1e-12)
+    (g_ref,) = torch.autograd.grad((ref * weights).sum(), x)
+    (g_out,) = torch.autograd.grad((out * weights).sum(), x)
+    torch.testing.assert_close(g_out, g_ref, rtol=1e-12, atol=1e-12)
