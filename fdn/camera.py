@@ -24,6 +24,7 @@ from torch import Tensor
 
 from fdn.atomic import write_json
 from fdn.errors import UserError
+from fdn.nn import _ext
 
 __all__ = [
     "CalibrationError",
@@ -296,6 +297,9 @@ class FisheyeCamera(CameraModel):
         self.theta_max = float(self.theta_limit)
         self.theta_image = float(self.theta_from_rho_numpy(min(self.image_radius, self.rho_limit)))
         self._torch_lut: dict[tuple[str, torch.dtype], tuple[Tensor, Tensor]] = {}
+        # theta at radii uniform in [0, rho_limit]: a per-pixel lookup is then an index, not a search
+        self._lut_theta_uniform_rho = torch.from_numpy(
+            self.theta_from_rho_numpy(np.linspace(0.0, self.rho_limit, _LUT_SIZE)))
 
     # -- loading -------------------------------------------------------------
     @classmethod
@@ -410,14 +414,6 @@ class FisheyeCamera(CameraModel):
         T[:3, :3] = Rotation.from_quat(self._quaternion).as_matrix()
         T[:3, 3] = self._translation
         return T
-
-    def with_extrinsic(self, T_vehicle_camera: np.ndarray) -> "FisheyeCamera":
-        """A copy with another camera -> vehicle extrinsic."""
-        from scipy.spatial.transform import Rotation
-
-        T = np.asarray(T_vehicle_camera, dtype=np.float64)
-        q = Rotation.from_matrix(T[:3, :3]).as_quat()
-        return self._copy(quaternion=list(q), translation=list(T[:3, 3]))
 
     def _require_extrinsic(self) -> None:
         if self._quaternion is None:
@@ -542,16 +538,49 @@ class FisheyeCamera(CameraModel):
         return directions, valid
 
     def _pixel_rays_numpy(self) -> tuple[np.ndarray, np.ndarray]:
-        grid = self.pixel_grid()
-        xi = grid[..., 0] - self.cx
-        yi = (grid[..., 1] - self.cy) / self.aspect_ratio
-        rho = np.hypot(xi, yi)
-        theta = self.theta_from_rho_numpy(rho)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            sin_over_rho = np.where(rho > 0, np.sin(theta) / np.where(rho > 0, rho, 1.0), 1.0 / self.k1)
-        directions = np.stack([sin_over_rho * xi, sin_over_rho * yi, np.cos(theta)], axis=-1)
-        valid = rho <= self.rho_numpy(self.theta_max) + 1e-9 * max(1.0, self.rho_limit)
-        return directions, valid
+        valid = self._pixel_radius() <= self.rho_numpy(self.theta_max) + 1e-9 * max(1.0, self.rho_limit)
+        if _ext.available():  # the same algorithm in one C++ pass (fdn/nn/csrc/fisheye_rays.cpp)
+            k = torch.tensor(self.k, dtype=torch.float64)
+            directions = torch.ops.fdn.fisheye_pixel_rays(k, self._lut_theta_uniform_rho, self.width, self.height,
+                                                          self.cx, self.cy, self.aspect_ratio, self.rho_limit,
+                                                          self.theta_limit)
+            return directions.numpy(), valid
+        return self._pixel_rays_torch(), valid
+
+    def _pixel_radius(self) -> np.ndarray:
+        """Image radius rho [H, W] (pixels, float64) of every pixel centre."""
+        xi = np.arange(self.width, dtype=np.float64) - self.cx
+        yi = (np.arange(self.height, dtype=np.float64) - self.cy) / self.aspect_ratio
+        return np.hypot(xi[None, :], yi[:, None])
+
+    def _pixel_rays_torch(self) -> np.ndarray:
+        """Unit rays [H, W, 3] (float64) of every pixel centre, pure torch (no C++ kernel).
+
+        Theta from the radius-uniform lookup table by index, then two Newton steps
+        (quadratic convergence: the table's interpolation error, ~1e-8 rad, ends at
+        float64 round-off).
+        """
+        f64 = torch.float64
+        xi = torch.arange(self.width, dtype=f64) - self.cx  # [W]
+        yi = (torch.arange(self.height, dtype=f64) - self.cy) / self.aspect_ratio  # [H]
+        rho = torch.hypot(xi[None, :], yi[:, None])  # [H, W]
+        r = rho.clamp(max=self.rho_limit)
+        lut = self._lut_theta_uniform_rho
+        steps = lut.numel() - 1
+        position = r * (steps / self.rho_limit)
+        index = position.floor().clamp_(0, steps - 1)
+        theta = torch.lerp(lut[index.long()], lut[index.long() + 1], position - index)
+        for _ in range(2):
+            slope = self._drho(theta)
+            step = (self.rho(theta) - r) / torch.where(slope > 0, slope, torch.full_like(slope, math.inf))
+            theta = (theta - step).clamp_(0.0, self.theta_limit)
+        sin_over_rho = torch.where(rho > 0, torch.sin(theta) / rho.clamp_min(torch.finfo(f64).tiny),
+                                   torch.full_like(rho, 1.0 / self.k1))
+        directions = torch.empty(self.height, self.width, 3, dtype=f64)
+        directions[..., 0] = sin_over_rho * xi[None, :]
+        directions[..., 1] = sin_over_rho * yi[:, None]
+        directions[..., 2] = torch.cos(theta)
+        return directions.numpy()
 
     def pixel_theta(self) -> np.ndarray:
         """Incidence angle [H, W] (radians, float64) of every pixel centre."""
@@ -660,12 +689,6 @@ class PinholeCamera(CameraModel):
         )
         directions = d / torch.linalg.vector_norm(d, dim=-1, keepdim=True)
         return directions, torch.isfinite(directions).all(dim=-1)
-
-    def unproject_depth(self, uv: Tensor, depth: Tensor) -> Tensor:
-        """Pixels uv [..., 2] and depths z [...] -> camera points [..., 3]."""
-        x = (uv[..., 0] - self.cx) / self.fx
-        y = (uv[..., 1] - self.cy) / self.fy
-        return torch.stack([x, y, torch.ones_like(x)], dim=-1) * depth.unsqueeze(-1)
 
     def _pixel_rays_numpy(self) -> tuple[np.ndarray, np.ndarray]:
         grid = self.pixel_grid()

@@ -150,6 +150,9 @@ class TrainConfig:
     progress: bool = True  # tqdm progress bar
     threads: int = 0  # torch.set_num_threads on CPU (0 = leave torch's default)
     checkpoint_every_s: float = 300.0  # > 0: also checkpoint mid-epoch after this many seconds (0 = epoch ends only)
+    # networks' compute dtype (fdn.nn.precision): "auto" = bfloat16 on CPUs with AMX/AVX512-BF16
+    # and CUDA autocast, else float32; "float32", "bfloat16", "float16" (CUDA). Losses stay float32.
+    precision: str = "auto"
 
 
 @dataclass
@@ -221,6 +224,7 @@ RULES: dict[tuple[str, str], Field] = {
     ("train", "log_every"): Int(1),
     ("train", "image_log_every"): Int(0),
     ("train", "threads"): Int(0),
+    ("train", "precision"): Choice("auto", "float32", "bfloat16", "float16"),  # fdn.nn.precision.PRECISIONS
 }
 
 

@@ -65,6 +65,7 @@ from fdn.checkpoint import (
 from fdn.config import Config, apply_overrides, config_to_dict, load_config, save_config
 from fdn.data import SnippetDataset, collate_snippets
 from fdn.errors import UserError
+from fdn.nn.precision import autocast, to_float32
 
 # build_networks, load_checkpoint, save_model_checkpoint, resolve_device: fdn.checkpoint
 # (imported here too, for callers of the old names)
@@ -246,15 +247,19 @@ class Trainer:
         lc = self.cfg.loss
         frames = list(range(n)) if (lc.backward_sequence or lc.csdcl) else [c]
 
-        # 1. distances at every scale for the needed frames, one batched pass
-        out = self.distance_net(net_in[:, frames].reshape(b * len(frames), 3, h, w))
+        # 1. distances at every scale for the needed frames, one batched pass (networks under
+        #    the configured precision; their outputs float32 for the warp and the losses)
+        with autocast(dev, self.cfg.train.precision):
+            out = self.distance_net(net_in[:, frames].reshape(b * len(frames), 3, h, w))
         dist = {s: {f: out[s].reshape(b, len(frames), 1, *out[s].shape[-2:])[:, k] for k, f in enumerate(frames)}
                 for s in sorted(out)}  # fmt: skip
 
         # 2. poses T_{s}_{c} for every source, one batched pass, metric translation; then every pair
         tgt = net_in[:, c : c + 1].expand(b, len(sources), 3, h, w).reshape(-1, 3, h, w)
         src = net_in[:, sources].reshape(-1, 3, h, w)
-        euler, trans = self.pose_net(tgt, src)
+        with autocast(dev, self.cfg.train.precision):
+            euler, trans = to_float32(self.pose_net(tgt, src))
+        out = to_float32(out)
         euler, trans = euler.reshape(b, len(sources), 3), trans.reshape(b, len(sources), 3)
         poses = objective.snippet_poses(objective.network_poses(euler, trans, dx, c, sources), c)
 

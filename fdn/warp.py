@@ -123,5 +123,7 @@ def warp_distance(
     sampled = F.grid_sample(
         source_distance, grid.to(source_distance.dtype), mode="bilinear", padding_mode="zeros", align_corners=True
     )
-    transformed = torch.linalg.vector_norm(points_source, dim=1, keepdim=True)
+    # sqrt of the channel sum, not linalg.vector_norm(dim=1): that strided reduction is ~60x
+    # slower on CPU (fdn's training-step profile). The clamp keeps the gradient finite at 0.
+    transformed = points_source.square().sum(1, keepdim=True).clamp_min(torch.finfo(points_source.dtype).tiny).sqrt()
     return sampled, transformed, valid

@@ -794,3 +794,22 @@ def test_pinhole_gradcheck(pinhole):
     uv = t64([[100.5, 20.25], [1200.0, 370.0]]).requires_grad_(True)
     d = t64([3.0, 40.0]).requires_grad_(True)
     assert torch.autograd.gradcheck(lambda a, b: pinhole.unproject(a, b), (uv, d), eps=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("size", [None, (333, 251)])
+def test_pixel_rays_kernel_matches_torch_path_and_is_unit(front_calibration, size):
+    """The C++ ray table (when built) against the pure-torch path of the same algorithm, and both
+    against the documented projection (ray -> pixel round trip)."""
+    from fdn.nn import _ext
+
+    cam = FisheyeCamera.from_woodscape(front_calibration)
+    if size is not None:
+        cam = cam.resized(*size)
+    torch_dirs = cam._pixel_rays_torch()
+    if _ext.available():
+        kernel_dirs, _ = cam._pixel_rays_numpy()
+        np.testing.assert_allclose(kernel_dirs, torch_dirs, rtol=0, atol=1e-13)
+    assert np.abs(np.linalg.norm(torch_dirs, axis=-1) - 1.0).max() < 1e-12
+    uv, _ = cam.project(torch.from_numpy(torch_dirs[::7, ::7].reshape(-1, 3)))
+    grid = cam.pixel_grid()[::7, ::7].reshape(-1, 2)
+    assert np.abs(uv.numpy() - grid).max() < 1e-6

@@ -1,9 +1,11 @@
-"""Build and load the C++ CPU kernel of the deformable convolution (fdn/nn/csrc).
+"""Build and load fdn's C++ CPU kernels (fdn/nn/csrc).
 
-`python -m fdn.nn.build` compiles fdn/nn/csrc/deform_im2col.cpp with g++ against
-the installed torch into fdn/nn/_build/ (scripts/setup.sh runs it, so `make
-setup` builds it); `load()` loads a build that matches the current source and
-torch version and registers ``torch.ops.fdn.deform_im2col`` and its backward.
+`python -m fdn.nn.build` compiles fdn/nn/csrc/*.cpp with g++ against the
+installed torch into fdn/nn/_build/ (scripts/setup.sh runs it, so `make setup`
+builds it); `load()` loads a build that matches the current sources and torch
+version and registers ``torch.ops.fdn.deform_im2col`` (+ backward), the
+deformable convolution's gather, and ``torch.ops.fdn.fisheye_pixel_rays``,
+fdn.camera's per-pixel ray table.
 Anything missing (no compiler, a stale or absent build, a non-CPU torch
 without the headers) leaves the pure-torch path in place: `load()` returns
 False and `why_unavailable()` says why, once, in one line.
@@ -23,9 +25,10 @@ from pathlib import Path
 
 import torch
 
-__all__ = ["SOURCE", "BUILD_DIR", "library_path", "build", "load", "available", "why_unavailable"]
+__all__ = ["SOURCES", "BUILD_DIR", "library_path", "build", "load", "available", "why_unavailable"]
 
-SOURCE = Path(__file__).resolve().parent / "csrc" / "deform_im2col.cpp"
+SOURCES = (Path(__file__).resolve().parent / "csrc" / "deform_im2col.cpp",
+           Path(__file__).resolve().parent / "csrc" / "fisheye_rays.cpp")
 BUILD_DIR = Path(__file__).resolve().parent / "_build"
 _DISABLE_ENV = "FDN_DISABLE_CPP_EXT"
 
@@ -34,7 +37,7 @@ _state: dict[str, object] = {"loaded": None, "why": ""}
 
 def library_path() -> Path:
     """The shared library for this source and this torch (a hash of both names it)."""
-    digest = hashlib.sha256(SOURCE.read_bytes() + torch.__version__.encode()).hexdigest()[:12]
+    digest = hashlib.sha256(b"".join(p.read_bytes() for p in SOURCES) + torch.__version__.encode()).hexdigest()[:12]
     return BUILD_DIR / f"fdn_deform_cpu_{digest}.so"
 
 
@@ -53,7 +56,7 @@ def _compile_command(out: Path) -> list[str]:
     for inc in include_paths():
         cmd += ["-isystem", inc]
     cmd += ["-isystem", sysconfig.get_paths()["include"]]
-    cmd += [str(SOURCE), "-o", str(out)]
+    cmd += [*map(str, SOURCES), "-o", str(out)]
     for lib in library_paths():
         cmd += [f"-L{lib}", f"-Wl,-rpath,{lib}"]
     cmd += ["-lc10", "-ltorch_cpu"]
@@ -74,7 +77,7 @@ def build(verbose: bool = False) -> Path:
     if proc.returncode != 0:
         tmp.unlink(missing_ok=True)
         tail = "\n".join(proc.stderr.strip().splitlines()[-20:])
-        raise RuntimeError(f"compiling {SOURCE.name} failed:\n{tail}")
+        raise RuntimeError(f"compiling {', '.join(p.name for p in SOURCES)} failed:\n{tail}")
     os.replace(tmp, out)
     for stale in BUILD_DIR.glob("fdn_deform_cpu_*.so"):  # earlier sources or torch versions
         if stale != out:
