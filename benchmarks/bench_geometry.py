@@ -21,6 +21,7 @@ import torch
 
 from benchmarks.common import RESULTS, commit, machine, time_repeats, write_json
 from fdn.camera import FisheyeCamera
+from fdn.nn import _ext
 from fdn.paths import default_calibration
 from fdn.pose import pose_to_transform
 from fdn.warp import inverse_warp
@@ -38,6 +39,8 @@ def bench_lookup_table(calibration: dict, repeats: int, n_roots: int = 2000) -> 
         fresh.pixel_rays(dtype=torch.float32)
 
     lut = time_repeats(build, repeats)
+    with _ext.disabled():  # the pure-torch fallback of the same algorithm, same run
+        lut_torch = time_repeats(build, repeats)
     rng = np.random.default_rng(0)
     u = rng.uniform(-0.5, width - 0.5, n_roots)
     v = rng.uniform(-0.5, height - 0.5, n_roots)
@@ -57,6 +60,9 @@ def bench_lookup_table(calibration: dict, repeats: int, n_roots: int = 2000) -> 
     return {
         "image": f"{width}x{height}",
         "lut_and_pixel_rays": lut,
+        "cpp_kernel": _ext.available(),
+        "lut_and_pixel_rays_torch_fallback": lut_torch,
+        "kernel_speedup_vs_torch_fallback": lut_torch["median_s"] / lut["median_s"],
         "numpy_roots_sample": {"pixels": n_roots, **per_sample},
         "numpy_roots_all_pixels_extrapolated_s": extrapolated,
         "speedup_vs_numpy_roots": extrapolated / lut["median_s"],
@@ -117,6 +123,7 @@ def markdown_table(results: dict[str, Any], machine: dict[str, Any]) -> str:
     lut, pu, warp = results["lookup_table"], results["project_unproject"], results["inverse_warp"]
     rows = [
         ("LUT + pixel_rays, 1280x966 (float32)", f"{lut['lut_and_pixel_rays']['median_s'] * 1e3:.1f} ms"),
+        ("the same, pure-torch fallback", f"{lut['lut_and_pixel_rays_torch_fallback']['median_s'] * 1e3:.1f} ms"),
         ("numpy.roots per pixel, 1280x966 (extrapolated from 2000 px)",
          f"{lut['numpy_roots_all_pixels_extrapolated_s']:.1f} s ({lut['speedup_vs_numpy_roots']:.0f}x slower)"),
         ("project, 1e6 points float32", f"{pu['project']['points_per_s'] / 1e6:.1f} M points/s"),

@@ -9,6 +9,7 @@ Writes benchmarks/results/nn.json atomically:
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import time
 from pathlib import Path
@@ -17,27 +18,44 @@ import torch
 import torch.nn.functional as F
 
 from benchmarks.common import RESULTS, commit, machine, time_repeats, write_json
-from fdn.nn import DistanceNet, deform_conv2d
+from benchmarks.bench_train import _perturb_offsets
+from fdn.nn import DistanceNet, _ext, deform_conv2d, deform_conv2d_reference
+from fdn.nn.precision import autocast
 
 OUT = RESULTS / "nn.json"
 
 
 def bench_distancenet(height: int, width: int, batch: int, repeats: int) -> dict:
-    """Median forward+backward of DistanceNet (ResNet18, group norm, pixel shuffle)."""
+    """Median forward+backward of DistanceNet (ResNet18, group norm, pixel shuffle).
+
+    plain / deformable (C++ kernel) / deformable_reference (pure torch, the path before
+    issue 8), float32, and plain / deformable under bfloat16 autocast; deformable
+    layers with offsets of about a pixel (see bench_train._perturb_offsets).
+    """
     out = {}
     image = torch.rand(batch, 3, height, width)
-    for deformable in (True, False):
+    variants = (("plain", False, False, "float32"), ("deformable", True, True, "float32"),
+                ("deformable_reference", True, False, "float32"), ("plain_bf16", False, False, "bfloat16"),
+                ("deformable_bf16", True, True, "bfloat16"))
+    for name, deformable, kernel, precision in variants:
         torch.manual_seed(0)
         net = DistanceNet(18, deformable=deformable)
+        _perturb_offsets(net)
 
         def step() -> None:
             net.zero_grad(set_to_none=True)
-            loss = sum(o.mean() for o in net(image).values())
+            with autocast("cpu", precision):
+                outputs = net(image)
+            loss = sum(o.float().mean() for o in outputs.values())
             loss.backward()
 
-        out["deformable" if deformable else "plain"] = time_repeats(step, repeats)
-    out["overhead_ratio"] = out["deformable"]["median_s"] / out["plain"]["median_s"]
-    out["overhead_ratio_cpu"] = out["deformable"]["median_cpu_s"] / out["plain"]["median_cpu_s"]
+        with contextlib.nullcontext() if kernel else _ext.disabled():
+            out[name] = time_repeats(step, repeats)
+    for name in ("deformable", "deformable_reference", "deformable_bf16"):
+        base = "plain_bf16" if name.endswith("bf16") else "plain"
+        out[f"overhead_ratio_{name}"] = out[name]["median_s"] / out[base]["median_s"]
+        out[f"overhead_ratio_cpu_{name}"] = out[name]["median_cpu_s"] / out[base]["median_cpu_s"]
+    out["kernel_speedup"] = out["deformable_reference"]["median_s"] / out["deformable"]["median_s"]
     return out
 
 
@@ -54,6 +72,13 @@ def bench_layer(name: str, batch: int, in_ch: int, out_ch: int, height: int, wid
         with torch.no_grad():
             deform_conv2d(x, offset, w, padding=1, mask=mask)
 
+    def reference_fwd() -> None:
+        with torch.no_grad():
+            deform_conv2d_reference(x, offset, w, padding=1, mask=mask)
+
+    def reference_fb() -> None:
+        deform_conv2d_reference(x, offset, w, padding=1, mask=mask).sum().backward()
+
     def conv_fwd() -> None:
         with torch.no_grad():
             F.conv2d(x, w, padding=1)
@@ -65,11 +90,15 @@ def bench_layer(name: str, batch: int, in_ch: int, out_ch: int, height: int, wid
         F.conv2d(x, w, padding=1).sum().backward()
 
     for key, fn in (("deform_forward", deform_fwd), ("conv_forward", conv_fwd),
-                    ("deform_forward_backward", deform_fb), ("conv_forward_backward", conv_fb)):
+                    ("deform_forward_backward", deform_fb), ("conv_forward_backward", conv_fb),
+                    ("reference_forward", reference_fwd), ("reference_forward_backward", reference_fb)):
         result[key] = time_repeats(fn, repeats)
     result["forward_ratio"] = result["deform_forward"]["median_s"] / result["conv_forward"]["median_s"]
     result["forward_backward_ratio"] = (result["deform_forward_backward"]["median_s"]
                                         / result["conv_forward_backward"]["median_s"])
+    result["reference_forward_ratio"] = result["reference_forward"]["median_s"] / result["conv_forward"]["median_s"]
+    result["reference_forward_backward_ratio"] = (result["reference_forward_backward"]["median_s"]
+                                                  / result["conv_forward_backward"]["median_s"])
     result["forward_ratio_cpu"] = result["deform_forward"]["median_cpu_s"] / result["conv_forward"]["median_cpu_s"]
     result["forward_backward_ratio_cpu"] = (result["deform_forward_backward"]["median_cpu_s"]
                                             / result["conv_forward_backward"]["median_cpu_s"])
@@ -90,9 +119,9 @@ def main(argv: list[str] | None = None, prog: str = "bench_nn") -> int:
     started = time.perf_counter()
     machine_info = machine()
     results: dict = {}
-    for width, height in ((256, 128), (512, 256)):
-        key = f"distancenet_fwd_bwd_{width}x{height}_b2"
-        results[key] = bench_distancenet(height, width, batch=2, repeats=args.repeats)
+    for width, height in ((256, 128),):
+        key = f"distancenet_fwd_bwd_{width}x{height}_b6"  # 6 frames: a batch of 2 snippets of 3
+        results[key] = bench_distancenet(height, width, batch=6, repeats=args.repeats)
         print(key, json.dumps({k: (v["median_s"] if isinstance(v, dict) else v) for k, v in results[key].items()}),
               flush=True)
     # Typical layers at 512x256 input: encoder layer2 (stride 8) and the full-resolution decoder block.
@@ -100,7 +129,7 @@ def main(argv: list[str] | None = None, prog: str = "bench_nn") -> int:
                        ("layer_decoder_16ch_256x512", (2, 16, 16, 256, 512))):
         results[name] = bench_layer(name, *spec, repeats=args.repeats)
         print(name, json.dumps({k: v for k, v in results[name].items() if "ratio" in k}), flush=True)
-    payload = {"commit": commit(), "machine": machine_info, "torch": torch.__version__,
+    payload = {"commit": commit(), "machine": machine_info, "torch": torch.__version__, "cpp_kernel": _ext.available(),
                "results": results, "total_wall_s": time.perf_counter() - started}
     write_json(args.out, payload)
     print(f"wrote {args.out} in {payload['total_wall_s']:.1f} s")

@@ -16,16 +16,18 @@ single g++ command links it against libtorch (about a minute on 2 cores).
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import shutil
 import subprocess
 import sysconfig
+from collections.abc import Iterator
 from pathlib import Path
 
 import torch
 
-__all__ = ["SOURCES", "BUILD_DIR", "library_path", "build", "load", "available", "why_unavailable"]
+__all__ = ["SOURCES", "BUILD_DIR", "library_path", "build", "load", "available", "why_unavailable", "disabled"]
 
 SOURCES = (Path(__file__).resolve().parent / "csrc" / "deform_im2col.cpp",
            Path(__file__).resolve().parent / "csrc" / "fisheye_rays.cpp")
@@ -115,3 +117,16 @@ def why_unavailable() -> str:
     """One line: why the C++ kernel is not in use ("" when it is)."""
     load()
     return str(_state["why"])
+
+
+@contextlib.contextmanager
+def disabled() -> Iterator[None]:
+    """Within the block fdn uses its pure-torch paths (benchmarks time both in one run)."""
+    load()
+    saved = dict(_state)
+    _state.update(loaded=False, why="disabled by fdn.nn._ext.disabled()")
+    try:
+        yield
+    finally:
+        _state.clear()
+        _state.update(saved)
