@@ -35,7 +35,6 @@ from fdn.checkpoint import check_output_dir, load_distance_net, resolve_device
 from fdn.config import Config
 from fdn.data import CropBox, network_camera, preprocess_image, scaled_crop
 from fdn.errors import UserError
-from fdn.nn.precision import autocast, to_float32
 from fdn.io_woodscape import load_calibration
 
 __all__ = ["IMAGE_EXTENSIONS", "VIDEO_EXTENSIONS", "Predictor", "iter_inputs", "main"]
@@ -81,8 +80,7 @@ class Predictor:
             )
         c, cfg = self.crop, self.cfg
         image = preprocess_image(rgb, c, cfg.data.width, cfg.data.height)
-        with autocast(self.device, cfg.train.precision):
-            out = to_float32(self.net(image[None].to(self.device)))
+        out = self.net(image[None].to(self.device))
         pred = out[min(out)][:, :1]
         if cfg.model.output == "depth":
             pred = depth_to_distance(pred, self.net_camera)

@@ -34,7 +34,7 @@ def setup(tmp_path_factory, front_json_path):
             d[rng.random((H, W)) < 0.2] = 0.0  # pixels without ground truth
             np.save(seq / "distance" / f"{f:06d}.npy", d)
     (root / "ds" / "manifest.json").write_text(json.dumps({"splits": {"test": ["seq_a", "seq_b"], "train": []}}))
-    cfg = load_config("smoke", ["model.deformable=false", "train.precision=float32"])  # compared with the float32 net
+    cfg = load_config("smoke", ["model.deformable=false"])
     torch.manual_seed(1)
     net, _ = build_networks(cfg)
     ckpt = root / "ckpt.pt"

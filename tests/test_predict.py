@@ -21,8 +21,7 @@ from fdn.predict import main
 
 @pytest.fixture(scope="module")
 def tiny_checkpoint(tmp_path_factory):
-    # 96x64 network input; float32: the test compares with the float32 network run directly
-    cfg = load_config("smoke", ["model.deformable=false", "train.precision=float32"])
+    cfg = load_config("smoke", ["model.deformable=false"])  # 96x64 network input
     torch.manual_seed(0)
     distance_net, _ = build_networks(cfg)
     path = tmp_path_factory.mktemp("ckpt") / "tiny.pt"
