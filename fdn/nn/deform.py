@@ -15,11 +15,22 @@ torch, so it is re-implemented here):
 * input channels are split evenly among the offset groups; `groups` (grouped
   convolution) is inferred from weight.shape[1] = in_channels / groups.
 
-Implementation: one `grid_sample` call (bilinear, zeros padding,
-align_corners=True, x_norm = 2x/(W-1) - 1, the project's pixel convention)
-gathers every tap of every output pixel into a column tensor
-[B, C*K, Ho*Wo], which one batched matmul contracts with the weight. It is
-differentiable in input, offset, mask, weight and bias through autograd.
+Two implementations, tested against the same independent references
+(tests/test_nn.py) and against each other:
+
+* CPU with the C++ kernel built (fdn/nn/csrc/deform_im2col.cpp, `python -m
+  fdn.nn.build`): a bilinear im2col on the channels-last input, modulated by
+  the mask, into columns [B, Ho, Wo, K, C] (sampling positions always in
+  float32/float64), one GEMM with the weight (bfloat16 under CPU autocast),
+  and an explicit backward (`_DeformIm2col`: the scatter into per-thread
+  buffers and the offset/mask gradients in one pass) instead of grid_sample's
+  slow backward;
+* `deform_conv2d_reference`, pure torch, any device, traceable (used while
+  tracing or exporting to ONNX): one `grid_sample` call (bilinear, zeros
+  padding, align_corners=True, x_norm = 2x/(W-1) - 1, the project's pixel
+  convention) gathers every tap of every output pixel into a column tensor
+  [B, C*K, Ho*Wo], which one batched matmul contracts with the weight;
+  differentiable through autograd.
 """
 
 from __future__ import annotations
