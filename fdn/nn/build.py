@@ -1,4 +1,4 @@
-"""`python -m fdn.nn.build [-v]`: compile the C++ deformable-convolution kernel (fdn/nn/_ext.py).
+"""`python -m fdn.nn.build [-v]`: compile fdn's C++ CPU kernels (fdn/nn/_ext.py).
 
 Exits 0 with a one-line warning when it cannot be built: fdn then uses the
 pure-torch path, which is correct but several times slower on CPU.
@@ -16,10 +16,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         path = _ext.build(verbose="-v" in args)
     except Exception as exc:  # a missing compiler or headers: warn, keep the fallback
-        print(f"[fdn] WARNING: the C++ deformable-convolution kernel was not built ({exc}); "
-              f"fdn uses the pure-torch path (several times slower on CPU)", file=sys.stderr)
+        print(f"[fdn] WARNING: fdn's C++ CPU kernels (deformable convolution, pixel rays) were not built ({exc}); "
+              f"fdn uses its pure-torch paths (several times slower on CPU)", file=sys.stderr)
         return 0
-    print(f"[fdn] C++ deformable-convolution kernel: {path.name}")
+    print(f"[fdn] C++ CPU kernels: {path.name}")
     return 0
 
 
