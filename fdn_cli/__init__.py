@@ -24,6 +24,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("fdn.evaluate", "evaluate a checkpoint against ground-truth distance"),
     "predict": ("fdn.predict", "run a checkpoint on images, folders or videos"),
     "doctor": ("fdn.doctor", "preflight a data folder: layout, calibrations, vehicle data, image sizes"),
+    "export": ("fdn.export", "export a checkpoint's distance network to ONNX (with a JSON sidecar)"),
 }
 
 
