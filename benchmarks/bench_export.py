@@ -7,9 +7,12 @@ against torch, and the median time of one forward pass in torch (eval, no_grad)
 and in onnxruntime's CPU provider, both with the same number of intra-op threads
 (onnxruntime: inter-op 1, sequential execution), timed alternately in one process.
 
-Run: .venv/bin/python -m benchmarks.bench_export [--repeats N] [--threads T] [--size WxH] [--out PATH]
-Writes benchmarks/results/export.json atomically:
-{"commit", "machine", "results": {variant: {"torch", "onnxruntime", frames/s, ratio, ...}}}.
+Run: .venv/bin/python -m benchmarks.bench_export [--repeats N] [--threads T ...] [--size WxH] [--out PATH]
+Writes benchmarks/results/export.json atomically: {"commit", "machine", "results":
+{"<variant>_threads<T>": {"torch", "onnxruntime" (median_s, median_cpu_s, frames_per_s),
+"onnxruntime_speedup", "export_s", "max_relative_error", ...}}}. On a shared machine
+prefer the 1-thread figures: multi-threaded runtimes spin in their barriers while
+other jobs hold the cores, which inflates both wall and CPU time.
 """
 
 from __future__ import annotations
@@ -86,26 +89,27 @@ def bench_variant(deformable: bool, width: int, height: int, threads: int, repea
 def main(argv: list[str] | None = None, prog: str = "bench_export") -> int:
     parser = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=7)
-    parser.add_argument("--threads", type=int, default=torch.get_num_threads(),
-                        help="intra-op threads of both torch and onnxruntime (default: torch's)")
+    parser.add_argument("--threads", type=int, nargs="+", default=[1, torch.get_num_threads()],
+                        help="intra-op thread counts, each used by both torch and onnxruntime "
+                             "(default: 1 and torch's default)")
     parser.add_argument("--size", default="512x256", help="WIDTHxHEIGHT, multiples of 32")
     parser.add_argument("--out", type=Path, default=OUT)
     args = parser.parse_args(argv)
     import onnxruntime as ort
 
     width, height = parse_size(args.size)
-    torch.set_num_threads(args.threads)
     info = machine()
-    results = {}
-    for deformable in (False, True):
-        key = "deformable" if deformable else "plain"
-        results[key] = bench_variant(deformable, width, height, args.threads, args.repeats)
-        r = results[key]
-        print(f"{key:10s} {r['size']}: torch {r['torch']['frames_per_s']:.2f} frames/s, onnxruntime "
-              f"{r['onnxruntime']['frames_per_s']:.2f} frames/s (x{r['onnxruntime_speedup']:.2f}), "
-              f"export {r['export_s']:.0f} s, max rel error {r['max_relative_error']:.1e}", flush=True)
-    write_json(args.out, {"commit": commit(), "machine": info, "threads": args.threads,
-                          "onnxruntime": ort.__version__, "results": results})  # fmt: skip
+    results: dict = {}
+    for threads in dict.fromkeys(args.threads):
+        torch.set_num_threads(threads)
+        for deformable in (False, True):
+            key = f"{'deformable' if deformable else 'plain'}_threads{threads}"
+            results[key] = r = {"threads": threads, **bench_variant(deformable, width, height, threads, args.repeats)}
+            print(f"{key:20s} {r['size']}: torch {r['torch']['frames_per_s']:.2f} frames/s, onnxruntime "
+                  f"{r['onnxruntime']['frames_per_s']:.2f} frames/s (x{r['onnxruntime_speedup']:.2f}), "
+                  f"export {r['export_s']:.0f} s, max rel error {r['max_relative_error']:.1e}", flush=True)
+    write_json(args.out, {"commit": commit(), "machine": info, "onnxruntime": ort.__version__,
+                          "results": results})  # fmt: skip
     print(f"wrote {args.out}")
     return 0
 

@@ -2,7 +2,8 @@
 
     fdn synth render --preset city --seed 3 --frames 60 --size 640x483 [--spp N]
                      [--shading path|albedo] [--calib FILE] [--fps 30] --out DIR
-    fdn synth dataset --config FILE --out DIR
+    fdn synth dataset --config FILE --out DIR [--shard I/N]
+    fdn synth verify DIR [--config FILE]
 
 Bad input (preset, size, numbers, calibration, output path) is reported in one
 line without a traceback; the exit status is 2. SIGTERM stops a render the way
@@ -61,7 +62,7 @@ def _size(text: str) -> tuple[int, int]:
 
 def _parser(prog: str) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=prog, description="Render synthetic fisheye sequences (WoodScape schema) with Mitsuba 3.")
-    sub = p.add_subparsers(dest="command", required=True, metavar="{render,dataset}")
+    sub = p.add_subparsers(dest="command", required=True, metavar="{render,dataset,verify}")
     r = sub.add_parser("render", help="render one sequence folder (resumable)")
     r.add_argument("--preset", required=True, help="scene preset: city, residential, suburban, or a preset TOML file")
     r.add_argument("--seed", type=int, default=0, help="scene seed (also seeds the sampler)")
@@ -88,6 +89,12 @@ def _parser(prog: str) -> argparse.ArgumentParser:
     d.add_argument("--cameras", default="FV", help="woodscape-release: cameras to render, e.g. FV,MVL,MVR,RV")
     d.add_argument("--camera-calib", action="append", default=[], metavar="CAM=FILE",
                    help="woodscape-release: a real calibration for a rig camera (default: synthetic stand-ins)")
+    d.add_argument("--shard", default=None, metavar="I/N",
+                   help="render shard I of N (0 <= I < N) so that N processes fill one folder; default: "
+                        "$FDN_SHARD, else a Slurm job array's index, else everything")
+    v = sub.add_parser("verify", help="list missing or incomplete frames of a dataset folder (exit 1 if any)")
+    v.add_argument("dir", help="dataset folder")
+    v.add_argument("--config", default=None, help="dataset TOML to check against (default: DIR/manifest.json)")
     return p
 
 
@@ -140,16 +147,21 @@ def _run(args: argparse.Namespace, prog: str) -> int:
                 f"{res['out_dir']}: {len(res['rendered'])} frames rendered, {len(res['skipped'])} kept "
                 f"({res['seconds']:.1f} s)"
             )
+        elif args.command == "verify":
+            from synth.dataset import verify_command
+
+            return verify_command(args.dir, args.config)
         elif args.layout == "woodscape-release":
+            from synth.dataset import resolve_shard
             from synth.release import main_release
 
+            if resolve_shard(args.shard) is not None:
+                raise UserError("--shard / FDN_SHARD / a Slurm array: sharding renders --layout sequences only")
             main_release(args)
         else:
-            from synth.dataset import render_dataset
+            from synth.dataset import dataset_command
 
-            manifest = render_dataset(args.config, args.out, progress=not args.no_progress)
-            counts = ", ".join(f"{k}: {len(v)}" for k, v in manifest["splits"].items())
-            print(f"{Path(args.out) / 'manifest.json'}: {counts} sequences")
+            return dataset_command(args.config, args.out, args.shard, progress=not args.no_progress)
     except UserError as e:
         print(f"{prog}: error: {e}", file=sys.stderr)
         return 2
