@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import copy
 import hashlib
 import logging
 import os
@@ -52,6 +53,7 @@ import torch
 from torch import Tensor, nn
 
 from fdn.atomic import atomic_write_bytes, write_json
+from fdn.checkpoint import check_output_dir, load_distance_net
 from fdn.config import Config
 from fdn.errors import UserError
 from fdn.nn import DistanceNet
@@ -122,19 +124,11 @@ def sidecar_path(out: str | os.PathLike[str]) -> Path:
 
 
 def _check_writable(out: Path) -> None:
-    """Fail before the (slow) export when ``out`` cannot be written."""
+    """Fail before the (slow) export when ``out`` cannot be written (its folder is created)."""
     if out.is_dir():
         raise UserError(f"--out {out}: is a folder; give the model's file name, e.g. {out / 'model.onnx'}")
-    probe = out.parent
-    while not probe.exists():  # the first existing ancestor must be a writable folder
-        if probe.parent == probe:
-            break
-        probe = probe.parent
-    if not probe.is_dir():
-        raise UserError(f"--out {out}: {probe} is not a folder")
-    # the files are replaced atomically (temp file + rename): the folder must be writable
-    if not os.access(probe, os.W_OK | os.X_OK):
-        raise UserError(f"--out {out}: folder {probe} is not writable")
+    # the files are replaced atomically (temp file + rename): their folder must be writable
+    check_output_dir(out.parent, "--out")
 
 
 @contextlib.contextmanager
@@ -159,8 +153,6 @@ def export_distance_net(net: DistanceNet, width: int, height: int, dynamic_batch
     The network is exported in float32, eval mode, on the CPU; ``net`` itself is
     left unchanged. The output is named after the quantity: ``distance`` or ``depth``.
     """
-    import copy
-
     head = DistanceHead(copy.deepcopy(net).float().cpu().eval())
     example = torch.rand(1 if not dynamic_batch else 2, 3, height, width, generator=torch.Generator().manual_seed(0))
     dynamic_shapes = ({0: torch.export.Dim("batch")},) if dynamic_batch else None
@@ -318,8 +310,6 @@ def export_checkpoint(checkpoint: str | os.PathLike[str], out: str | os.PathLike
     a maximum relative error above ``tolerance`` raises :class:`ExportError` and
     writes nothing. Returns the sidecar dict. Both files are written atomically.
     """
-    from fdn.train import load_distance_net  # the trainer's loader: one checkpoint format
-
     out, checkpoint = Path(out), Path(checkpoint)
     _check_writable(out)
     net, cfg, state = load_distance_net(checkpoint, "cpu")
