@@ -477,23 +477,43 @@ def main(argv: Sequence[str] | None = None, prog: str = "fdn train") -> int:
         changed = architecture_changes(saved, cfg)
         if changed:  # before building anything: the weights could not be loaded
             raise UserError(f"--resume {ckpt}: cannot change the architecture of a run: {', '.join(changed)}")
-        trainer = Trainer(cfg, out, resume=ckpt)
+        trainer = _trainer_class()(cfg, out, resume=ckpt)
     else:
         cfg = load_config(args.config, overrides)
-        trainer = Trainer(cfg, out)
-    print(f"{prog}: {len(trainer.dataset)} snippets ({trainer.dataset.num_static_dropped} static dropped), "
-          f"{trainer.steps_per_epoch} steps/epoch, device {trainer.device}, out {out}")  # fmt: skip
+        trainer = _trainer_class()(cfg, out)
+    rank = int(os.environ.get("RANK", "0"))  # under torchrun only rank 0 reports progress
+    if rank == 0:
+        print(f"{prog}: {len(trainer.dataset)} snippets ({trainer.dataset.num_static_dropped} static dropped), "
+              f"{trainer.steps_per_epoch} steps/epoch, device {trainer.device}, out {out}")  # fmt: skip
     try:
         summary = trainer.train()
     except NonFiniteLossError as err:
-        print(f"{prog}: stopped: {err}", file=sys.stderr)
+        print(f"{prog}: stopped{f' (rank {rank})' if _distributed() else ''}: {err}", file=sys.stderr)
         return 1
     except TrainingInterrupted as stop:
-        print(f"{prog}: {stop}; continue with: {prog} --resume --out {out}", file=sys.stderr)
+        if rank == 0:
+            print(f"{prog}: {stop}; continue with: {prog} --resume --out {out}", file=sys.stderr)
         return 128 + stop.signum  # the shell's convention for a signal
-    print(f"{prog}: {summary['reason']}: epoch {summary['epoch']}, step {summary['step']}, "
-          f"loss {summary['final_loss']:.4f}, {summary['elapsed_s']:.0f} s; checkpoint {summary['checkpoint']}")
+    finally:
+        if _distributed() and torch.distributed.is_initialized():
+            torch.distributed.destroy_process_group()
+    if rank == 0:
+        print(f"{prog}: {summary['reason']}: epoch {summary['epoch']}, step {summary['step']}, "
+              f"loss {summary['final_loss']:.4f}, {summary['elapsed_s']:.0f} s; checkpoint {summary['checkpoint']}")
     return 0
+
+
+def _distributed() -> bool:
+    return int(os.environ.get("WORLD_SIZE", "1")) > 1
+
+
+def _trainer_class() -> type[Trainer]:
+    """Trainer, or under torchrun (WORLD_SIZE > 1) fdn.distributed.DistributedTrainer."""
+    if _distributed():
+        from fdn.distributed import DistributedTrainer  # it imports this module: imported when used
+
+        return DistributedTrainer
+    return Trainer
 
 
 if __name__ == "__main__":
