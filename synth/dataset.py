@@ -254,7 +254,10 @@ def dataset_command(config_path: str, out_dir: str, shard_option: str | None, pr
 
 def verify_command(out_dir: str, config_path: str | None = None) -> int:
     """``fdn synth verify``: print every problem and a summary; 0 when complete, 1 when something is missing."""
-    report = verify_dataset(out_dir, config_path)
+    try:
+        report = verify_dataset(out_dir, config_path)
+    except OSError as e:  # an unreadable file: name it, one line
+        raise UserError(f"{e.filename or out_dir}: cannot read ({e.strerror or e})") from None
     for line in report.problems:
         print(f"{out_dir}: {line}")
     state = "complete" if report.complete else f"INCOMPLETE ({report.missing_frames} frames missing)"
