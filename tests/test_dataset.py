@@ -158,3 +158,7 @@ def test_verify_errors(tmp_path, capsys):
     assert "manifest.json" in err and "--config" in err and err.count("\n") == 1
     assert synth_main(["dataset", "--config", "x.toml", "--out", str(tmp_path / "o"), "--shard", "3/2"]) == 2
     assert "--shard" in capsys.readouterr().err
+    # the WoodScape release layout is not sharded: refused rather than rendered N times
+    assert synth_main(["dataset", "--config", "x.toml", "--out", str(tmp_path / "o"), "--layout",
+                       "woodscape-release", "--shard", "0/2"]) == 2  # fmt: skip
+    assert "sharding renders --layout sequences only" in capsys.readouterr().err
