@@ -28,6 +28,7 @@ bench: $(STAMP)
 	$(PY) -m benchmarks.bench_render
 	$(PY) -m benchmarks.bench_nn
 	$(PY) -m benchmarks.bench_train
+	$(PY) -m benchmarks.bench_export
 
 absrel: $(STAMP)
 	$(PY) -m benchmarks.absrel

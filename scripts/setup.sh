@@ -14,8 +14,11 @@ VENV=${1:-.venv}
 PYTHON=${PYTHON:-python3}
 
 have_llvm19() {
-    ldconfig -p 2>/dev/null | grep -qE 'libLLVM(-19|\.so\.19)' && return 0
-    ls /usr/lib/*/libLLVM-19.so* /usr/lib/llvm-19/lib/libLLVM*.so* >/dev/null 2>&1
+    # Not `grep -q`: it exits at the first match, ldconfig then dies of SIGPIPE and
+    # pipefail makes the whole check fail even where LLVM 19 is installed.
+    ldconfig -p 2>/dev/null | grep -E 'libLLVM(-19|\.so\.19)' >/dev/null && return 0
+    compgen -G '/usr/lib/*/libLLVM-19.so*' >/dev/null || compgen -G '/usr/lib/*/libLLVM.so.19*' >/dev/null \
+        || compgen -G '/usr/lib/llvm-19/lib/libLLVM*.so*' >/dev/null
 }
 if ! have_llvm19; then
     echo "[setup] libLLVM 19 missing: installing libllvm19 with apt"

@@ -20,7 +20,9 @@ import sys
 from pathlib import Path
 
 from fdn.errors import UserError
-from synth.sequence import MAX_FPS, MAX_WORLD_DURATION_S, MIN_FPS
+from synth.dataset import dataset_command, resolve_shard, verify_command
+from synth.release import main_release
+from synth.sequence import MAX_FPS, MAX_WORLD_DURATION_S, MIN_FPS, SequenceError, parse_size, render_sequence
 
 __all__ = ["main"]
 
@@ -52,7 +54,6 @@ def _float_in(lo: float, hi: float, hi_open: bool = False):
 
 
 def _size(text: str) -> tuple[int, int]:
-    from synth.sequence import SequenceError, parse_size
 
     try:
         return parse_size(text)
@@ -127,7 +128,6 @@ def main(argv: list[str] | None = None, prog: str = "fdn synth") -> int:
 def _run(args: argparse.Namespace, prog: str) -> int:
     try:
         if args.command == "render":
-            from synth.sequence import render_sequence
 
             res = render_sequence(
                 args.out,
@@ -148,18 +148,14 @@ def _run(args: argparse.Namespace, prog: str) -> int:
                 f"({res['seconds']:.1f} s)"
             )
         elif args.command == "verify":
-            from synth.dataset import verify_command
 
             return verify_command(args.dir, args.config)
         elif args.layout == "woodscape-release":
-            from synth.dataset import resolve_shard
-            from synth.release import main_release
 
             if resolve_shard(args.shard) is not None:
                 raise UserError("--shard / FDN_SHARD / a Slurm array: sharding renders --layout sequences only")
             main_release(args)
         else:
-            from synth.dataset import dataset_command
 
             return dataset_command(args.config, args.out, args.shard, progress=not args.no_progress)
     except UserError as e:

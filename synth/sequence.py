@@ -49,11 +49,14 @@ from typing import Any
 import numpy as np
 
 from fdn.atomic import remove_stale_temps
+from fdn.camera import CalibrationError
 from fdn.errors import UserError
-from fdn.io_woodscape import MAX_FRAME_INTERVAL_US, MIN_FRAME_INTERVAL_US
+from fdn.io_woodscape import MAX_FRAME_INTERVAL_US, MIN_FRAME_INTERVAL_US, load_calibration
 from fdn.paths import default_calibration
 from fdn.schema import ConfigError
+from synth import scene
 from synth.io import write_json, write_npy, write_ply, write_png
+from synth.render import DEFAULT_ALBEDO_SAMPLES, DEFAULT_SPP, Renderer, select_variant, subpixel_offsets
 
 __all__ = [
     "SequenceError",
@@ -268,8 +271,6 @@ def _check_float(value: Any, name: str, lo: float, hi: float, hi_open: bool = Fa
 
 
 def _load_camera(calib: str | os.PathLike | None, size: tuple[int, int]):
-    from fdn.camera import CalibrationError
-    from fdn.io_woodscape import load_calibration
 
     path = Path(calib) if calib is not None else default_calibration_path()
     camera = load_calibration(path)  # a missing file, a folder, non-UTF-8, bad fields: one line naming it
@@ -281,10 +282,9 @@ def _load_camera(calib: str | os.PathLike | None, size: tuple[int, int]):
 def _build_world(preset: Any, seed: int, duration_s: float):
     if not isinstance(preset, str):
         return preset  # a synth.world.World (tests, custom scenes)
-    from synth import scene as scene_module
 
     try:
-        return scene_module.build_world(preset, seed, duration_s=duration_s)
+        return scene.build_world(preset, seed, duration_s=duration_s)
     except ConfigError as e:
         raise SequenceError(f"scene preset {preset!r}: {e}") from None
 
@@ -315,7 +315,6 @@ def render_sequence(
         square, default synth.render.DEFAULT_ALBEDO_SAMPLES; 1 = pixel-centre lookup).
     Returns {"out_dir", "frames", "rendered": [indices], "skipped": [indices], "seconds"}.
     """
-    from synth.render import DEFAULT_ALBEDO_SAMPLES, DEFAULT_SPP, subpixel_offsets
 
     out_dir = Path(out_dir)
     width, height = parse_size(size)
@@ -354,7 +353,6 @@ def _render_locked(
     max_depth: int, denoise: bool, sensor: Any, albedo_samples_resolved: int,
 ) -> dict[str, Any]:  # fmt: skip
     """render_sequence after its arguments are checked; takes the folder lock once the folder exists."""
-    from synth.render import Renderer, select_variant
 
     width, height = size
     # The world's layout may depend on its duration: keep the builder's default (10 s)
