@@ -386,6 +386,14 @@ class _Sequence:
             return None
 
 
+def evenly_thinned(items: list, limit: int) -> list:
+    """At most ``limit`` of ``items`` (0 = all), evenly spread over the list (data.max_snippets)."""
+    if not limit or len(items) <= limit:
+        return items
+    keep = np.linspace(0, len(items) - 1, limit).round().astype(int)
+    return [items[i] for i in keep]
+
+
 class SnippetDataset(Dataset):
     """N-frame training snippets over sequence folders (see the module docstring for a sample).
 
@@ -429,9 +437,7 @@ class SnippetDataset(Dataset):
                     self.num_static_dropped += 1
                     continue
                 self.snippets.append((si, pos))
-        if cfg.max_snippets and len(self.snippets) > cfg.max_snippets:
-            keep = np.linspace(0, len(self.snippets) - 1, cfg.max_snippets).round().astype(int)
-            self.snippets = [self.snippets[i] for i in keep]
+        self.snippets = evenly_thinned(self.snippets, cfg.max_snippets)
         if not self.snippets:
             raise DataError(
                 f"data: no moving {n}-frame snippets in {len(self.sequences)} sequence(s) "

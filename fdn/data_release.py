@@ -39,6 +39,7 @@ from fdn.data import (
     DataError,
     color_jitter,
     displacement_matrix,
+    evenly_thinned,
     network_camera,
     preprocess_image,
     resample_nearest,
@@ -101,9 +102,7 @@ class ReleasePairDataset(Dataset):
                 self.num_static_dropped += 1
                 continue
             self.pairs.append((s, speeds, stamps))
-        if cfg.max_snippets and len(self.pairs) > cfg.max_snippets:
-            keep = np.linspace(0, len(self.pairs) - 1, cfg.max_snippets).round().astype(int)
-            self.pairs = [self.pairs[i] for i in keep]
+        self.pairs = evenly_thinned(self.pairs, cfg.max_snippets)
         if not self.pairs:
             raise DataError(
                 f"{self.root}: no moving pairs among {len(self.release)} samples "

@@ -307,3 +307,11 @@ def test_ground_truth_poses_match_the_objective_composition(tmp_path, small_cali
     assert set(composed) == set(gt)
     for key, T in gt.items():
         np.testing.assert_allclose(composed[key].numpy(), T.numpy(), atol=1e-10, err_msg=str(key))
+
+
+def test_evenly_thinned_keeps_the_ends_and_spreads_the_rest():
+    from fdn.data import evenly_thinned
+
+    assert evenly_thinned(list(range(10)), 4) == [0, 3, 6, 9]
+    assert evenly_thinned(list(range(10)), 0) == list(range(10))
+    assert evenly_thinned(list(range(3)), 5) == [0, 1, 2]

@@ -191,7 +191,7 @@ def deform_conv2d(
     Returns:
         [B, C_out, Ho, Wo] with Ho = (H + 2*pad_h - dil_h*(kh-1) - 1)//stride_h + 1.
 
-    On CPU with the C++ kernel built (`python -m fdn.nn._ext`, run by `make
+    On CPU with the C++ kernel built (`python -m fdn.nn.build`, run by `make
     setup`) the sampling is the kernel's bilinear im2col with an explicit
     backward, and the contraction one GEMM (bfloat16 under autocast); the
     output then has channels-last strides. Otherwise, and always while tracing
