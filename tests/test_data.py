@@ -19,6 +19,7 @@ import torch
 from fdn.camera import FisheyeCamera
 from fdn.config import load_config
 from fdn.data import (
+    evenly_thinned,
     DataError,
     SnippetDataset,
     collate_snippets,
@@ -310,8 +311,6 @@ def test_ground_truth_poses_match_the_objective_composition(tmp_path, small_cali
 
 
 def test_evenly_thinned_keeps_the_ends_and_spreads_the_rest():
-    from fdn.data import evenly_thinned
-
     assert evenly_thinned(list(range(10)), 4) == [0, 3, 6, 9]
     assert evenly_thinned(list(range(10)), 0) == list(range(10))
     assert evenly_thinned(list(range(3)), 5) == [0, 1, 2]
