@@ -72,6 +72,12 @@ class ModelConfig:
     # > 0: initial output of the distance heads in metres (bias init); 0 = zero biases
     # (sigmoid 0.5: 50 m on 0.1-100 m), the paper's implicit choice
     init_distance: float = 0.0
+    # PoseNet's input pairs: "temporal" (earlier, later; the past pair's transform is
+    # inverted, as monodepth2) | "target_first" (target, source for every source)
+    pose_order: str = "temporal"
+    # PoseNet's initial translation: "travel" (along the direction of travel in the camera
+    # frame, from the extrinsic) | "random" (a fresh decoder's random direction)
+    pose_init: str = "travel"
 
 
 @dataclass
@@ -153,6 +159,17 @@ class TrainConfig:
     # networks' compute dtype (fdn.nn.precision): "auto" = bfloat16 on CPUs with AMX/AVX512-BF16
     # and CUDA autocast, else float32; "float32", "bfloat16", "float16" (CUDA). Losses stay float32.
     precision: str = "auto"
+    # "self" (the paper's objective) | oracles: "gt_pose" (ground-truth relative poses in
+    # place of PoseNet's, translation still scaled by dx) | "gt_distance" (DistanceNet
+    # supervised on ground-truth distance, L1 on log distance)
+    supervision: str = "self"
+    # Ground-truth validation on data.val_split while training (the loss never reads it):
+    # every val_every steps and/or val_every_s training seconds (0 = off), on val_frames
+    # evenly spaced frames and val_snippets snippets; written to <run>/curve.json
+    val_every: int = 0
+    val_every_s: float = 0.0
+    val_frames: int = 24
+    val_snippets: int = 8
 
 
 @dataclass
@@ -225,6 +242,13 @@ RULES: dict[tuple[str, str], Field] = {
     ("train", "image_log_every"): Int(0),
     ("train", "threads"): Int(0),
     ("train", "precision"): Choice("auto", "float32", "bfloat16", "float16"),  # fdn.nn.precision.PRECISIONS
+    ("model", "pose_order"): Choice("temporal", "target_first"),  # fdn.nn.networks.PoseNet.snippet
+    ("model", "pose_init"): Choice("travel", "random"),
+    ("train", "supervision"): Choice("self", "gt_pose", "gt_distance"),  # fdn.train: the oracle ladder
+    ("train", "val_every"): Int(0),
+    ("train", "val_every_s"): Float(0.0),
+    ("train", "val_frames"): Int(0),
+    ("train", "val_snippets"): Int(0),
 }
 
 
