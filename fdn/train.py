@@ -84,7 +84,7 @@ from fdn.config import Config, apply_overrides, config_to_dict, load_config, sav
 from fdn.curve import LearningCurve
 from fdn.data import SnippetDataset, collate_snippets
 from fdn.errors import UserError
-from fdn.nn.networks import travel_direction
+from fdn.nn.networks import pose_pairs, travel_direction
 from fdn.nn.precision import autocast, to_float32
 from fdn.pose import invert_transform, scale_translation
 from fdn.validation import HeldOutFrames, HeldOutSnippets
@@ -322,8 +322,12 @@ class Trainer:
         c = n // 2
         sources = [s for s in range(n) if s != c]
         order = self.cfg.model.pose_order
+        first, second = pose_pairs(net_in, c, sources, order)
         with autocast(net_in.device, self.cfg.train.precision):  # PoseNet under the configured precision
-            euler, trans = to_float32(self.pose_net.snippet(net_in, c, sources, order))
+            # the module's forward (not a method): a DDP-wrapped PoseNet (fdn.distributed) works the same
+            euler, trans = to_float32(self.pose_net(first, second))
+        b = net_in.shape[0]
+        euler, trans = euler.reshape(b, len(sources), 3), trans.reshape(b, len(sources), 3)
         T_sc = objective.network_poses(euler, trans, dx, c, sources)  # dx is symmetric: |t| = dx either way
         if order == "temporal":  # the past pair gave T_c_s (earlier -> later)
             T_sc = {s: (invert_transform(T) if s < c else T) for s, T in T_sc.items()}

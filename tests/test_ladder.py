@@ -65,7 +65,7 @@ def test_gt_pose_oracle_never_calls_posenet_and_uses_the_true_motion(tiny_sequen
 
 
 def test_gt_distance_oracle_is_log_l1_on_the_ground_truth(tiny_sequence, tmp_path):
-    trainer = Trainer(_cfg(tiny_sequence, "train.supervision=gt_distance", "loss.num_scales=1",
+    trainer = Trainer(_cfg(tiny_sequence, "train.supervision=gt_distance", "loss.num_scales=1", "train.precision=float32",
                            "loss.backward_sequence=false", "loss.csdcl=false"), tmp_path / "run")  # fmt: skip
     assert trainer.dataset.load_distance and not trainer.dataset.load_pose
     batch = _batch(trainer)

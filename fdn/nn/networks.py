@@ -34,7 +34,7 @@ from .deform import DeformConv2d
 from .resnet import ResNetEncoder
 
 __all__ = ["sigmoid_to_distance", "sigmoid_to_depth", "DistanceNet", "PoseNet", "PoseDecoder",
-           "travel_direction"]
+           "travel_direction", "pose_pairs"]
 
 _WHERE = "fdn/nn/networks.py"
 
@@ -175,6 +175,25 @@ class PoseDecoder(nn.Module):
         return self.scale * self.pose2(x).mean(dim=(2, 3))
 
 
+def pose_pairs(images: Tensor, centre: int, sources: Sequence[int],
+               order: Literal["temporal", "target_first"] = "temporal") -> tuple[Tensor, Tensor]:  # fmt: skip
+    """PoseNet's inputs for the (centre, source) pairs of snippets: (first, second), each [B * S, 3, H, W].
+
+    images [B, N, 3, H, W], batch-major (sample b's sources are rows b*S .. b*S + S-1).
+    ``order = "target_first"``: each pair is (I_c, I_s), PoseNet's output is T_s_c;
+    ``"temporal"``: each pair is (earlier, later), the output is T_later_earlier, i.e.
+    T_s_c for a future source and T_c_s for a past one (the caller inverts those).
+    """
+    if order not in ("temporal", "target_first"):
+        raise ValueError(f"{_WHERE}: pose_pairs: order must be 'temporal' or 'target_first', got {order!r}")
+    _, _, ch, h, w = images.shape
+    if order == "target_first":
+        first, second = [centre] * len(sources), list(sources)
+    else:
+        first, second = [min(s, centre) for s in sources], [max(s, centre) for s in sources]
+    return images[:, first].reshape(-1, ch, h, w), images[:, second].reshape(-1, ch, h, w)
+
+
 def travel_direction(T_vehicle_camera: Any) -> np.ndarray:
     """Unit direction of travel (vehicle +x, ISO 8855 forward) in the camera frame: float64 [3].
 
@@ -218,24 +237,13 @@ class PoseNet(nn.Module):
 
     def snippet(self, images: Tensor, centre: int, sources: Sequence[int],
                 order: Literal["temporal", "target_first"] = "temporal") -> tuple[Tensor, Tensor]:  # fmt: skip
-        """One batched pass over the (centre, source) pairs of a snippet.
+        """One batched pass over the (centre, source) pairs of a snippet (see :func:`pose_pairs`).
 
-        images [B, N, 3, H, W]. ``order = "target_first"``: each pair is (I_c, I_s), the output
-        is T_s_c; ``"temporal"``: each pair is (earlier, later), the output is T_later_earlier,
-        i.e. T_s_c for a future source and T_c_s for a past one (the caller inverts those).
-        Returns (euler, translation), each [B, S, 3], sources in the given order.
+        images [B, N, 3, H, W]. Returns (euler, translation), each [B, S, 3], sources in the given order.
         """
-        if order not in ("temporal", "target_first"):
-            raise ValueError(f"{_WHERE}: PoseNet.snippet: order must be 'temporal' or 'target_first', got {order!r}")
-        b, _, ch, h, w = images.shape
-        if order == "target_first":
-            first = [centre] * len(sources)
-            second = list(sources)
-        else:
-            first = [min(s, centre) for s in sources]
-            second = [max(s, centre) for s in sources]
-        euler, trans = self(images[:, first].reshape(-1, ch, h, w), images[:, second].reshape(-1, ch, h, w))
-        return euler.reshape(b, len(sources), 3), trans.reshape(b, len(sources), 3)
+        first, second = pose_pairs(images, centre, sources, order)
+        euler, trans = self(first, second)
+        return euler.reshape(images.shape[0], len(sources), 3), trans.reshape(images.shape[0], len(sources), 3)
 
     def set_initial_translation(self, direction: Any, magnitude: float = 0.01) -> None:
         """Start the translation output at ``magnitude * direction / |direction|``.
