@@ -33,7 +33,7 @@ WORK = Path(__file__).resolve().parent / "work"
 
 #: The fixed synthetic sets: train scenes and held-out test scenes (other seeds).
 DATASETS = {
-    "full": """# benchmarks/absrel.py: fixed train set (6 scenes) and held-out test scenes (3, other seeds)
+    "full": """# benchmarks/absrel.py: fixed train set (6 scenes), validation scenes (3) and held-out test scenes (3, other seeds)
 name = "absrel"
 frames = 40
 size = "320x240"
@@ -45,6 +45,11 @@ shading = "path"
 city = [1, 2]
 residential = [1, 2]
 suburban = [1, 2]
+
+[splits.val]
+city = [201]
+residential = [202]
+suburban = [203]
 
 [splits.test]
 city = [101]

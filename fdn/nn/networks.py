@@ -6,17 +6,25 @@
   a*sigma + b spanning [1/max_depth, 1/min_depth] (monodepth2's disp_to_depth).
 * `DistanceNet`: ResNet encoder + DistanceDecoder; forward(image) gives
   distance (or depth) per scale, `forward_sigmoid` the raw sigmoids.
-* `PoseNet`: ResNet encoder on the 6-channel (target, source) pair and a
-  monodepth2 pose decoder (squeeze 1x1, two 3x3 convs, 1x1 to 6, spatial
-  mean, x0.01) predicting Euler angles and translation of T_source_target.
+* `PoseNet`: ResNet encoder on a 6-channel image pair and a monodepth2 pose
+  decoder (squeeze 1x1, two 3x3 convs, 1x1 to 6, spatial mean, x0.01)
+  predicting Euler angles and translation of the transform from the first
+  image's camera to the second's (T_second_first). The trainer feeds pairs
+  in temporal order (earlier, later) and inverts the past pair's transform,
+  as monodepth2 does, so the network never has to read the sign of the
+  motion from the pixels.
+* `travel_direction`: the vehicle's direction of travel in a camera's frame,
+  from its extrinsic; `PoseNet.set_initial_translation` starts the translation
+  output along it (a front camera's points come closer, a rear camera's
+  recede), instead of the random direction a fresh decoder has.
 """
 
 from __future__ import annotations
 
 import math
+from typing import Any, Literal
 
-from typing import Literal
-
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -25,7 +33,8 @@ from .decoder import DistanceDecoder
 from .deform import DeformConv2d
 from .resnet import ResNetEncoder
 
-__all__ = ["sigmoid_to_distance", "sigmoid_to_depth", "DistanceNet", "PoseNet", "PoseDecoder"]
+__all__ = ["sigmoid_to_distance", "sigmoid_to_depth", "DistanceNet", "PoseNet", "PoseDecoder",
+           "travel_direction"]
 
 _WHERE = "fdn/nn/networks.py"
 
@@ -166,15 +175,32 @@ class PoseDecoder(nn.Module):
         return self.scale * self.pose2(x).mean(dim=(2, 3))
 
 
-class PoseNet(nn.Module):
-    """Pose network on a (target, source) pair.
+def travel_direction(T_vehicle_camera: Any) -> np.ndarray:
+    """Unit direction of travel (vehicle +x, ISO 8855 forward) in the camera frame: float64 [3].
 
-    forward(target [B, 3, H, W], source [B, 3, H, W], both in [0, 1])
+    T_vehicle_camera: [4, 4] camera -> vehicle (fdn.camera.FisheyeCamera.T_vehicle_camera).
+    A front camera gets about (0, 0, 1) (its z axis), a rear camera about (0, 0, -1),
+    a side camera about (+-1, 0, 0). Driving forward by d metres, the transform from the
+    earlier camera to the later one, T_later_earlier, has translation -d * direction.
+    """
+    T = np.asarray(T_vehicle_camera, dtype=np.float64)
+    if T.shape != (4, 4):
+        raise ValueError(f"{_WHERE}: travel_direction: expected a 4x4 T_vehicle_camera, got shape {T.shape}")
+    d = T[:3, :3].T @ np.array([1.0, 0.0, 0.0])  # R_camera_vehicle e_x
+    return d / np.linalg.norm(d)
+
+
+class PoseNet(nn.Module):
+    """Pose network on an image pair.
+
+    forward(first [B, 3, H, W], second [B, 3, H, W], both in [0, 1])
         -> (euler [B, 3] radians (rx, ry, rz; fdn.pose convention R = Rz Ry Rx),
             translation [B, 3])
-    describing T_source_target: it maps points of the target camera into the
-    source camera (the paper's T_{t->t'}). The translation is up to scale;
-    fdn.pose.scale_translation gives it metric length.
+    describing T_second_first: it maps points of the first image's camera into
+    the second's. Called as (target, source) it is T_source_target (the paper's
+    T_{t->t'}); called in temporal order (earlier, later) it is T_later_earlier.
+    The translation is up to scale; fdn.pose.scale_translation gives it metric
+    length. `set_initial_translation(v)` makes the untrained output point along v.
     """
 
     def __init__(self, num_layers: int = 18, norm: Literal["group", "batch"] = "group",
@@ -189,3 +215,23 @@ class PoseNet(nn.Module):
                              f"{tuple(target.shape)} and {tuple(source.shape)}")
         pose = self.decoder(self.encoder(torch.cat((target, source), dim=1))[-1])
         return pose[:, :3], pose[:, 3:]
+
+    def set_initial_translation(self, direction: Any, magnitude: float = 0.01) -> None:
+        """Start the translation output at ``magnitude * direction / |direction|``.
+
+        Sets the translation biases of the last 1x1 convolution (the output is
+        0.01 * its spatial mean). At initialisation the input-dependent part of the
+        output is ~1e-3 (its random biases); 0.01 is ten times that, so the
+        direction is the one given, and scale_translation, which keeps only the
+        direction, starts the warp with the right sign of motion. The rotation is
+        left as it is (small).
+        """
+        d = torch.as_tensor(np.asarray(direction, dtype=np.float64)).reshape(-1)
+        if d.numel() != 3 or not torch.isfinite(d).all() or float(d.norm()) == 0.0:
+            raise ValueError(f"{_WHERE}: PoseNet.set_initial_translation: need a non-zero finite 3-vector, "
+                             f"got {np.asarray(direction).tolist()}")  # fmt: skip
+        if not magnitude > 0:
+            raise ValueError(f"{_WHERE}: PoseNet.set_initial_translation: magnitude must be > 0, got {magnitude}")
+        head = self.decoder.pose2
+        with torch.no_grad():
+            head.bias[3:] = (d / d.norm() * magnitude / self.decoder.scale).to(head.bias)

@@ -1,0 +1,107 @@
+"""fdn.validation: pose errors against scipy, and the held-out frames give fdn eval's numbers."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from fdn.baselines import BaselineNet
+from fdn.camera import FisheyeCamera
+from fdn.config import load_config
+from fdn.errors import UserError
+from fdn.evaluate import evaluate
+from fdn.metrics import distance_metrics
+from fdn.train import build_networks, save_model_checkpoint
+from fdn.validation import (HeldOutFrames, HeldOutSnippets, evenly_spaced, pose_errors, rotation_error_deg,
+                            translation_angle_deg)  # fmt: skip
+from test_data import write_sequence
+
+W, H = 160, 120
+
+
+def test_rotation_and_translation_errors_against_scipy():
+    rng = np.random.default_rng(0)
+    a = Rotation.random(20, random_state=1)
+    b = Rotation.random(20, random_state=2)
+    expect = np.degrees((a.inv() * b).magnitude())
+    got = rotation_error_deg(torch.from_numpy(a.as_matrix()), torch.from_numpy(b.as_matrix()))
+    np.testing.assert_allclose(got.numpy(), expect, atol=1e-6)
+    t1, t2 = rng.normal(size=(20, 3)), rng.normal(size=(20, 3))
+    cos = (t1 * t2).sum(1) / np.linalg.norm(t1, axis=1) / np.linalg.norm(t2, axis=1)
+    np.testing.assert_allclose(translation_angle_deg(torch.from_numpy(t1), torch.from_numpy(t2)).numpy(),
+                               np.degrees(np.arccos(cos)), atol=1e-6)  # fmt: skip
+    assert float(translation_angle_deg(torch.tensor([0.0, 0, 1]), torch.tensor([0.0, 0, -3]))) == pytest.approx(180)
+
+
+def test_pose_errors_of_a_known_perturbation():
+    T_gt = torch.eye(4, dtype=torch.float64).repeat(3, 1, 1)
+    T_gt[:, :3, 3] = torch.tensor([0.0, 0.0, -1.0])
+    T_pred = T_gt.clone()
+    T_pred[:, :3, :3] = torch.from_numpy(Rotation.from_euler("y", 2.0, degrees=True).as_matrix())
+    T_pred[:, :3, 3] = torch.tensor([math.sin(math.radians(10)), 0.0, -math.cos(math.radians(10))]) * 2.0
+    e = pose_errors(T_pred, T_gt)
+    assert e["rotation_deg"] == pytest.approx(2.0) and e["translation_deg"] == pytest.approx(10.0)
+    assert e["translation_ratio"] == pytest.approx(2.0) and e["pairs"] == 3
+
+
+def test_evenly_spaced():
+    assert evenly_spaced(5, 0) == [0, 1, 2, 3, 4] and evenly_spaced(5, 9) == [0, 1, 2, 3, 4]
+    assert evenly_spaced(11, 3) == [0, 5, 10]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory, front_json_path):
+    root = tmp_path_factory.mktemp("val")
+    calib = FisheyeCamera.from_woodscape(front_json_path).resized(W, H).to_woodscape()
+    rng = np.random.default_rng(0)
+    for name in ("train_a", "test_a", "test_b"):
+        seq = write_sequence(root / "ds" / name, calib, [20.0, 25.0, 20.0, 30.0], seed=len(name) + ord(name[-1]))
+        for f in range(4):
+            d = rng.uniform(1.0, 90.0, (H, W)).astype(np.float32)
+            d[rng.random((H, W)) < 0.2] = 0.0
+            np.save(seq / "distance" / f"{f:06d}.npy", d)
+    (root / "ds" / "manifest.json").write_text(json.dumps({"splits": {"train": ["train_a"],
+                                                                       "test": ["test_a", "test_b"]}}))  # fmt: skip
+    return root / "ds"
+
+
+def test_held_out_frames_reproduce_fdn_eval(dataset, tmp_path):
+    cfg = load_config("smoke", ["model.deformable=false", f"data.dataset={dataset}"])
+    torch.manual_seed(1)
+    net, _ = build_networks(cfg)
+    ckpt = tmp_path / "ckpt.pt"
+    save_model_checkpoint(ckpt, cfg, net)
+    ref = evaluate(ckpt, dataset, "test", None, pictures=0, device="cpu")
+    val = HeldOutFrames(cfg, split="test")
+    assert len(val) == ref["frames"] == 8
+    got = val.evaluate(net.eval())
+    for cap in ("80", "40", "30"):
+        for key, value in ref["metrics"][cap].items():
+            assert got["metrics"][cap][key] == pytest.approx(value, rel=1e-6), (cap, key)
+        assert got["scale"][cap] == pytest.approx(ref["caps"][cap]["scale_median"], rel=1e-6)
+    assert net.training is False
+    # a subset: evenly spaced frames; a constant map scored by hand on one frame
+    sub = HeldOutFrames(cfg, split="test", max_frames=1, caps=(40.0,))
+    assert sub.names == ["test_a/000000"]
+    const = BaselineNet(np.full((cfg.data.height, cfg.data.width), 7.0, np.float32))
+    m = sub.evaluate(const)["metrics"]["40"]
+    expect = distance_metrics(np.full(sub.gt[0].shape, 7.0), sub.gt[0], cap=40.0, valid=sub.valid[0])
+    assert m["abs_rel"] == pytest.approx(expect["abs_rel"], rel=1e-9)
+    with pytest.raises(UserError, match="training split"):
+        HeldOutFrames(cfg, split="train")
+
+
+def test_held_out_snippets_compare_with_ground_truth_poses(dataset):
+    cfg = load_config("smoke", ["model.deformable=false", f"data.dataset={dataset}"])
+    val = HeldOutSnippets(cfg, split="test", max_snippets=3, batch_size=2)
+    assert sum(b["T_gt"].shape[0] for b in val.batches) == 3
+    exact = val.evaluate(lambda b: {(0, 1): b["T_gt"][:, 0, 1], (2, 1): b["T_gt"][:, 2, 1]})
+    assert exact["rotation_deg"] == pytest.approx(0.0, abs=1e-4) and exact["pairs"] == 6
+    assert exact["translation_deg"] == pytest.approx(0.0, abs=1e-3)
+    flipped = val.evaluate(lambda b: {(0, 1): b["T_gt"][:, 1, 0]})  # the inverse: opposite direction
+    assert flipped["translation_deg"] == pytest.approx(180.0, abs=1e-3)
