@@ -6,6 +6,7 @@ Distances are in metres with 0 (or non-finite) = no value, drawn black.
 
 from __future__ import annotations
 
+import math
 from typing import Any, Sequence
 
 import cv2
@@ -27,6 +28,9 @@ __all__ = [
     "valid_boundary_mask",
     "draw_valid_boundary",
     "save_png",
+    "distance_colorbar",
+    "with_colorbar",
+    "draw_curves",
 ]
 
 _CV2_MAPS = {"turbo": cv2.COLORMAP_TURBO, "magma": cv2.COLORMAP_MAGMA, "viridis": cv2.COLORMAP_VIRIDIS,
@@ -258,3 +262,133 @@ def draw_valid_boundary(
 def save_png(path: Any, image: Any) -> None:
     """Write an image (anything :func:`to_uint8_rgb` takes) as an RGB PNG atomically."""
     write_png(path, to_uint8_rgb(image))
+
+
+# ----------------------------------------------------------------------------- colour bar, learning curves
+
+_PALETTE = [(31, 119, 180), (214, 39, 40), (44, 160, 44), (148, 103, 189), (255, 127, 14), (23, 190, 207),
+            (140, 86, 75), (227, 119, 194)]  # fmt: skip
+
+
+def distance_colorbar(height: int, min_distance: float, max_distance: float, width: int = 70,
+                      cmap: str = "turbo", ticks: Sequence[float] | None = None) -> np.ndarray:  # fmt: skip
+    """A vertical colour bar [height, width, 3] uint8 for ``colorize_distance(d, max, min)``, labelled in metres.
+
+    Near (min) at the bottom, far (max) at the top, on the same log scale as
+    ``colorize_distance``; ticks default to 1-2-5 steps inside the range.
+    """
+    if not 0 < min_distance < max_distance:
+        raise ValueError(f"fdn.viz.distance_colorbar: need 0 < min < max, got {min_distance}, {max_distance}")
+    height = max(int(height), 24)
+    lo, hi = math.log(min_distance), math.log(max_distance)
+    rows = np.linspace(hi, lo, height)  # top = far
+    v = 1.0 - (rows - lo) / (hi - lo)
+    bar_w = max(8, width // 4)
+    bar = apply_colormap(np.repeat(v[:, None], bar_w, axis=1), cmap)
+    out = np.zeros((height, width, 3), np.uint8)
+    out[:, :bar_w] = bar
+    if ticks is None:
+        ticks = [m * 10**e for e in range(-1, 4) for m in (1, 2, 5) if min_distance <= m * 10**e <= max_distance]
+    scale = max(0.3, min(0.5, height / 300.0))
+    last_y = -1000
+    for t in sorted(ticks, reverse=True):  # far first, from the top; skip labels that would overlap
+        y = int(round((hi - math.log(t)) / (hi - lo) * (height - 1)))
+        if y - last_y < 12:
+            continue
+        last_y = y
+        cv2.line(out, (bar_w, y), (bar_w + 4, y), (255, 255, 255), 1)
+        text = f"{t:g} m"
+        (_, th), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+        yy = min(max(y + th // 2, th), height - 1)
+        cv2.putText(out, text, (bar_w + 6, yy), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 1, cv2.LINE_AA)
+    return out
+
+
+def with_colorbar(panel: np.ndarray, min_distance: float, max_distance: float, cmap: str = "turbo") -> np.ndarray:
+    """``panel`` with a distance colour bar (metres) appended on the right."""
+    panel = to_uint8_rgb(panel)
+    bar = distance_colorbar(panel.shape[0], min_distance, max_distance, cmap=cmap)
+    return np.concatenate([panel, np.zeros((panel.shape[0], 2, 3), np.uint8), bar], axis=1)
+
+
+def _nice_ticks(lo: float, hi: float, n: int = 5) -> list[float]:
+    if not hi > lo:
+        hi = lo + 1.0
+    raw = (hi - lo) / n
+    mag = 10 ** math.floor(math.log10(raw))
+    step = min((m * mag for m in (1, 2, 5, 10) if m * mag >= raw), default=10 * mag)
+    first = math.ceil(lo / step) * step
+    return [first + k * step for k in range(int((hi - first) / step + 1e-9) + 1)]
+
+
+def draw_curves(
+    curves: dict[str, tuple[Sequence[float], Sequence[float]]],
+    hlines: dict[str, float] | None = None,
+    xlabel: str = "step",
+    ylabel: str = "Abs Rel (40 m)",
+    title: str = "",
+    size: tuple[int, int] = (720, 420),
+    ymin: float | None = 0.0,
+    ymax: float | None = None,
+) -> np.ndarray:
+    """A line plot as uint8 RGB [H, W, 3] (OpenCV only, no plotting dependency).
+
+    curves: {name: (x values, y values)}, drawn as lines with markers;
+    hlines: {name: y}, horizontal dashed lines (e.g. the image-blind baselines);
+    both named in a legend. The y range covers every value (from ``ymin`` when given).
+    """
+    hlines = hlines or {}
+    width, height = size
+    img = np.full((height, width, 3), 255, np.uint8)
+    left, right, top, bottom = 64, 16, 40 if title else 24, 44
+    xs = [x for xv, _ in curves.values() for x in xv]
+    ys = [y for _, yv in curves.values() for y in yv if math.isfinite(y)] + [v for v in hlines.values() if math.isfinite(v)]
+    x0, x1 = (min(xs), max(xs)) if xs else (0.0, 1.0)
+    if x1 <= x0:
+        x1 = x0 + 1.0
+    y0 = ymin if ymin is not None else (min(ys) if ys else 0.0)
+    y1 = ymax if ymax is not None else (max(ys) * 1.05 if ys else 1.0)
+    if y1 <= y0:
+        y1 = y0 + 1.0
+    pw, ph = width - left - right, height - top - bottom
+
+    def px(x: float, y: float) -> tuple[int, int]:
+        y = min(max(y, y0), y1)
+        return int(round(left + (x - x0) / (x1 - x0) * pw)), int(round(top + (1 - (y - y0) / (y1 - y0)) * ph))
+
+    font, grey, black = cv2.FONT_HERSHEY_SIMPLEX, (200, 200, 200), (0, 0, 0)
+    for t in _nice_ticks(y0, y1):
+        _, yy = px(x0, t)
+        cv2.line(img, (left, yy), (left + pw, yy), grey, 1)
+        cv2.putText(img, f"{t:g}", (4, yy + 4), font, 0.4, black, 1, cv2.LINE_AA)
+    for t in _nice_ticks(x0, x1):
+        xx, _ = px(t, y0)
+        cv2.line(img, (xx, top + ph), (xx, top + ph + 4), black, 1)
+        cv2.putText(img, f"{t:g}", (xx - 12, top + ph + 18), font, 0.4, black, 1, cv2.LINE_AA)
+    cv2.rectangle(img, (left, top), (left + pw, top + ph), black, 1)
+    cv2.putText(img, xlabel, (left + pw // 2 - 20, height - 6), font, 0.45, black, 1, cv2.LINE_AA)
+    cv2.putText(img, ylabel, (4, top - 8), font, 0.4, black, 1, cv2.LINE_AA)
+    if title:
+        cv2.putText(img, title, (left, 16), font, 0.5, black, 1, cv2.LINE_AA)
+    legend: list[tuple[str, tuple[int, int, int], bool]] = []
+    for k, (name, (xv, yv)) in enumerate(curves.items()):
+        colour = _PALETTE[k % len(_PALETTE)]
+        pts = [px(x, y) for x, y in zip(xv, yv) if math.isfinite(y)]
+        if len(pts) > 1:
+            cv2.polylines(img, [np.array(pts, np.int32)], False, colour, 2, cv2.LINE_AA)
+        for p in pts:
+            cv2.circle(img, p, 3, colour, -1, cv2.LINE_AA)
+        legend.append((name, colour, False))
+    for k, (name, value) in enumerate(hlines.items()):
+        colour = _PALETTE[(len(curves) + k) % len(_PALETTE)]
+        _, yy = px(x0, value)
+        for xx in range(left, left + pw, 12):  # dashed
+            cv2.line(img, (xx, yy), (min(xx + 6, left + pw), yy), colour, 2)
+        legend.append((f"{name} ({value:.3f})", colour, True))
+    for k, (name, colour, dashed) in enumerate(legend):
+        yy = top + 14 + 16 * k
+        xx = left + pw - 250
+        cv2.rectangle(img, (xx - 4, yy - 11), (left + pw - 4, yy + 5), (255, 255, 255), -1)
+        cv2.line(img, (xx, yy - 3), (xx + 20, yy - 3), colour, 1 if dashed else 2)
+        cv2.putText(img, name[:36], (xx + 26, yy), font, 0.4, black, 1, cv2.LINE_AA)
+    return img
