@@ -32,8 +32,9 @@ from torch import Tensor, nn
 from fdn.config import Config
 from fdn.data import FrameDataset, sequences_for_split
 from fdn.errors import UserError
+from fdn.validation import HeldOutFrames
 
-__all__ = ["Baselines", "BaselineNet", "median_maps", "fit_baselines", "BASELINE_NAMES"]
+__all__ = ["Baselines", "BaselineNet", "median_maps", "fit_baselines", "evaluate_baselines", "describe", "BASELINE_NAMES"]
 
 #: Row titles of the baselines in metrics tables.
 BASELINE_NAMES: dict[str, str] = {
@@ -137,3 +138,22 @@ def describe(b: Baselines) -> dict[str, Any]:
     """JSON-able summary (no maps): constant, prior statistics, frames."""
     return {"constant_m": b.constant, "prior_median_m": float(np.median(b.prior)), "frames": b.frames,
             "split": b.split, "size": [int(b.prior.shape[1]), int(b.prior.shape[0])]}  # fmt: skip
+
+
+def evaluate_baselines(cfg: Config, data: str | Path | None = None, split: str = "test",
+                       caps: tuple[float, ...] = (80.0, 40.0, 30.0), train_split: str | None = None,
+                       max_frames: int = 0) -> dict[str, Any]:  # fmt: skip
+    """Fit the baselines on ``train_split`` and score them on ``split`` as ``fdn eval`` scores a model.
+
+    Returns {"constant": {"metrics": {cap: ...}, "scale": {...}}, "prior": {...}, "fit": describe(...)}.
+    The comparison is fdn.validation.HeldOutFrames (same crop, upsampling, pixel
+    selection and metrics as fdn.evaluate; tests/test_validation.py checks it).
+    """
+
+    fitted = fit_baselines(cfg, data, train_split)
+    frames = HeldOutFrames(cfg, data, split=split, max_frames=max_frames, caps=caps)
+    out: dict[str, Any] = {"fit": describe(fitted)}
+    for name in BASELINE_NAMES:
+        res = frames.evaluate(fitted.net(name))
+        out[name] = {"metrics": res["metrics"], "scale": res["scale"], "frames": res["frames"]}
+    return out

@@ -71,6 +71,12 @@ class ModelConfig:
     # > 0: initial output of the distance heads in metres (bias init); 0 = zero biases
     # (sigmoid 0.5: 50 m on 0.1-100 m), the paper's implicit choice
     init_distance: float = 0.0
+    # PoseNet's input pairs: "temporal" (earlier, later; the past pair's transform is
+    # inverted, as monodepth2) | "target_first" (target, source for every source)
+    pose_order: str = "temporal"
+    # PoseNet's initial translation: "travel" (along the direction of travel in the camera
+    # frame, from the extrinsic) | "random" (a fresh decoder's random direction)
+    pose_init: str = "travel"
 
 
 @dataclass
@@ -146,6 +152,17 @@ class TrainConfig:
     image_log_every: int = 500  # TensorBoard images every this many steps (0 = never)
     progress: bool = True  # tqdm progress bar
     threads: int = 0  # torch.set_num_threads on CPU (0 = leave torch's default)
+    # "self" (the paper's objective) | oracles: "gt_pose" (ground-truth relative poses in
+    # place of PoseNet's, translation still scaled by dx) | "gt_distance" (DistanceNet
+    # supervised on ground-truth distance, L1 on log distance)
+    supervision: str = "self"
+    # Ground-truth validation on data.val_split while training (the loss never reads it):
+    # every val_every steps and/or val_every_s training seconds (0 = off), on val_frames
+    # evenly spaced frames and val_snippets snippets; written to <run>/curve.json
+    val_every: int = 0
+    val_every_s: float = 0.0
+    val_frames: int = 24
+    val_snippets: int = 8
 
 
 @dataclass
@@ -172,6 +189,9 @@ _CHOICES: dict[tuple[str, str], tuple[str, ...]] = {
     ("model", "upsample"): ("pixelshuffle", "nearest"),
     ("model", "output"): ("distance", "depth"),
     ("data", "format"): ("auto", "woodscape", "kitti"),
+    ("model", "pose_order"): ("temporal", "target_first"),
+    ("model", "pose_init"): ("travel", "random"),
+    ("train", "supervision"): ("self", "gt_pose", "gt_distance"),
 }
 
 
@@ -304,6 +324,8 @@ def validate(cfg: Config, origin: str = "config") -> None:
     need(t.device == "auto" or t.device == "cpu" or t.device.startswith("cuda"), "train.device",
          f"must be auto, cpu or cuda[:N], got {t.device!r}")
     need(t.threads >= 0, "train.threads", "must be >= 0")
+    need(t.val_every >= 0 and t.val_every_s >= 0, "train.val_every/val_every_s", "must be >= 0")
+    need(t.val_frames >= 0 and t.val_snippets >= 0, "train.val_frames/val_snippets", "must be >= 0")
 
 
 def _resolve_source(preset_or_path: str | os.PathLike[str]) -> Path:

@@ -30,6 +30,7 @@ __all__ = [
     "evaluation_mask",
     "median_scale",
     "median_scaled",
+    "comparison_markdown",
 ]
 
 #: Metric keys in the paper's column order.
@@ -279,3 +280,40 @@ class MetricAccumulator:
                           else [f"{metrics[k]:.{digits}f}" for k in METRIC_NAMES])
                 lines.append(f"| {cap:g} m | {agg} | {res[cap]['images']} | " + " | ".join(values) + " |")
         return "\n".join(lines) + "\n"
+
+
+def comparison_markdown(
+    rows: "dict[str, dict[str, float] | None]",
+    reference: str | None = None,
+    extra: "dict[str, dict[str, str]] | None" = None,
+    digits: int = 3,
+) -> str:
+    """Markdown table of several methods at one cap, the paper's column order.
+
+    rows: {method: metrics (``distance_metrics`` keys) or None (a dash row)}, in order.
+    reference: the row others are compared with (the image-blind prior): a last
+    column says whether each row's Abs Rel beats it ("yes" / "no"; "reference").
+    extra: {method: {column: text}} for additional columns (e.g. steps, scale ratio),
+    columns in first-seen order.
+    """
+    extra = extra or {}
+    columns: list[str] = []
+    for cells in extra.values():
+        columns += [c for c in cells if c not in columns]
+    head = ["Method", *_COLUMN_TITLES, *columns]
+    ref = rows.get(reference) if reference is not None else None
+    if reference is not None:
+        head.append("Beats the prior")
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for name, m in rows.items():
+        values = ["–"] * len(METRIC_NAMES) if m is None else [f"{m[k]:.{digits}f}" for k in METRIC_NAMES]
+        cells = [name, *values, *(extra.get(name, {}).get(c, "") for c in columns)]
+        if reference is not None:
+            if name == reference:
+                cells.append("(reference)")
+            elif m is None or ref is None:
+                cells.append("–")
+            else:
+                cells.append("yes" if m["abs_rel"] < ref["abs_rel"] else "no")
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"

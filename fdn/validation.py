@@ -53,10 +53,17 @@ def evenly_spaced(n: int, k: int) -> list[int]:
 
 
 def rotation_error_deg(R_pred: Tensor, R_gt: Tensor) -> Tensor:
-    """Angle of R_pred^T R_gt in degrees: [..., 3, 3] x2 -> [...]."""
+    """Angle of R_pred^T R_gt in degrees: [..., 3, 3] x2 -> [...].
+
+    atan2(|axis part|, cos part) rather than arccos((trace - 1) / 2): frame-to-frame
+    rotations are ~0.1 degree, and in float32 matrices the cosine of such angles
+    rounds to 1, while the skew-symmetric part still holds them.
+    """
     rel = R_pred.transpose(-1, -2) @ R_gt
-    cos = ((rel.diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0) / 2.0).clamp(-1.0, 1.0)
-    return torch.rad2deg(torch.arccos(cos))
+    cos = (rel.diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0) / 2.0
+    skew = torch.stack([rel[..., 2, 1] - rel[..., 1, 2], rel[..., 0, 2] - rel[..., 2, 0],
+                        rel[..., 1, 0] - rel[..., 0, 1]], -1)  # fmt: skip
+    return torch.rad2deg(torch.atan2(skew.norm(dim=-1) / 2.0, cos))
 
 
 def translation_angle_deg(t_pred: Tensor, t_gt: Tensor, eps: float = 1e-12) -> Tensor:

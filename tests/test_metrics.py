@@ -185,3 +185,16 @@ def test_accumulator_median_scaling():
     assert res["mean"]["abs_rel"] == pytest.approx(0.0, abs=1e-12)
     assert res["mean"]["a1"] == 1.0
     assert res["scale_median"] == pytest.approx(2.0)
+
+
+def test_comparison_table_marks_rows_against_the_prior():
+    prior = {"abs_rel": 0.317, "sq_rel": 1.0, "rmse": 3.0, "rmse_log": 0.4, "a1": 0.794, "a2": 0.9, "a3": 0.95}
+    model = dict(prior, abs_rel=0.25, a1=0.81)
+    worse = dict(prior, abs_rel=0.6)
+    text = M.comparison_markdown({"model": model, "prior": prior, "worse": worse, "missing": None},
+                                 reference="prior", extra={"model": {"steps": "400"}})  # fmt: skip
+    lines = text.strip().split("\n")
+    assert lines[0].startswith("| Method | Abs Rel |") and lines[0].endswith("| steps | Beats the prior |")
+    assert lines[2] == "| model | 0.250 | 1.000 | 3.000 | 0.400 | 0.810 | 0.900 | 0.950 | 400 | yes |"
+    assert lines[3].endswith("| (reference) |") and lines[4].endswith("|  | no |")
+    assert lines[5] == "| missing | – | – | – | – | – | – | – |  | – |"

@@ -105,3 +105,8 @@ def test_held_out_snippets_compare_with_ground_truth_poses(dataset):
     assert exact["translation_deg"] == pytest.approx(0.0, abs=1e-3)
     flipped = val.evaluate(lambda b: {(0, 1): b["T_gt"][:, 1, 0]})  # the inverse: opposite direction
     assert flipped["translation_deg"] == pytest.approx(180.0, abs=1e-3)
+
+
+def test_small_rotations_survive_float32():
+    R = torch.from_numpy(Rotation.from_euler("x", 0.01, degrees=True).as_matrix()).float()
+    assert float(rotation_error_deg(R, torch.eye(3))) == pytest.approx(0.01, rel=1e-3)
