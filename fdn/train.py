@@ -11,8 +11,14 @@ the target c = N // 2 (for N = 3: t-1, t, t+1 = 0, 1, 2):
    against the image area-averaged to that scale. A depth network
    (``model.output = depth``, pinhole/KITTI) has its upsampled depth z
    converted to distance z / cos(theta) before warping and CSDCL.
-2. PoseNet(I_c, I_s) -> T_{s}_{c} (the paper's T_{t->t'}) for every source s != c;
-   the translation is made metric with fdn.pose.scale_translation(t, dx_{c,s})
+2. PoseNet on each (centre, source) pair -> T_{s}_{c} (the paper's T_{t->t'}) for
+   every source s != c. ``model.pose_order = "temporal"`` (default, monodepth2)
+   feeds each pair in temporal order (earlier, later) and inverts the past pair's
+   output, so the network never has to read the sign of the motion from the
+   pixels; ``"target_first"`` feeds (I_c, I_s). ``model.pose_init = "travel"``
+   starts the translation output along the direction of travel in the camera
+   frame (from the extrinsic: a rear camera travels backwards).
+   The translation is made metric with fdn.pose.scale_translation(t, dx_{c,s})
    (Sec. "Solving Scale Factor Ambiguity"): fdn.objective.network_poses. Poses
    between other frames are composed (fdn.objective.snippet_poses):
    T_{j}_{i} = T_{j}_{c} T_{c}_{i} with T_{c}_{i} = T_{i}_{c}^-1. The backward
@@ -24,6 +30,18 @@ the target c = N // 2 (for N = 3: t-1, t, t+1 = 0, 1, 2):
    truth.
 
 The loss compares un-augmented images; only the networks see the jittered ones.
+
+Oracles (``train.supervision``, the rungs of the ladder in benchmarks/absrel.py):
+``"gt_pose"`` uses the ground-truth relative poses (poses.json) in place of
+PoseNet's, their translation still scaled to dx; ``"gt_distance"`` trains
+DistanceNet alone on the ground-truth distance (L1 on log distance at every
+scale, upsampled as above). ``"self"`` (default) is the paper's method.
+
+Ground-truth validation (``train.val_every`` steps / ``train.val_every_s``
+seconds): DistanceNet on a fixed subset of ``data.val_split`` (fdn.validation,
+the protocol of fdn eval) and the pose error against ground truth, written to
+``<out>/curve.json`` (fdn.curve) and TensorBoard (``val/...``). Only the
+validation reads ground truth; its time is not counted as training time.
 
 Command line: ``fdn train --config FILE|preset [key=value ...] [--out DIR] [--resume]``.
 """
@@ -61,8 +79,12 @@ from fdn.checkpoint import (
     set_rng_state,
 )
 from fdn.config import Config, apply_overrides, config_to_dict, load_config, save_config
+from fdn.curve import LearningCurve
 from fdn.data import SnippetDataset, collate_snippets
 from fdn.errors import UserError
+from fdn.nn.networks import travel_direction
+from fdn.pose import invert_transform, scale_translation
+from fdn.validation import HeldOutFrames, HeldOutSnippets
 
 # build_networks, load_checkpoint, save_model_checkpoint, resolve_device: fdn.checkpoint
 # (imported here too, for callers of the old names)
@@ -135,9 +157,18 @@ class Trainer:
         self.optimizer = torch.optim.Adam(
             self.parameters, lr=o.lr, betas=(o.beta1, o.beta2), weight_decay=o.weight_decay, fused=True
         )
-        # Ground truth is never used by the loss: not even read while training.
+        # Ground truth is never used by the paper's loss: not even read while training
+        # (the oracles of train.supervision read the one they substitute).
+        sup = t.supervision
         self.dataset = (dataset if dataset is not None
-                        else SnippetDataset.from_config(config, augment=True, load_distance=False, load_pose=False))  # fmt: skip
+                        else SnippetDataset.from_config(config, augment=True, load_distance=sup == "gt_distance",
+                                                        load_pose=sup == "gt_pose"))  # fmt: skip
+        if config.model.pose_init == "travel" and not resume:
+            direction = _mean_travel_direction(self.dataset.cameras)
+            if direction is not None:
+                # temporal order: PoseNet predicts T_later_earlier, whose translation is -d * direction;
+                # target first: T_s_c, right for the future source (the past one is the opposite)
+                self.pose_net.set_initial_translation(-direction)
         self.objective_options = objective.ObjectiveOptions.from_config(config.loss)
         n = len(self.dataset)
         self.steps_per_epoch = n // t.batch_size if n >= t.batch_size else 1
@@ -154,6 +185,10 @@ class Trainer:
         self.history: list[dict[str, float]] = []
         self.last_outputs: dict[str, torch.Tensor] = {}
         self._writer = None
+        self._validation: tuple[HeldOutFrames, HeldOutSnippets | None] | None = None
+        self.curve: LearningCurve | None = None
+        self._last_val_s = -math.inf
+        self._resumed = bool(resume)
         if resume:
             path = self.checkpoint_path if resume is True else Path(resume)
             self.load(path)
@@ -236,21 +271,112 @@ class Trainer:
         dist = {s: {f: out[s].reshape(b, len(frames), 1, *out[s].shape[-2:])[:, k] for k, f in enumerate(frames)}
                 for s in sorted(out)}  # fmt: skip
 
+        if self.cfg.train.supervision == "gt_distance":  # oracle: no poses, no photometric loss
+            total = _log_l1(dist, batch["distance"].to(dev), frames, (h, w))
+            s0 = min(dist)
+            self.last_outputs = {}
+            return total, {"loss": total.detach(), "distance_mean": dist[s0][c].detach().mean()}
+
         # 2. poses T_{s}_{c} for every source, one batched pass, metric translation; then every pair
-        tgt = net_in[:, c : c + 1].expand(b, len(sources), 3, h, w).reshape(-1, 3, h, w)
-        src = net_in[:, sources].reshape(-1, 3, h, w)
-        euler, trans = self.pose_net(tgt, src)
-        euler, trans = euler.reshape(b, len(sources), 3), trans.reshape(b, len(sources), 3)
-        poses = objective.snippet_poses(objective.network_poses(euler, trans, dx, c, sources), c)
+        if self.cfg.train.supervision == "gt_pose":
+            poses, trans = self.ground_truth_poses(batch, dx), None
+        else:
+            poses, trans = self.predict_poses(net_in, dx)
 
         # 3. Eq. (13)
         result = objective.objective(images, dist, poses, camera, self.objective_options, output=self.cfg.model.output)
         logs = dict(result.logs)
-        logs["translation_norm"] = trans.detach().norm(dim=-1).mean()
+        if trans is not None:
+            logs["translation_norm"] = trans.detach().norm(dim=-1).mean()
         s0 = min(dist)
         logs["distance_mean"] = dist[s0][c].detach().mean()
         self.last_outputs = {"image": images[:, c].detach(), "distance": dist[s0][c].detach(), **result.info}
         return result.total, logs
+
+    def predict_poses(self, net_in: torch.Tensor, dx: torch.Tensor) -> tuple[dict[tuple[int, int], torch.Tensor], torch.Tensor]:
+        """PoseNet's metric poses of every pair of the snippets (model.pose_order).
+
+        net_in [B, N, 3, H, W], dx [B, N, N]. Returns ({(a, b): T_a_b [B, 4, 4]}, raw translation [B, S, 3]).
+        """
+        n = net_in.shape[1]
+        c = n // 2
+        sources = [s for s in range(n) if s != c]
+        order = self.cfg.model.pose_order
+        euler, trans = self.pose_net.snippet(net_in, c, sources, order)
+        T_sc = objective.network_poses(euler, trans, dx, c, sources)  # dx is symmetric: |t| = dx either way
+        if order == "temporal":  # the past pair gave T_c_s (earlier -> later)
+            T_sc = {s: (invert_transform(T) if s < c else T) for s, T in T_sc.items()}
+        return objective.snippet_poses(T_sc, c), trans
+
+    def ground_truth_poses(self, batch: dict[str, Any], dx: torch.Tensor) -> dict[tuple[int, int], torch.Tensor]:
+        """The gt_pose oracle: ground-truth T_s_c with the translation scaled to dx (as PoseNet's), composed."""
+        if not bool(torch.as_tensor(batch["has_pose"]).all()):
+            raise UserError(f"train.supervision = 'gt_pose' needs poses.json: {self._describe_batch(batch)}")
+        n = batch["images"].shape[1]
+        c = n // 2
+        gt = objective.ground_truth_poses(batch["T_world_camera"].to(self.device))
+        T_sc = {}
+        for s in range(n):
+            if s != c:
+                T = gt[(s, c)].clone()
+                T[:, :3, 3] = scale_translation(T[:, :3, 3], dx[:, c, s])
+                T_sc[s] = T
+        return objective.snippet_poses(T_sc, c)
+
+    # ------------------------------------------------------------------ ground-truth validation
+    def _validation_sets(self) -> tuple[HeldOutFrames, HeldOutSnippets | None]:
+        if self._validation is None:
+            t, d = self.cfg.train, self.cfg.data
+            frames = HeldOutFrames(self.cfg, split=d.val_split, max_frames=t.val_frames)
+            snippets = None
+            if t.val_snippets > 0 and t.supervision != "gt_distance":
+                try:
+                    snippets = HeldOutSnippets(self.cfg, split=d.val_split, max_snippets=t.val_snippets)
+                except UserError:  # no poses.json (e.g. real recordings): distance only
+                    snippets = None
+            self._validation = (frames, snippets)
+        return self._validation
+
+    def validation_due(self, train_s: float) -> bool:
+        t = self.cfg.train
+        return bool((t.val_every and self.step % t.val_every == 0)
+                    or (t.val_every_s and train_s - self._last_val_s >= t.val_every_s))  # fmt: skip
+
+    @torch.no_grad()
+    def validate(self, train_s: float) -> dict[str, Any]:
+        """Evaluate on the held-out subset; append to curve.json and TensorBoard. Returns the point."""
+        frames, snippets = self._validation_sets()
+        res = frames.evaluate(self.distance_net)
+        pose: dict[str, float] = {}
+        if snippets is not None:
+            was = self.pose_net.training
+            self.pose_net.eval()
+
+            def pose_fn(batch: dict[str, Any]) -> dict[tuple[int, int], torch.Tensor]:
+                images, dx = batch["images"].to(self.device), batch["dx"].to(self.device)
+                poses, _ = self.predict_poses(images, dx)
+                c = images.shape[1] // 2
+                return {(s, c): poses[(s, c)] for s in range(images.shape[1]) if s != c}
+
+            pose = snippets.evaluate(pose_fn)
+            self.pose_net.train(was)
+        if self.curve is None:
+            meta = {"supervision": self.cfg.train.supervision, "split": self.cfg.data.val_split, "frames": len(frames),
+                    "network_size": [self.cfg.data.width, self.cfg.data.height]}  # fmt: skip
+            self.curve = LearningCurve(self.out_dir / "curve.json", meta=meta,
+                                       resume_step=self.step if self._resumed else None)  # fmt: skip
+        point = self.curve.add(self.step, train_s, metrics=res["metrics"], scale=res["scale"], pose=pose)
+        writer = self._tb()
+        for cap, m in res["metrics"].items():
+            if m is not None:
+                for key in ("abs_rel", "rmse", "a1"):
+                    writer.add_scalar(f"val/{key}_{cap}m", m[key], self.step)
+                writer.add_scalar(f"val/scale_ratio_{cap}m", res["scale"][cap], self.step)
+        for key in ("rotation_deg", "translation_deg", "translation_ratio"):
+            if key in pose and math.isfinite(pose[key]):
+                writer.add_scalar(f"val/pose_{key}", pose[key], self.step)
+        self._last_val_s = train_s
+        return point
 
     def _describe_batch(self, batch: dict[str, Any]) -> str:
         seqs = batch.get("sequence", [])
@@ -319,6 +445,20 @@ class Trainer:
             return f"time budget of {t.time_budget_s:g} s used"
         return None
 
+    def _maybe_validate(self, t0: float, force: bool = False) -> float:
+        """Validate when due (or ``force``); returns t0 moved forward by the time it took (not training time)."""
+        t = self.cfg.train
+        if not (t.val_every or t.val_every_s):
+            return t0
+        train_s = self.elapsed_s + time.monotonic() - t0
+        if not (force or self.validation_due(train_s)):
+            return t0
+        if self.curve is not None and self.curve.points and self.curve.points[-1]["step"] == self.step and not force:
+            return t0
+        v0 = time.monotonic()
+        self.validate(train_s)
+        return t0 + (time.monotonic() - v0)
+
     def train(self) -> dict[str, Any]:
         """Run to the end (epochs, time budget or max_steps); returns a summary dict."""
         t = self.cfg.train
@@ -346,6 +486,7 @@ class Trainer:
             "checkpoint": str(self.checkpoint_path),
             "final_loss": self.history[-1]["loss"] if self.history else float("nan"),
             "snippets": len(self.dataset),
+            "curve": str(self.curve.path) if self.curve is not None else None,
         }
 
     def _run_epochs(self, t0: float, reason: str | None, max_epochs: int) -> str:
@@ -359,6 +500,7 @@ class Trainer:
                        disable=not t.progress, leave=False, dynamic_ncols=True)  # fmt: skip
             try:
                 for batch in loader:
+                    t0 = self._maybe_validate(t0)
                     if (t.time_budget_s > 0 and self.schedule.drop_step is None and self.cfg.optim.final_fraction > 0
                             and self.elapsed_s + time.monotonic() - t0 >= (1 - self.cfg.optim.final_fraction) * t.time_budget_s):
                         self.schedule.drop_step = self.step  # fmt: skip
@@ -377,12 +519,50 @@ class Trainer:
             if reason is None:
                 self.epoch += 1
                 self.step_in_epoch = 0
+            if reason is not None and (t.val_every or t.val_every_s):
+                t0 = self._maybe_validate(t0, force=True)  # the final point
             self.elapsed_s += time.monotonic() - t0
             t0 = time.monotonic()
             self.save()
             if reason is None and self.epoch >= max_epochs:
                 reason = f"finished {max_epochs} epochs"
         return reason if reason is not None else f"finished {max_epochs} epochs"
+
+
+def _mean_travel_direction(cameras: Sequence[Any]) -> np.ndarray | None:
+    """The direction of travel (unit, camera frame) shared by the training cameras, or None.
+
+    None when no camera has an extrinsic (a pinhole KITTI camera) or when they disagree
+    (front and rear cameras mixed: no single initial direction fits them).
+    """
+    dirs = [travel_direction(cam.T_vehicle_camera) for cam in cameras if getattr(cam, "T_vehicle_camera", None) is not None]
+    if not dirs:
+        return None
+    mean = np.mean(dirs, axis=0)
+    norm = float(np.linalg.norm(mean))
+    return mean / norm if norm > 0.9 else None
+
+
+def _log_l1(dist: dict[int, dict[int, torch.Tensor]], gt: torch.Tensor, frames: Sequence[int],
+            size: tuple[int, int]) -> torch.Tensor:  # fmt: skip
+    """The gt_distance oracle's loss: mean |log D - log D_gt| over pixels with ground truth.
+
+    dist {scale: {frame: [B,1,h,w]}} (upsampled bilinearly to ``size`` as the objective does);
+    gt [B, N, 1, H, W] (0 = none). Averaged over frames and scales.
+    """
+    terms = []
+    for s, maps in dist.items():
+        for f in frames:
+            d = maps[f]
+            if tuple(d.shape[-2:]) != tuple(size):
+                d = torch.nn.functional.interpolate(d, size=size, mode="bilinear", align_corners=False)
+            g = gt[:, f]
+            valid = g > 0
+            if valid.any():
+                terms.append((d.clamp_min(1e-6).log() - g.clamp_min(1e-6).log()).abs()[valid].mean())
+    if not terms:
+        raise UserError("train.supervision = 'gt_distance': the batch has no ground-truth distance")
+    return torch.stack(terms).mean()
 
 
 def main(argv: Sequence[str] | None = None, prog: str = "fdn train") -> int:

@@ -22,7 +22,7 @@
 from __future__ import annotations
 
 import math
-from typing import Any, Literal
+from typing import Any, Literal, Sequence
 
 import numpy as np
 import torch
@@ -215,6 +215,27 @@ class PoseNet(nn.Module):
                              f"{tuple(target.shape)} and {tuple(source.shape)}")
         pose = self.decoder(self.encoder(torch.cat((target, source), dim=1))[-1])
         return pose[:, :3], pose[:, 3:]
+
+    def snippet(self, images: Tensor, centre: int, sources: Sequence[int],
+                order: Literal["temporal", "target_first"] = "temporal") -> tuple[Tensor, Tensor]:  # fmt: skip
+        """One batched pass over the (centre, source) pairs of a snippet.
+
+        images [B, N, 3, H, W]. ``order = "target_first"``: each pair is (I_c, I_s), the output
+        is T_s_c; ``"temporal"``: each pair is (earlier, later), the output is T_later_earlier,
+        i.e. T_s_c for a future source and T_c_s for a past one (the caller inverts those).
+        Returns (euler, translation), each [B, S, 3], sources in the given order.
+        """
+        if order not in ("temporal", "target_first"):
+            raise ValueError(f"{_WHERE}: PoseNet.snippet: order must be 'temporal' or 'target_first', got {order!r}")
+        b, _, ch, h, w = images.shape
+        if order == "target_first":
+            first = [centre] * len(sources)
+            second = list(sources)
+        else:
+            first = [min(s, centre) for s in sources]
+            second = [max(s, centre) for s in sources]
+        euler, trans = self(images[:, first].reshape(-1, ch, h, w), images[:, second].reshape(-1, ch, h, w))
+        return euler.reshape(b, len(sources), 3), trans.reshape(b, len(sources), 3)
 
     def set_initial_translation(self, direction: Any, magnitude: float = 0.01) -> None:
         """Start the translation output at ``magnitude * direction / |direction|``.
