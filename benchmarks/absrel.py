@@ -5,6 +5,8 @@ Run (the real one takes ~20 min of training plus rendering, cached and resumable
 
     .venv/bin/python -m benchmarks.absrel [--budget 1200] [--preset cpu] [--ablation]
     .venv/bin/python -m benchmarks.absrel --budget 60 --tiny          # a quick check
+    .venv/bin/python -m benchmarks.absrel --ladder --pose-ablation --steps 150 \
+        --override data.width=128 --override data.height=64              # the oracle ladder
 
 The data are rendered once with synth.dataset into benchmarks/work/ (resumable;
 a rerun reuses finished frames). Writes benchmarks/results/absrel.json
@@ -15,6 +17,17 @@ preset once per ablation flag (backward sequence, super-resolution, CSDCL,
 deformable convolutions switched off; each with ``--ablation-budget``) plus the
 full configuration at that budget, and writes benchmarks/results/ablation.json.
 ``--tiny`` results go to *_tiny.json so the recorded benchmark is never overwritten.
+
+``--ladder`` trains the oracle ladder with the same data, architecture and number
+of optimiser steps (``--steps``): DistanceNet on ground-truth distance
+(``train.supervision=gt_distance``), the self-supervised objective with
+ground-truth poses (``gt_pose``) and the full method (``self``); ``--pose-ablation``
+trains the method with PoseNet's temporal input order and its initial translation
+along the travel switched off, each alone and both. Each run logs a learning curve
+on the val split (``train.val_every``); the record (ladder.json, pose_ablation.json)
+holds the test metrics, the curves, the image-blind baselines (fdn.baselines) on
+the test split and on the curve's val subset, and a table; ladder.png /
+pose_ablation.png draw Abs Rel against steps and seconds with the baselines.
 """
 
 from __future__ import annotations
@@ -66,6 +79,9 @@ shading = "albedo"
 [splits.train]
 city = [1]
 
+[splits.val]
+city = [201]
+
 [splits.test]
 city = [101]
 """,
@@ -102,9 +118,15 @@ def count_frames(dataset: Path, split: str) -> int:
 
 
 def train_and_evaluate(name: str, preset: str, dataset: Path, budget_s: float, overrides: list[str],
-                       device: str) -> dict[str, Any]:  # fmt: skip
-    """Train ``preset`` + overrides for ``budget_s`` seconds from scratch, evaluate on the test split."""
+                       device: str, steps: int = 0) -> dict[str, Any]:  # fmt: skip
+    """Train ``preset`` + overrides from scratch, evaluate on the test split.
+
+    ``steps`` > 0: exactly that many optimiser steps (the learning rate drops for the
+    last optim.final_fraction of them), whatever the time; else ``budget_s`` seconds.
+    The run's learning curve (train.val_every, on the val split) comes back as "curve".
+    """
     from fdn.config import load_config
+    from fdn.curve import load_curve
     from fdn.evaluate import evaluate
     from fdn.train import Trainer
 
@@ -113,14 +135,25 @@ def train_and_evaluate(name: str, preset: str, dataset: Path, budget_s: float, o
         import shutil
 
         shutil.rmtree(run_dir)
-    cfg = load_config(preset, [f"data.dataset={dataset}", f"train.time_budget_s={budget_s}",
-                               f"train.device={device}", "train.progress=false", *overrides])  # fmt: skip
+    bound = ([f"train.max_steps={steps}", "train.time_budget_s=0", "train.epochs=1000000"] if steps > 0
+             else [f"train.time_budget_s={budget_s}"])  # fmt: skip
+    cfg = load_config(preset, [f"data.dataset={dataset}", *bound, f"train.device={device}", "train.progress=false",
+                               *overrides])  # fmt: skip
     trainer = Trainer(cfg, run_dir)
+    if steps > 0 and cfg.optim.final_fraction > 0:  # the step schedule of a fixed-step run
+        trainer.schedule.drop_step = int(round((1 - cfg.optim.final_fraction) * steps))
     t0 = time.perf_counter()
     summary = trainer.train()
     wall = time.perf_counter() - t0
     result = evaluate(summary["checkpoint"], dataset, "test", run_dir / "eval", pictures=4, device=device)
+    curve = load_curve(summary["curve"])["points"] if summary.get("curve") else []
     return {
+        "supervision": cfg.train.supervision,
+        "pose_order": cfg.model.pose_order,
+        "pose_init": cfg.model.pose_init,
+        "network_size": [cfg.data.width, cfg.data.height],
+        "batch_size": cfg.train.batch_size,
+        "curve": curve,
         "overrides": overrides,
         "train_seconds": summary["elapsed_s"],
         "train_wall_seconds": wall,
@@ -133,6 +166,84 @@ def train_and_evaluate(name: str, preset: str, dataset: Path, budget_s: float, o
         "test_frames": result["frames"],
         "eval_dir": str(run_dir / "eval"),
     }
+
+
+#: The oracle ladder (train.supervision): from the ceiling down to the method.
+LADDER = {
+    "gt_distance": ["train.supervision=gt_distance"],
+    "gt_pose": ["train.supervision=gt_pose"],
+    "self": ["train.supervision=self"],
+}
+#: PoseNet's input order and initial translation, each alone and both (the last = the default).
+POSE_ABLATION = {
+    "neither": ["model.pose_order=target_first", "model.pose_init=random"],
+    "order_only": ["model.pose_order=temporal", "model.pose_init=random"],
+    "init_only": ["model.pose_order=target_first", "model.pose_init=travel"],
+    "both": ["model.pose_order=temporal", "model.pose_init=travel"],
+}
+
+
+def baseline_rows(preset: str, dataset: Path, overrides: list[str], split: str, max_frames: int = 0) -> dict[str, Any]:
+    """The image-blind baselines (fitted on the train split) scored on ``split`` (fdn.baselines)."""
+    from fdn.baselines import evaluate_baselines
+    from fdn.config import load_config
+
+    cfg = load_config(preset, [f"data.dataset={dataset}", *overrides])
+    return evaluate_baselines(cfg, dataset, split, max_frames=max_frames)
+
+
+def draw_ladder(runs: dict[str, dict[str, Any]], lines: dict[str, float], out: Path, title: str) -> None:
+    """Abs Rel (40 m, val subset) vs step and vs training seconds, baselines as horizontal lines."""
+    from fdn import viz
+    from fdn.curve import series
+
+    by_step = {k: series(v["curve"], "metrics.40.abs_rel") for k, v in runs.items() if v.get("curve")}
+    by_time = {k: series(v["curve"], "metrics.40.abs_rel", x="elapsed_s") for k, v in runs.items() if v.get("curve")}
+    top = viz.draw_curves(by_step, lines, xlabel="optimiser step", title=title)
+    bottom = viz.draw_curves(by_time, lines, xlabel="training seconds (loaded 2-core CPU)")
+    viz.save_png(out, viz.stack_rows([top, bottom]))
+
+
+def run_set(kind: str, runs_spec: dict[str, list[str]], args: argparse.Namespace, dataset: Path,
+            overrides: list[str], info: dict[str, Any], suffix: str,
+            reuse: dict[str, Any] | None = None) -> dict[str, Any]:  # fmt: skip
+    """Train and evaluate every entry of ``runs_spec`` with the same data and steps; record and draw them."""
+    val_frames = 24
+    common = overrides + [f"train.val_every={args.val_every}", f"train.val_frames={val_frames}"]
+    runs: dict[str, Any] = {}
+    pending = dict(runs_spec)
+    for name, run in (reuse or {}).items():  # a run of another set with the same configuration
+        runs[name] = run
+        pending.pop(name, None)
+    test_base = baseline_rows(args.preset, dataset, overrides, "test")
+    val_base = baseline_rows(args.preset, dataset, overrides, "val", max_frames=val_frames)
+    record = {**info, "kind": kind, "steps": args.steps, "budget_s": None if args.steps else args.budget,
+              "val_every": args.val_every, "val_frames": val_frames, "overrides": overrides,
+              "baselines_test": test_base, "baselines_val": val_base, "runs": runs,
+              "paper_woodscape_40": PAPER_TABLE_40,
+              "note": "2-core CPU shared with other jobs (load 5-15): compare runs at equal steps; seconds are noisy"}  # fmt: skip
+    for name, flags in pending.items():
+        runs[name] = train_and_evaluate(f"{kind}{suffix}_{name}", args.preset, dataset, args.budget,
+                                        common + flags, args.device, steps=args.steps)  # fmt: skip
+        write_json(RESULTS / f"{kind}{suffix}.json", record)  # after every run: a partial record survives a kill
+        print(f"{kind}: {name}: Abs Rel {runs[name]['metrics']['40']['abs_rel']:.3f} at 40 m, "
+              f"scale {runs[name]['scale_ratio']:.3f}, {runs[name]['steps']} steps", flush=True)
+    from fdn.baselines import BASELINE_NAMES
+    from fdn.metrics import comparison_markdown
+
+    rows: dict[str, Any] = {name: r["metrics"]["40"] for name, r in runs.items()}
+    extra = {name: {"steps": str(r["steps"]), "median(gt/pred)": f"{r['scale_ratio']:.3f}"} for name, r in runs.items()}
+    for key, title in BASELINE_NAMES.items():
+        rows[title] = test_base[key]["metrics"]["40"]
+        extra[title] = {"median(gt/pred)": f"{test_base[key]['scale']['40']:.3f}"}
+    rows["Paper (WoodScape, 25 epochs of 39k frames)"] = PAPER_TABLE_40
+    text = comparison_markdown(rows, reference=BASELINE_NAMES["prior"], extra=extra)
+    record["table_40"] = text
+    write_json(RESULTS / f"{kind}{suffix}.json", record)
+    lines = {BASELINE_NAMES[k]: val_base[k]["metrics"]["40"]["abs_rel"] for k in BASELINE_NAMES}
+    draw_ladder(runs, lines, RESULTS / f"{kind}{suffix}.png", f"{kind}: Abs Rel at 40 m on the val subset")
+    print(text)
+    return record
 
 
 def table(rows: dict[str, dict[str, float] | None], cap: str = "40") -> str:
@@ -154,6 +265,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--device", default="auto")
     parser.add_argument("--override", action="append", default=[], metavar="key=value",
                         help="extra config override for every run (repeatable)")
+    parser.add_argument("--ladder", action="store_true",
+                        help="the oracle ladder: gt_distance, gt_pose, self (benchmarks/results/ladder.json)")
+    parser.add_argument("--pose-ablation", action="store_true",
+                        help="PoseNet order / initial translation, alone and together (pose_ablation.json)")
+    parser.add_argument("--steps", type=int, default=0,
+                        help="ladder / pose ablation: optimiser steps per run (0: --budget seconds instead)")
+    parser.add_argument("--val-every", type=int, default=25, help="ladder / pose ablation: validation every N steps")
     args = parser.parse_args(argv)
     kind = "tiny" if args.tiny else "full"
     suffix = "_tiny" if args.tiny else ""
@@ -164,6 +282,13 @@ def main(argv: list[str] | None = None) -> int:
     info = {"commit": commit(), "machine": machine(), "preset": args.preset, "tiny": args.tiny,
             "dataset": DATASETS[kind], "train_frames": count_frames(dataset, "train"),
             "test_frames": count_frames(dataset, "test")}  # fmt: skip
+    if args.ladder or args.pose_ablation:
+        ladder = run_set("ladder", LADDER, args, dataset, overrides, info, suffix) if args.ladder else None
+        if args.pose_ablation:
+            # "both" is the ladder's self run (the defaults, same data and steps): not trained twice
+            reuse = {"both": ladder["runs"]["self"]} if ladder is not None else None
+            run_set("pose_ablation", POSE_ABLATION, args, dataset, overrides, info, suffix, reuse)
+        return 0
     if not args.ablation_only:
         run = train_and_evaluate(f"absrel{suffix}", args.preset, dataset, args.budget, overrides, args.device)
         result = {**info, "budget_s": args.budget, **run, "paper_woodscape_40": PAPER_TABLE_40}

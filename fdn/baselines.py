@@ -34,7 +34,8 @@ from fdn.data import FrameDataset, sequences_for_split
 from fdn.errors import UserError
 from fdn.validation import HeldOutFrames
 
-__all__ = ["Baselines", "BaselineNet", "median_maps", "fit_baselines", "evaluate_baselines", "describe", "BASELINE_NAMES"]
+__all__ = ["Baselines", "BaselineNet", "median_maps", "fit_baselines", "evaluate_baselines", "describe", "BASELINE_NAMES",
+           "baselines_if_available", "markdown_rows"]
 
 #: Row titles of the baselines in metrics tables.
 BASELINE_NAMES: dict[str, str] = {
@@ -157,3 +158,25 @@ def evaluate_baselines(cfg: Config, data: str | Path | None = None, split: str =
         res = frames.evaluate(fitted.net(name))
         out[name] = {"metrics": res["metrics"], "scale": res["scale"], "frames": res["frames"]}
     return out
+
+
+def baselines_if_available(cfg: Config, data: str | Path, split: str, caps: tuple[float, ...] = (80.0, 40.0, 30.0),
+                           max_frames: int = 0) -> dict[str, Any] | None:  # fmt: skip
+    """:func:`evaluate_baselines`, or None when ``data`` has no training split with ground truth to fit them on."""
+    try:
+        return evaluate_baselines(cfg, data, split, tuple(caps), max_frames=max_frames)
+    except (UserError, ValueError):
+        return None
+
+
+def markdown_rows(baselines: dict[str, Any], images: int | str = "") -> list[str]:
+    """Rows ``| name | cap m | images | metrics... |`` (fdn.evaluate's table layout) for both baselines."""
+    from fdn.metrics import METRIC_NAMES
+
+    rows = []
+    for key, title in BASELINE_NAMES.items():
+        for cap, m in baselines[key]["metrics"].items():
+            values = ["–"] * len(METRIC_NAMES) if m is None else [f"{m[k]:.3f}" for k in METRIC_NAMES]
+            rows.append(f"| {title} | {cap} m | {baselines[key]['frames'] if images == '' else images} | "
+                        + " | ".join(values) + " |")  # fmt: skip
+    return rows

@@ -26,7 +26,7 @@ from typing import Any
 from fdn.atomic import write_json
 from fdn.errors import UserError
 
-__all__ = ["CURVE_VERSION", "LearningCurve", "load_curve", "series"]
+__all__ = ["CURVE_VERSION", "LearningCurve", "load_curve", "series", "draw_run_curve"]
 
 CURVE_VERSION = 1
 
@@ -113,3 +113,31 @@ def series(curve: dict[str, Any] | list[dict[str, Any]], key: str, x: str = "ste
         xs.append(float(p[x]))
         ys.append(float(v))
     return xs, ys
+
+
+def draw_run_curve(curve_path: str | os.PathLike[str], out_png: str | os.PathLike[str], cfg: Any = None,
+                   data: str | os.PathLike[str] | None = None) -> Path:  # fmt: skip
+    """Draw a run's curve.json: Abs Rel (40 m) against step and against training seconds.
+
+    With ``cfg`` and ``data`` (a dataset with a train split and the curve's validation
+    split), the image-blind baselines on the curve's own validation frames are drawn as
+    horizontal lines. Returns the PNG path.
+    """
+    from fdn import viz
+    from fdn.baselines import BASELINE_NAMES, baselines_if_available
+
+    curve = load_curve(curve_path)
+    lines: dict[str, float] = {}
+    meta = curve.get("meta", {})
+    if cfg is not None and data is not None and meta.get("split"):
+        base = baselines_if_available(cfg, data, str(meta["split"]), (40.0,), max_frames=int(meta.get("frames", 0)))
+        if base is not None:
+            lines = {title: base[key]["metrics"]["40"]["abs_rel"] for key, title in BASELINE_NAMES.items()}
+    name = str(meta.get("supervision", "run"))
+    top = viz.draw_curves({name: series(curve, "metrics.40.abs_rel")}, lines, xlabel="optimiser step",
+                          title=f"Abs Rel at 40 m on {meta.get('frames', '?')} frames of '{meta.get('split', '?')}'")  # fmt: skip
+    bottom = viz.draw_curves({name: series(curve, "metrics.40.abs_rel", x="elapsed_s")}, lines,
+                             xlabel="training seconds")  # fmt: skip
+    out_png = Path(out_png)
+    viz.save_png(out_png, viz.stack_rows([top, bottom]))
+    return out_png

@@ -31,6 +31,12 @@ converted with z = distance cos(theta)), inside the Eigen crop
 scaling, both on by default for depth (``median_scaling`` / ``eigen_crop`` =
 None) and switchable (``--[no-]median-scaling``, ``--[no-]eigen-crop``).
 
+Beside the checkpoint's rows the report has the image-blind baselines of
+fdn.baselines (the training split's median and per-pixel median distance, scored
+on the same frames with the same protocol) and says whether the checkpoint beats
+the prior; a checkpoint of a run with ground-truth validation (``<run>/curve.json``)
+gets its learning curve drawn (``curve.png``).
+
 Writes ``metrics.json``, ``metrics.md`` (a table next to the paper's WoodScape
 rows) and ``pictures/`` (input, prediction, ground truth, relative error).
 """
@@ -54,6 +60,8 @@ from fdn.camera import depth_to_distance, distance_to_depth
 from fdn.checkpoint import check_output_dir, load_distance_net, resolve_device
 from fdn.config import Config
 from fdn.data import FrameDataset, resample_nearest, sequences_for_split
+from fdn.baselines import baselines_if_available, markdown_rows
+from fdn.curve import draw_run_curve
 from fdn.errors import UserError
 from fdn.metrics import METRIC_NAMES, MetricAccumulator, eigen_crop_mask
 
@@ -113,11 +121,21 @@ def metrics_markdown(results: dict[str, Any], title: str = "This checkpoint") ->
     else:
         for cap, m in PAPER_WOODSCAPE.items():
             lines.append(f"| Paper (WoodScape) | {cap} m | 697 | " + " | ".join(f"{m[k]:.3f}" for k in METRIC_NAMES) + " |")
+    if results.get("baselines"):  # image-blind rows (fdn.baselines): what a model must beat
+        lines += markdown_rows(results["baselines"])
     extra = (f"\nScale check median(gt / pred): {results['scale_ratio']:.3f} "
              f"(1 = metric); {results['frames']} frames, {results.get('quantity', 'distance')} compared at "
              f"{results['compare_at']} resolution"
              f"{', median scaling' if results['median_scaling'] else ', no median scaling'}"
              f"{', Eigen crop' if results.get('eigen_crop') else ''}.\n")  # fmt: skip
+    base = results.get("baselines")
+    m40 = results["caps"].get("40", {}).get("mean")
+    if base and m40 and base["prior"]["metrics"].get("40"):
+        prior = base["prior"]["metrics"]["40"]["abs_rel"]
+        extra += (f"\nAt 40 m this checkpoint {'beats' if m40['abs_rel'] < prior else 'does not beat'} the "
+                  f"image-blind per-pixel prior (Abs Rel {m40['abs_rel']:.3f} vs {prior:.3f}).\n")
+    if results.get("curve_png"):
+        extra += f"\n![learning curve]({results['curve_png']})\n"
     return "\n".join(lines) + "\n" + extra
 
 
@@ -134,6 +152,7 @@ def evaluate(
     save_predictions: bool = False,
     max_frames: int = 0,
     eigen_crop: bool | None = None,
+    baselines: bool = True,
 ) -> dict[str, Any]:
     """Evaluate ``checkpoint`` on the ``split`` of the dataset (or sequence folder / KITTI drive) ``data``.
 
@@ -245,6 +264,11 @@ def evaluate(
         ],
         "paper_woodscape": PAPER_WOODSCAPE,
     }
+    if baselines and quantity == "distance" and not median_scaling and compare_at == "gt":
+        result["baselines"] = baselines_if_available(cfg, data, split, tuple(caps), max_frames=max_frames)
+    curve = Path(checkpoint).resolve().parent.parent / "curve.json"  # <run>/checkpoints/last.pt -> <run>/curve.json
+    if out is not None and curve.is_file():
+        result["curve_png"] = draw_run_curve(curve, out / "curve.png", cfg, data).name
     if out is not None:
         write_json(out / "metrics.json", result)
         atomic_write_text(out / "metrics.md", metrics_markdown(result))

@@ -188,6 +188,7 @@ class Trainer:
         self._validation: tuple[HeldOutFrames, HeldOutSnippets | None] | None = None
         self.curve: LearningCurve | None = None
         self._last_val_s = -math.inf
+        self._val_off = False
         self._resumed = bool(resume)
         if resume:
             path = self.checkpoint_path if resume is True else Path(resume)
@@ -446,10 +447,21 @@ class Trainer:
         return None
 
     def _maybe_validate(self, t0: float, force: bool = False) -> float:
-        """Validate when due (or ``force``); returns t0 moved forward by the time it took (not training time)."""
+        """Validate when due (or ``force``); returns t0 moved forward by the time it took (not training time).
+
+        A dataset without the validation split (or without ground truth in it) turns
+        validation off with one message instead of stopping the training.
+        """
         t = self.cfg.train
-        if not (t.val_every or t.val_every_s):
+        if not (t.val_every or t.val_every_s) or self._val_off:
             return t0
+        if self._validation is None:
+            try:
+                self._validation_sets()
+            except UserError as err:
+                print(f"fdn train: ground-truth validation off: {err}", file=sys.stderr)
+                self._val_off = True
+                return t0
         train_s = self.elapsed_s + time.monotonic() - t0
         if not (force or self.validation_due(train_s)):
             return t0
