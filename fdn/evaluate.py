@@ -234,7 +234,8 @@ def evaluate(
                  viz.colorize_error(np.where(gt_net > 0, pred_net, 0), gt_net)],
                 ["input", "prediction", "ground truth", "rel. error"],
             )  # fmt: skip
-            viz.save_png(out / "pictures" / f"{seq.path.name}_{frame:06d}.png", panel)
+            # the distance panels' scale in metres (log, 0.5 m .. vmax)
+            viz.save_png(out / "pictures" / f"{seq.path.name}_{frame:06d}.png", viz.with_colorbar(panel, 0.5, vmax))
     if evaluated == 0:
         raise UserError(f"{data}: split '{split}' has no frame with ground truth (distance/*.npy or proj_depth/groundtruth)")
     res = acc.results()

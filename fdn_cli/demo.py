@@ -5,7 +5,9 @@
              (city, residential, suburban) and a held-out test scene (another seed);
 3. train     FisheyeDistanceNet, self-supervised and scale-aware, for a few minutes;
 4. evaluate  against the rendered ground truth (caps 80/40/30 m, no median scaling);
-5. report    report.md with the metrics table beside the paper's and the pictures.
+5. report    report.md with the metrics table beside the paper's and the image-blind
+             baselines (fdn.baselines), which rows beat the per-pixel prior, the
+             learning curve (ground-truth validation while training) and the pictures.
 
 Every stage resumes: a second run reuses the rendered frames and continues training
 from the checkpoint until the time budget is spent.
@@ -14,6 +16,7 @@ from the checkpoint until the time budget is spent.
 from __future__ import annotations
 
 import argparse
+import json
 import time
 from pathlib import Path
 
@@ -73,10 +76,14 @@ def run_demo(
     _done(t0)
 
     t0 = _stage(3, f"train: '{preset}' preset for {train_minutes:g} minutes of CPU time")
+    # the learning curve is drawn on the held-out scene when the set has no val split
+    manifest = json.loads((data_dir / "manifest.json").read_text())
+    val = [] if "val" in manifest.get("splits", {}) else ["data.val_split=test"]
     cfg = load_config(
         preset,
-        [f"data.dataset={data_dir}", f"train.time_budget_s={60.0 * train_minutes}", "train.epochs=0", *overrides],
-    )
+        [f"data.dataset={data_dir}", f"train.time_budget_s={60.0 * train_minutes}", "train.epochs=0", *val,
+         *overrides],
+    )  # fmt: skip
     cfg.train.progress = progress
     run_dir = out_dir / "train"
     resume = (run_dir / "checkpoints" / "last.pt").is_file()
@@ -109,13 +116,17 @@ def run_demo(
         "",
         table,
         "",
+        _prior_sentence(results),
+        "",
         "A few minutes on a CPU is far from the paper's 25 epochs on 39k frames: these",
         "numbers show the pipeline working end to end, not the method's accuracy (see",
         "benchmarks/results/absrel.json for the longer benchmark).",
         "",
-        "## Pictures",
-        "",
     ]
+    if results.get("curve_png"):
+        lines += ["## Learning curve (ground-truth validation while training; the loss never reads it)", "",
+                  f"![learning curve]({(eval_dir / results['curve_png']).relative_to(out_dir)})", ""]  # fmt: skip
+    lines += ["## Pictures", ""]
     if (out_dir / "camera_isolines.png").is_file():
         lines.append("![incidence-angle isolines every 15 degrees](camera_isolines.png)")
     lines += [f"![{p.stem}]({p.relative_to(out_dir)})" for p in pictures]
@@ -125,6 +136,21 @@ def run_demo(
     _done(t0)
     print(f"\n[demo] finished in {(time.monotonic() - started) / 60:.1f} minutes: {report}")
     return results
+
+
+def _prior_sentence(results: dict) -> str:
+    """Which rows of the table beat the image-blind per-pixel prior at 40 m (Abs Rel)."""
+    base = results.get("baselines")
+    ours = (results.get("metrics") or {}).get("40")
+    if not base or not ours or not base["prior"]["metrics"].get("40"):
+        return "No image-blind baseline: the set has no training split with ground truth to fit it on."
+    prior = base["prior"]["metrics"]["40"]["abs_rel"]
+    const = base["constant"]["metrics"]["40"]["abs_rel"]
+    beat = [name for name, v in (("this checkpoint", ours["abs_rel"]), ("the constant training median", const),
+                                 ("the paper (WoodScape)", 0.152)) if v < prior]  # fmt: skip
+    return (f"At 40 m the image-blind per-pixel prior scores Abs Rel {prior:.3f}; rows that beat it: "
+            f"{', '.join(beat) if beat else 'none'}. A model that does not beat it has not yet learnt to read "
+            "distance from the image.")
 
 
 def main(argv: list[str], prog: str = "fdn demo") -> int:

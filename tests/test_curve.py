@@ -56,3 +56,33 @@ def test_bad_files_name_the_file(tmp_path):
     with pytest.raises(UserError, match="bad.json"):
         load_curve(bad)
     assert math.isnan(float("nan"))
+
+
+def test_curve_picture_puts_values_where_they_belong():
+    import numpy as np
+
+    from fdn import viz
+
+    img = viz.draw_curves({"run": ([0.0, 10.0], [1.0, 1.0])}, {"prior": 0.5}, size=(400, 300), ymin=0.0, ymax=1.0)
+    assert img.shape == (300, 400, 3) and img.dtype == np.uint8
+    left, top, bottom, right = 64, 24, 44, 16  # the plot box of draw_curves (no title)
+    ph = 300 - top - bottom
+    row = int(round(top + 0.5 * ph))  # y = 0.5 of [0, 1]
+    dashed = img[row, left + 1 : left + 7]  # the first dash of the horizontal line
+    assert (dashed == np.array(viz._PALETTE[1], np.uint8)).all()
+    top_row = img[top, left + 10 : left + 100]  # y = 1.0: the run's line along the top edge
+    assert (top_row == np.array(viz._PALETTE[0], np.uint8)).all(axis=-1).any()
+
+
+def test_colorbar_runs_from_far_at_the_top_to_near_at_the_bottom():
+    import numpy as np
+
+    from fdn import viz
+
+    bar = viz.distance_colorbar(100, 0.5, 40.0)
+    far = viz.colorize_distance(np.array([[40.0]]), 40.0, 0.5)[0, 0]
+    near = viz.colorize_distance(np.array([[0.5]]), 40.0, 0.5)[0, 0]
+    np.testing.assert_array_equal(bar[0, 0], far)
+    np.testing.assert_array_equal(bar[-1, 0], near)
+    panel = viz.with_colorbar(np.zeros((100, 50, 3), np.uint8), 0.5, 40.0)
+    assert panel.shape == (100, 50 + 2 + 70, 3)
