@@ -110,3 +110,27 @@ def test_held_out_snippets_compare_with_ground_truth_poses(dataset):
 def test_small_rotations_survive_float32():
     R = torch.from_numpy(Rotation.from_euler("x", 0.01, degrees=True).as_matrix()).float()
     assert float(rotation_error_deg(R, torch.eye(3))) == pytest.approx(0.01, rel=1e-3)
+
+
+def test_fdn_eval_reports_the_baselines_and_the_curve(dataset, tmp_path):
+    from fdn.baselines import evaluate_baselines
+    from fdn.curve import LearningCurve
+
+    cfg = load_config("smoke", ["model.deformable=false", f"data.dataset={dataset}"])
+    torch.manual_seed(2)
+    net, _ = build_networks(cfg)
+    run = tmp_path / "run"
+    ckpt = run / "checkpoints" / "last.pt"
+    ckpt.parent.mkdir(parents=True)
+    save_model_checkpoint(ckpt, cfg, net)
+    curve = LearningCurve(run / "curve.json", meta={"split": "test", "frames": 2, "supervision": "self"})
+    curve.add(0, 0.0, metrics={"40": {"abs_rel": 0.9}})
+    curve.add(5, 3.0, metrics={"40": {"abs_rel": 0.6}})
+    res = evaluate(ckpt, dataset, "test", tmp_path / "eval", pictures=1, device="cpu")
+    ref = evaluate_baselines(cfg, dataset, "test")
+    assert res["baselines"]["prior"]["metrics"]["40"]["abs_rel"] == pytest.approx(ref["prior"]["metrics"]["40"]["abs_rel"])
+    text = (tmp_path / "eval" / "metrics.md").read_text()
+    assert "Per-pixel prior (image-blind) | 40 m" in text and "Constant (training median) | 40 m" in text
+    verdict = "beats" if res["metrics"]["40"]["abs_rel"] < ref["prior"]["metrics"]["40"]["abs_rel"] else "does not beat"
+    assert f"this checkpoint {verdict} the image-blind per-pixel prior" in text
+    assert res["curve_png"] == "curve.png" and (tmp_path / "eval" / "curve.png").is_file()
