@@ -170,9 +170,9 @@ def train_and_evaluate(name: str, preset: str, dataset: Path, budget_s: float, o
 
 #: The oracle ladder (train.supervision): from the ceiling down to the method.
 LADDER = {
+    "self": ["train.supervision=self"],  # the method first: a run cut short still records it
     "gt_distance": ["train.supervision=gt_distance"],
     "gt_pose": ["train.supervision=gt_pose"],
-    "self": ["train.supervision=self"],
 }
 #: PoseNet's input order and initial translation, each alone and both (the last = the default).
 POSE_ABLATION = {
@@ -272,9 +272,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=0,
                         help="ladder / pose ablation: optimiser steps per run (0: --budget seconds instead)")
     parser.add_argument("--val-every", type=int, default=25, help="ladder / pose ablation: validation every N steps")
+    parser.add_argument("--tag", default="", help="suffix of the ladder / pose ablation record names (e.g. _600steps)")
     args = parser.parse_args(argv)
     kind = "tiny" if args.tiny else "full"
-    suffix = "_tiny" if args.tiny else ""
+    suffix = ("_tiny" if args.tiny else "") + args.tag
     dataset = render(kind)
     overrides = list(args.override)
     if args.tiny:
