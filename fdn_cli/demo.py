@@ -120,7 +120,7 @@ def run_demo(
         "",
         "A few minutes on a CPU is far from the paper's 25 epochs on 39k frames: these",
         "numbers show the pipeline working end to end, not the method's accuracy (see",
-        "benchmarks/results/absrel.json for the longer benchmark).",
+        "benchmarks/results/ladder_128x64_300steps.json for the longer benchmark).",
         "",
     ]
     if results.get("curve_png"):
