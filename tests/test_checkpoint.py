@@ -30,7 +30,7 @@ class _SideEffect:
         return (os.system, (f"touch {self.marker}",))
 
 
-def _one_line_error(capsys, argv: list[str], *expected: str) -> str:
+def assert_one_line_error(capsys, argv: list[str], *expected: str) -> str:
     assert fdn_cli.main(argv) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1, err
@@ -57,13 +57,13 @@ def test_a_pickle_with_a_side_effect_is_refused_everywhere(tmp_path, capsys, fro
     evil = tmp_path / "evil.pt"
     torch.save({"config": {}, "distance_net": _SideEffect(marker), "version": 2}, evil)
     out_dir, seq = training_run
-    _one_line_error(capsys, ["eval", "--checkpoint", str(evil), "--data", str(seq), "--out", str(tmp_path / "e")],
+    assert_one_line_error(capsys, ["eval", "--checkpoint", str(evil), "--data", str(seq), "--out", str(tmp_path / "e")],
                     str(evil), "refused")  # fmt: skip
-    _one_line_error(capsys, ["predict", "--checkpoint", str(evil), "--calib", str(front_json_path),
+    assert_one_line_error(capsys, ["predict", "--checkpoint", str(evil), "--calib", str(front_json_path),
                              "--input", str(front_jpg_path), "--out", str(tmp_path / "p")], str(evil), "refused")  # fmt: skip
     last = out_dir / "checkpoints" / "last.pt"
     evil.replace(last)
-    _one_line_error(capsys, ["train", "--resume", "--out", str(out_dir)], str(last), "refused")
+    assert_one_line_error(capsys, ["train", "--resume", "--out", str(out_dir)], str(last), "refused")
     assert not marker.exists(), "unpickling ran the payload"
 
 
@@ -71,13 +71,13 @@ def test_foreign_checkpoints_give_one_line_errors(tmp_path, capsys, training_run
     _, seq = training_run
     bad = tmp_path / "bad.pt"
     torch.save({"config": [1, 2, 3], "distance_net": {}}, bad)
-    _one_line_error(capsys, ["eval", "--checkpoint", str(bad), "--data", str(seq), "--out", str(tmp_path / "e")],
+    assert_one_line_error(capsys, ["eval", "--checkpoint", str(bad), "--data", str(seq), "--out", str(tmp_path / "e")],
                     str(bad), "'config' is not a table")  # fmt: skip
     torch.save([1, 2], bad)
-    _one_line_error(capsys, ["eval", "--checkpoint", str(bad), "--data", str(seq), "--out", str(tmp_path / "e")],
+    assert_one_line_error(capsys, ["eval", "--checkpoint", str(bad), "--data", str(seq), "--out", str(tmp_path / "e")],
                     str(bad), "not an fdn checkpoint")  # fmt: skip
     bad.write_bytes(b"not a zip file at all")
-    _one_line_error(capsys, ["eval", "--checkpoint", str(bad), "--data", str(seq), "--out", str(tmp_path / "e")],
+    assert_one_line_error(capsys, ["eval", "--checkpoint", str(bad), "--data", str(seq), "--out", str(tmp_path / "e")],
                     str(bad), "cannot be read")  # fmt: skip
 
 
@@ -85,7 +85,7 @@ def test_foreign_checkpoints_give_one_line_errors(tmp_path, capsys, training_run
 def test_resume_refuses_an_architecture_override(capsys, training_run, override):
     out_dir, _ = training_run
     key = override.split("=")[0]
-    _one_line_error(capsys, ["train", "--resume", "--out", str(out_dir), override], key, "architecture")
+    assert_one_line_error(capsys, ["train", "--resume", "--out", str(out_dir), override], key, "architecture")
 
 
 def test_a_training_checkpoint_is_tensors_and_plain_types(training_run):
@@ -118,10 +118,10 @@ def test_out_that_cannot_be_a_folder_fails_before_any_work(tmp_path, capsys, fro
     afile.write_text("x")
     missing = tmp_path / "missing.pt"  # would fail later: --out is checked first
     for out in (afile, afile / "sub"):
-        _one_line_error(capsys, ["eval", "--checkpoint", str(missing), "--data", str(tmp_path), "--out", str(out)],
+        assert_one_line_error(capsys, ["eval", "--checkpoint", str(missing), "--data", str(tmp_path), "--out", str(out)],
                         "--out", "not a folder")  # fmt: skip
-        _one_line_error(capsys, ["predict", "--checkpoint", str(missing), "--calib", str(tmp_path / "no.json"),
+        assert_one_line_error(capsys, ["predict", "--checkpoint", str(missing), "--calib", str(tmp_path / "no.json"),
                                  "--input", str(tmp_path), "--out", str(out)], "--out", "not a folder")  # fmt: skip
-        _one_line_error(capsys, ["train", "--config", "smoke", "--out", str(out)], "--out", "not a folder")
+        assert_one_line_error(capsys, ["train", "--config", "smoke", "--out", str(out)], "--out", "not a folder")
     with pytest.raises(UserError, match="not a folder"):
         check_output_dir(afile / "a" / "b")

@@ -58,10 +58,10 @@ def test_no_code_reads_outside_the_repository():
     suffixes = {".py", ".toml", ".sh", ".cfg"}
     files = [p for p in ROOT.rglob("*") if p.is_file() and (p.suffix in suffixes or p.name in ("Makefile", "run"))]
     files = [p for p in files if not {".venv", ".git", "build", "node_modules"} & set(p.relative_to(ROOT).parts)]
-    this = Path(__file__).resolve()
+    # The needles are built, not written out, so this file does not match itself.
+    needles = ("/".join(("..", "shared")), "_".join(("FDN", "SHARED")))
     offenders = [str(p.relative_to(ROOT)) for p in files
-                 if p.resolve() != this and ("../shared" in p.read_text(errors="replace")
-                                              or "FDN_SHARED" in p.read_text(errors="replace"))]  # fmt: skip
+                 if any(needle in p.read_text(errors="replace") for needle in needles)]
     assert offenders == []
 
 
