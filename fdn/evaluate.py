@@ -105,8 +105,11 @@ def predict_frame(
     return pred[0, 0].float().cpu()
 
 
-def metrics_markdown(results: dict[str, Any], title: str = "This checkpoint") -> str:
-    """A Markdown table in the paper's column order: our rows per cap beside the paper's WoodScape rows."""
+def metrics_markdown(results: dict[str, Any], title: str = "This checkpoint", curve: bool = True) -> str:
+    """A Markdown table in the paper's column order: our rows per cap beside the paper's WoodScape rows.
+
+    ``curve``: end with the learning-curve picture (a link relative to the evaluation folder).
+    """
     lines = [
         "| Method | Cap | Images | " + " | ".join(_TITLES) + " |",
         "|---|---|---|" + "---|" * len(_TITLES),
@@ -136,7 +139,7 @@ def metrics_markdown(results: dict[str, Any], title: str = "This checkpoint") ->
         prior = base["prior"]["metrics"]["40"]["abs_rel"]
         extra += (f"\nAt 40 m this checkpoint {'beats' if m40['abs_rel'] < prior else 'does not beat'} the "
                   f"image-blind per-pixel prior (Abs Rel {m40['abs_rel']:.3f} vs {prior:.3f}).\n")
-    if results.get("curve_png"):
+    if curve and results.get("curve_png"):
         extra += f"\n![learning curve]({results['curve_png']})\n"
     return "\n".join(lines) + "\n" + extra
 

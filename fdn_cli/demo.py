@@ -97,7 +97,7 @@ def run_demo(
     t0 = _stage(4, "evaluate: the held-out scene against exact rendered distance")
     eval_dir = out_dir / "eval"
     results = evaluate(summary["checkpoint"], data_dir, split="test", out_dir=eval_dir, pictures=4)
-    table = metrics_markdown(results)
+    table = metrics_markdown(results, curve=False)  # the report links the curve itself, from its own folder
     print(table)
     _done(t0)
 

@@ -14,7 +14,7 @@ from fdn.baselines import BaselineNet
 from fdn.camera import FisheyeCamera
 from fdn.config import load_config
 from fdn.errors import UserError
-from fdn.evaluate import evaluate
+from fdn.evaluate import evaluate, metrics_markdown
 from fdn.metrics import distance_metrics
 from fdn.train import build_networks, save_model_checkpoint
 from fdn.validation import (HeldOutFrames, HeldOutSnippets, evenly_spaced, pose_errors, rotation_error_deg,
@@ -134,3 +134,6 @@ def test_fdn_eval_reports_the_baselines_and_the_curve(dataset, tmp_path):
     verdict = "beats" if res["metrics"]["40"]["abs_rel"] < ref["prior"]["metrics"]["40"]["abs_rel"] else "does not beat"
     assert f"this checkpoint {verdict} the image-blind per-pixel prior" in text
     assert res["curve_png"] == "curve.png" and (tmp_path / "eval" / "curve.png").is_file()
+    # metrics.md (in the eval folder) links the curve; a report elsewhere (the demo) asks for the table without it
+    assert "![learning curve](curve.png)" in text
+    assert "curve.png" not in metrics_markdown(res, curve=False)
