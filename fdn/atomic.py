@@ -19,6 +19,7 @@ dependencies (OpenCV, torch) are imported only by the writers that need them.
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import os
@@ -221,3 +222,12 @@ def torch_save(obj: Any, path: str | os.PathLike) -> None:
 
     with atomic_open(path) as f:
         torch.save(obj, f)
+
+
+def file_sha256(path: str | os.PathLike[str]) -> str:
+    """SHA-256 hex digest of a file, read in 1 MiB blocks (completion markers, checkpoint identity)."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()

@@ -240,6 +240,33 @@ class _Checker:
             self.warning(f"{where_b}: field 'ego_speed' changes by {accel:.1f} m/s^2 from {where_a} (> 1.5 g)")
 
 
+def _typical_interval_s(records: Sequence[tuple[str, dict]]) -> float | None:
+    """Median positive frame interval in seconds of (where, vehicle record) pairs, or None."""
+    dts = [(b["timestamp"] - a["timestamp"]) * 1e-6 for (_, a), (_, b) in zip(records, records[1:])]
+    positive = [d for d in dts if d > 0]
+    return float(np.median(positive)) if positive else None
+
+
+def _check_intervals(ck: Any, records: Sequence[tuple[str, dict]]) -> None:
+    """Every consecutive pair of a series against the series' typical frame interval."""
+    typical = _typical_interval_s(records)
+    for (wa, a), (wb, b) in zip(records, records[1:]):
+        ck.interval(a, b, wa, wb, typical)
+
+
+def _report_series(rep: Any, ck: Any, kind: str, label: str, frames: int, cam: Any,
+                   records: Sequence[tuple[str, dict]], static_flags: Sequence[bool]) -> None:
+    """One table row for a sequence or a drive; its snippet counts added to the report's totals."""
+    typical = _typical_interval_s(records)
+    n, dropped = _snippets(static_flags, ck.snippet_length)
+    rep.samples += n
+    rep.static += dropped
+    rep.columns = [kind, "frames", *_CAMERA_COLUMNS, "frame interval ms", "static frames",
+                   f"snippets (N={ck.snippet_length})", "static snippets"]  # fmt: skip
+    rep.rows.append([label, str(frames), *_camera_cells(cam), f"{typical * 1e3:.1f}" if typical else "?",
+                     str(sum(static_flags)), str(n), str(dropped)])  # fmt: skip
+
+
 def _snippets(static: Sequence[bool], n: int) -> tuple[int, int]:
     """(N-frame snippets of a sequence, those with a static frame): what SnippetDataset keeps and drops."""
     flags = np.asarray(static, dtype=np.int64)
@@ -352,19 +379,9 @@ def _sequence(ck: _Checker, path: Path, label: str) -> None:
         if v is not None:
             records.append((str(vpath), v))
         static_flags.append(v is not None and v["ego_speed"] < ck.static_kmh)
-    dts = [(b["timestamp"] - a["timestamp"]) * 1e-6 for (_, a), (_, b) in zip(records, records[1:])]
-    positive = [d for d in dts if d > 0]
-    typical = float(np.median(positive)) if positive else None
-    for (wa, a), (wb, b) in zip(records, records[1:]):
-        ck.interval(a, b, wa, wb, typical)
+    _check_intervals(ck, records)
     ck.reader_validate(lambda: SequenceFolder(path).validate())
-    n, dropped = _snippets(static_flags, ck.snippet_length)
-    rep.samples += n
-    rep.static += dropped
-    rep.columns = ["sequence", "frames", *_CAMERA_COLUMNS, "frame interval ms", "static frames",
-                   f"snippets (N={ck.snippet_length})", "static snippets"]  # fmt: skip
-    rep.rows.append([label, str(len(images)), *_camera_cells(cam), f"{typical * 1e3:.1f}" if typical else "?",
-                     str(sum(static_flags)), str(n), str(dropped)])  # fmt: skip
+    _report_series(rep, ck, "sequence", label, len(images), cam, records, static_flags)
 
 
 def _dataset(ck: _Checker, root: Path) -> None:
@@ -431,19 +448,9 @@ def _kitti_drive(ck: _Checker, drive: Path) -> None:
         static_flags.append(abs(kmh) < ck.static_kmh)
         if stamps is not None and int(p.stem) < len(stamps):
             records.append((f"{stamp_file}: line {int(p.stem) + 1}", {"timestamp": stamps[int(p.stem)], "ego_speed": abs(kmh)}))
-    dts = [(b["timestamp"] - a["timestamp"]) * 1e-6 for (_, a), (_, b) in zip(records, records[1:])]
-    positive = [d for d in dts if d > 0]
-    typical = float(np.median(positive)) if positive else None
-    for (wa, a), (wb, b) in zip(records, records[1:]):
-        ck.interval(a, b, wa, wb, typical)
+    _check_intervals(ck, records)
     ck.reader_validate(lambda: KittiDrive(drive).validate())
-    n, dropped = _snippets(static_flags, ck.snippet_length)
-    rep.samples += n
-    rep.static += dropped
-    rep.columns = ["drive", "frames", *_CAMERA_COLUMNS, "frame interval ms", "static frames",
-                   f"snippets (N={ck.snippet_length})", "static snippets"]  # fmt: skip
-    rep.rows.append([drive.name, str(len(images)), *_camera_cells(cam), f"{typical * 1e3:.1f}" if typical else "?",
-                     str(sum(static_flags)), str(n), str(dropped)])  # fmt: skip
+    _report_series(rep, ck, "drive", drive.name, len(images), cam, records, static_flags)
 
 
 def diagnose(

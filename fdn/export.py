@@ -52,7 +52,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from fdn.atomic import atomic_write_bytes, write_json
+from fdn.atomic import atomic_write_bytes, file_sha256, write_json
 from fdn.checkpoint import check_output_dir, load_distance_net
 from fdn.config import Config
 from fdn.errors import UserError
@@ -282,21 +282,13 @@ def build_sidecar(cfg: Config, net: DistanceNet, width: int, height: int, model:
         },
         "checkpoint": {
             "file": checkpoint.name,
-            "sha256": _sha256_file(checkpoint),
+            "sha256": file_sha256(checkpoint),
             "step": state.get("step"),
             "epoch": state.get("epoch"),
         },
         "verification": verification,
         "software": _software(),
     }
-
-
-def _sha256_file(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def export_checkpoint(checkpoint: str | os.PathLike[str], out: str | os.PathLike[str],

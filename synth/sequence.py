@@ -37,7 +37,6 @@ from __future__ import annotations
 
 import dataclasses
 import fcntl
-import hashlib
 import json
 import math
 import os
@@ -48,7 +47,7 @@ from typing import Any
 
 import numpy as np
 
-from fdn.atomic import remove_stale_temps
+from fdn.atomic import file_sha256, remove_stale_temps
 from fdn.camera import CalibrationError
 from fdn.errors import UserError
 from fdn.io_woodscape import MAX_FRAME_INTERVAL_US, MIN_FRAME_INTERVAL_US, load_calibration
@@ -184,18 +183,9 @@ def _frame_files(i: int) -> dict[str, str]:
     }
 
 
-def _file_hash(path: Path) -> str:
-    """SHA-256 hex digest of a file (read in 1 MiB blocks)."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def _record(out_dir: Path, rels: list[str]) -> dict[str, dict[str, Any]]:
     """{rel: {"size", "sha256"}} of files just written (read back: the hash is of what is on disk)."""
-    return {rel: {"size": (out_dir / rel).stat().st_size, "sha256": _file_hash(out_dir / rel)} for rel in rels}
+    return {rel: {"size": (out_dir / rel).stat().st_size, "sha256": file_sha256(out_dir / rel)} for rel in rels}
 
 
 def _marker_holds(out_dir: Path, marker: Path, expected: set[str]) -> bool:
@@ -206,7 +196,7 @@ def _marker_holds(out_dir: Path, marker: Path, expected: set[str]) -> bool:
             return False
         for rel, rec in files.items():
             p = out_dir / rel
-            if p.stat().st_size != rec["size"] or _file_hash(p) != rec["sha256"]:
+            if p.stat().st_size != rec["size"] or file_sha256(p) != rec["sha256"]:
                 return False  # size first: cheap rejection before reading the file
     except (OSError, ValueError, KeyError, TypeError):
         return False  # missing, unreadable, or an old size-only marker: not complete
