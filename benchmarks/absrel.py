@@ -28,6 +28,11 @@ on the val split (``train.val_every``); the record (ladder.json, pose_ablation.j
 holds the test metrics, the curves, the image-blind baselines (fdn.baselines) on
 the test split and on the curve's val subset, and a table; ladder.png /
 pose_ablation.png draw Abs Rel against steps and seconds with the baselines.
+
+``--sweep NAME --variant LABEL:key=value,... [--variant ...]`` trains each variant
+with the same data and budget and records them the same way (sweep_NAME.json and
+.png). The main benchmark (no --ladder / --sweep) records absrel.json in that form
+too: the preset's run ("self") with its curve, the baselines and the table.
 """
 
 from __future__ import annotations
@@ -165,6 +170,7 @@ def train_and_evaluate(name: str, preset: str, dataset: Path, budget_s: float, o
         "scale_ratio": result["scale_ratio"],
         "test_frames": result["frames"],
         "eval_dir": str(run_dir / "eval"),
+        "checkpoint": str(summary["checkpoint"]),
     }
 
 
@@ -200,7 +206,7 @@ def draw_ladder(runs: dict[str, dict[str, Any]], lines: dict[str, float], out: P
     by_step = {k: series(v["curve"], "metrics.40.abs_rel") for k, v in runs.items() if v.get("curve")}
     by_time = {k: series(v["curve"], "metrics.40.abs_rel", x="elapsed_s") for k, v in runs.items() if v.get("curve")}
     top = viz.draw_curves(by_step, lines, xlabel="optimiser step", title=title)
-    bottom = viz.draw_curves(by_time, lines, xlabel="training seconds (loaded 2-core CPU)")
+    bottom = viz.draw_curves(by_time, lines, xlabel="training seconds")
     viz.save_png(out, viz.stack_rows([top, bottom]))
 
 
@@ -209,7 +215,8 @@ def run_set(kind: str, runs_spec: dict[str, list[str]], args: argparse.Namespace
             reuse: dict[str, Any] | None = None) -> dict[str, Any]:  # fmt: skip
     """Train and evaluate every entry of ``runs_spec`` with the same data and steps; record and draw them."""
     val_frames = 24
-    common = overrides + [f"train.val_every={args.val_every}", f"train.val_frames={val_frames}"]
+    common = overrides + [f"train.val_every={args.val_every}", f"train.val_every_s={args.val_every_s}",
+                          f"train.val_frames={val_frames}"]
     runs: dict[str, Any] = {}
     pending = dict(runs_spec)
     for name, run in (reuse or {}).items():  # a run of another set with the same configuration
@@ -218,10 +225,11 @@ def run_set(kind: str, runs_spec: dict[str, list[str]], args: argparse.Namespace
     test_base = baseline_rows(args.preset, dataset, overrides, "test")
     val_base = baseline_rows(args.preset, dataset, overrides, "val", max_frames=val_frames)
     record = {**info, "kind": kind, "steps": args.steps, "budget_s": None if args.steps else args.budget,
-              "val_every": args.val_every, "val_frames": val_frames, "overrides": overrides,
+              "val_every": args.val_every, "val_every_s": args.val_every_s, "val_frames": val_frames,
+              "overrides": overrides,
               "baselines_test": test_base, "baselines_val": val_base, "runs": runs,
               "paper_woodscape_40": PAPER_TABLE_40,
-              "note": "2-core CPU shared with other jobs (load 5-15): compare runs at equal steps; seconds are noisy"}  # fmt: skip
+              "note": args.note}  # fmt: skip
     for name, flags in pending.items():
         runs[name] = train_and_evaluate(f"{kind}{suffix}_{name}", args.preset, dataset, args.budget,
                                         common + flags, args.device, steps=args.steps)  # fmt: skip
@@ -244,6 +252,21 @@ def run_set(kind: str, runs_spec: dict[str, list[str]], args: argparse.Namespace
     draw_ladder(runs, lines, RESULTS / f"{kind}{suffix}.png", f"{kind}: Abs Rel at 40 m on the val subset")
     print(text)
     return record
+
+
+def parse_variants(specs: list[str], parser: argparse.ArgumentParser) -> dict[str, list[str]]:
+    """``["base:", "hi:data.width=256,data.height=128"]`` -> {"base": [], "hi": ["data.width=256", ...]}."""
+    variants: dict[str, list[str]] = {}
+    for spec in specs:
+        label, sep, rest = spec.partition(":")
+        if not sep or not label or label in variants:
+            parser.error(f"--variant {spec!r}: expected a new LABEL:key=value,key=value")
+        flags = [f for f in rest.split(",") if f]
+        bad = [f for f in flags if "=" not in f]
+        if bad:
+            parser.error(f"--variant {spec!r}: {bad[0]!r} is not key=value")
+        variants[label] = flags
+    return variants
 
 
 def table(rows: dict[str, dict[str, float] | None], cap: str = "40") -> str:
@@ -272,6 +295,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=0,
                         help="ladder / pose ablation: optimiser steps per run (0: --budget seconds instead)")
     parser.add_argument("--val-every", type=int, default=25, help="ladder / pose ablation: validation every N steps")
+    parser.add_argument("--val-every-s", type=float, default=0.0,
+                        help="validation every S training seconds as well (0: steps only)")
+    parser.add_argument("--sweep", metavar="NAME", default="",
+                        help="train each --variant with the same data and budget (benchmarks/results/sweep_NAME.json)")
+    parser.add_argument("--variant", action="append", default=[], metavar="LABEL:key=value,key=value",
+                        help="one sweep configuration: a label and its overrides (repeatable)")
+    parser.add_argument("--note", default="", help="a sentence stored in the record (the machine's state, the purpose)")
     parser.add_argument("--tag", default="", help="suffix of the ladder / pose ablation record names (e.g. _600steps)")
     args = parser.parse_args(argv)
     kind = "tiny" if args.tiny else "full"
@@ -283,6 +313,11 @@ def main(argv: list[str] | None = None) -> int:
     info = {"commit": commit(), "machine": machine(), "preset": args.preset, "tiny": args.tiny,
             "dataset": DATASETS[kind], "train_frames": count_frames(dataset, "train"),
             "test_frames": count_frames(dataset, "test")}  # fmt: skip
+    if args.sweep:
+        if not args.variant:
+            parser.error("--sweep needs at least one --variant LABEL:key=value,...")
+        run_set("sweep", parse_variants(args.variant, parser), args, dataset, overrides, info, f"_{args.sweep}")
+        return 0
     if args.ladder or args.pose_ablation:
         ladder = run_set("ladder", LADDER, args, dataset, overrides, info, suffix) if args.ladder else None
         if args.pose_ablation:
@@ -291,12 +326,11 @@ def main(argv: list[str] | None = None) -> int:
             run_set("pose_ablation", POSE_ABLATION, args, dataset, overrides, info, suffix, reuse)
         return 0
     if not args.ablation_only:
-        run = train_and_evaluate(f"absrel{suffix}", args.preset, dataset, args.budget, overrides, args.device)
-        result = {**info, "budget_s": args.budget, **run, "paper_woodscape_40": PAPER_TABLE_40}
-        write_json(RESULTS / f"absrel{suffix}.json", result)
-        print(table({f"{args.preset} preset, {run['train_seconds']:.0f} s, {run['steps']} steps": run["metrics"].get("40"),
-                     "Paper (WoodScape)": PAPER_TABLE_40}))  # fmt: skip
-        print(f"\nscale check median(gt/pred) = {run['scale_ratio']:.3f}; wrote {RESULTS / f'absrel{suffix}.json'}")
+        # the method (the preset as it is) with its curve, the baselines and the table, as the ladder records
+        record = run_set("absrel", {"self": []}, args, dataset, overrides, info, suffix)
+        run = record["runs"]["self"]
+        print(f"\nscale check median(gt/pred) = {run['scale_ratio']:.3f}; {run['steps']} steps in "
+              f"{run['train_seconds']:.0f} s; wrote {RESULTS / f'absrel{suffix}.json'}")
     if args.ablation or args.ablation_only:
         # As the paper's ablation table: the full method (every component on,
         # deformable convolutions included, whatever the preset says), then each
