@@ -5,6 +5,7 @@ Run (the real one takes ~20 min of training plus rendering, cached and resumable
 
     .venv/bin/python -m benchmarks.absrel [--budget 1200] [--preset cpu] [--ablation]
     .venv/bin/python -m benchmarks.absrel --budget 60 --tiny          # a quick check
+    .venv/bin/python -m benchmarks.absrel --check       # re-train the record's steps: pass or regress
     .venv/bin/python -m benchmarks.absrel --ladder --pose-ablation --steps 150 \
         --override data.width=128 --override data.height=64              # the oracle ladder
 
@@ -123,11 +124,12 @@ def count_frames(dataset: Path, split: str) -> int:
 
 
 def train_and_evaluate(name: str, preset: str, dataset: Path, budget_s: float, overrides: list[str],
-                       device: str, steps: int = 0) -> dict[str, Any]:  # fmt: skip
+                       device: str, steps: int = 0, drop_step: int | None = None) -> dict[str, Any]:  # fmt: skip
     """Train ``preset`` + overrides from scratch, evaluate on the test split.
 
     ``steps`` > 0: exactly that many optimiser steps (the learning rate drops for the
-    last optim.final_fraction of them), whatever the time; else ``budget_s`` seconds.
+    last optim.final_fraction of them, or at ``drop_step``), whatever the time; else
+    ``budget_s`` seconds.
     The run's learning curve (train.val_every, on the val split) comes back as "curve".
     """
     from fdn.config import load_config
@@ -146,7 +148,7 @@ def train_and_evaluate(name: str, preset: str, dataset: Path, budget_s: float, o
                                *overrides])  # fmt: skip
     trainer = Trainer(cfg, run_dir)
     if steps > 0 and cfg.optim.final_fraction > 0:  # the step schedule of a fixed-step run
-        trainer.schedule.drop_step = int(round((1 - cfg.optim.final_fraction) * steps))
+        trainer.schedule.drop_step = drop_step or int(round((1 - cfg.optim.final_fraction) * steps))
     t0 = time.perf_counter()
     summary = trainer.train()
     wall = time.perf_counter() - t0
@@ -163,6 +165,7 @@ def train_and_evaluate(name: str, preset: str, dataset: Path, budget_s: float, o
         "train_seconds": summary["elapsed_s"],
         "train_wall_seconds": wall,
         "steps": summary["step"],
+        "lr_drop_step": trainer.schedule.drop_step,
         "epochs": summary["epoch"],
         "snippets": summary["snippets"],
         "final_loss": summary["final_loss"],
@@ -254,6 +257,38 @@ def run_set(kind: str, runs_spec: dict[str, list[str]], args: argparse.Namespace
     return record
 
 
+#: ``--check`` passes when Abs Rel at 40 m is at most this much above the record (bfloat16
+#: on another CPU, thread counts and library versions move a re-trained network a little).
+CHECK_TOLERANCE = 0.01
+
+
+def check_against_record(args: argparse.Namespace, dataset: Path) -> int:
+    """Re-train absrel.json's configuration for its recorded steps; print pass or regress (exit 1)."""
+    path = RESULTS / "absrel.json"
+    if not path.is_file():
+        print(f"{path}: no record to check against (run python -m benchmarks.absrel at a commit first)")
+        return 2
+    record = json.loads(path.read_text())
+    ref = record["runs"]["self"]
+    # the recorded steps, not the recorded seconds: the result must not depend on this machine's speed
+    run = train_and_evaluate("absrel_check", record["preset"], dataset, 0.0, list(ref["overrides"]), args.device,
+                             steps=ref["steps"], drop_step=ref.get("lr_drop_step"))  # fmt: skip
+    prior = record["baselines_test"]["prior"]["metrics"]["40"]["abs_rel"]
+    now, then = run["metrics"]["40"], ref["metrics"]["40"]
+    print(f"{'':24s} {'recorded':>10s} {'now':>10s}")
+    for key in ("abs_rel", "rmse", "a1"):
+        print(f"{key + ' (40 m)':24s} {then[key]:10.4f} {now[key]:10.4f}")
+    print(f"{'median(gt/pred)':24s} {ref['scale_ratio']:10.4f} {run['scale_ratio']:10.4f}")
+    problems = []
+    if now["abs_rel"] > then["abs_rel"] + CHECK_TOLERANCE:
+        problems.append(f"Abs Rel {now['abs_rel']:.4f} > recorded {then['abs_rel']:.4f} + {CHECK_TOLERANCE}")
+    if now["abs_rel"] >= prior:
+        problems.append(f"Abs Rel {now['abs_rel']:.4f} does not beat the image-blind prior ({prior:.4f})")
+    print(f"absrel check ({ref['steps']} steps, record at {record['commit'][:10]}): "
+          + ("REGRESSED: " + "; ".join(problems) if problems else "pass"))  # fmt: skip
+    return 1 if problems else 0
+
+
 def parse_variants(specs: list[str], parser: argparse.ArgumentParser) -> dict[str, list[str]]:
     """``["base:", "hi:data.width=256,data.height=128"]`` -> {"base": [], "hi": ["data.width=256", ...]}."""
     variants: dict[str, list[str]] = {}
@@ -301,7 +336,11 @@ def main(argv: list[str] | None = None) -> int:
                         help="train each --variant with the same data and budget (benchmarks/results/sweep_NAME.json)")
     parser.add_argument("--variant", action="append", default=[], metavar="LABEL:key=value,key=value",
                         help="one sweep configuration: a label and its overrides (repeatable)")
+    parser.add_argument("--check", action="store_true",
+                        help="re-train absrel.json's configuration for its recorded steps and say pass or regress")
     parser.add_argument("--note", default="", help="a sentence stored in the record (the machine's state, the purpose)")
+    parser.add_argument("--only", default="", metavar="NAME,NAME",
+                        help="ladder / pose ablation: train only these runs (e.g. gt_distance)")
     parser.add_argument("--tag", default="", help="suffix of the ladder / pose ablation record names (e.g. _600steps)")
     args = parser.parse_args(argv)
     kind = "tiny" if args.tiny else "full"
@@ -313,17 +352,24 @@ def main(argv: list[str] | None = None) -> int:
     info = {"commit": commit(), "machine": machine(), "preset": args.preset, "tiny": args.tiny,
             "dataset": DATASETS[kind], "train_frames": count_frames(dataset, "train"),
             "test_frames": count_frames(dataset, "test")}  # fmt: skip
+    if args.check:
+        return check_against_record(args, dataset)
     if args.sweep:
         if not args.variant:
             parser.error("--sweep needs at least one --variant LABEL:key=value,...")
         run_set("sweep", parse_variants(args.variant, parser), args, dataset, overrides, info, f"_{args.sweep}")
         return 0
     if args.ladder or args.pose_ablation:
-        ladder = run_set("ladder", LADDER, args, dataset, overrides, info, suffix) if args.ladder else None
+        only = set(filter(None, args.only.split(",")))
+        unknown = only - set(LADDER) - set(POSE_ABLATION)
+        if unknown:
+            parser.error(f"--only: unknown run(s) {sorted(unknown)} (ladder: {list(LADDER)}, pose: {list(POSE_ABLATION)})")
+        pick = (lambda spec: {k: v for k, v in spec.items() if not only or k in only})  # noqa: E731
+        ladder = run_set("ladder", pick(LADDER), args, dataset, overrides, info, suffix) if args.ladder else None
         if args.pose_ablation:
             # "both" is the ladder's self run (the defaults, same data and steps): not trained twice
-            reuse = {"both": ladder["runs"]["self"]} if ladder is not None else None
-            run_set("pose_ablation", POSE_ABLATION, args, dataset, overrides, info, suffix, reuse)
+            reuse = {"both": ladder["runs"]["self"]} if ladder is not None and "self" in ladder["runs"] else None
+            run_set("pose_ablation", pick(POSE_ABLATION), args, dataset, overrides, info, suffix, reuse)
         return 0
     if not args.ablation_only:
         # the method (the preset as it is) with its curve, the baselines and the table, as the ladder records

@@ -42,7 +42,14 @@ __all__ = [
     "rng_state",
     "set_rng_state",
     "check_output_dir",
+    "PUBLISHED",
+    "publish_distance_net",
+    "resolve_checkpoint",
 ]
+
+#: The published model (benchmarks/gate.py): the Abs Rel benchmark's DistanceNet, half precision,
+#: weights only; ``--checkpoint published`` names it wherever a checkpoint is read.
+PUBLISHED = Path(__file__).resolve().parent / "resources" / "weights" / "synthetic_cpu.pt"
 
 CHECKPOINT_VERSION = 2  # 2: tensors and plain types only (weights_only); 1 stored numpy/python RNG objects
 
@@ -94,6 +101,27 @@ def save_model_checkpoint(
     save_checkpoint(state, path)
 
 
+def publish_distance_net(source: str | os.PathLike[str], out: str | os.PathLike[str], provenance: dict[str, Any]) -> None:
+    """Write ``source``'s DistanceNet as a published model: weights only, floating tensors in float16.
+
+    Loading casts them back to the network's float32 (``load_state_dict`` copies into the
+    parameters), so eval and predict read it like any checkpoint. ``provenance`` (plain
+    types: the benchmark record, its commit, steps) is stored under "published".
+    """
+    state = load_checkpoint(source)
+    weights = {k: (v.half() if v.is_floating_point() else v) for k, v in state["distance_net"].items()}
+    save_checkpoint({"version": CHECKPOINT_VERSION, "config": state["config"], "distance_net": weights,
+                     "step": state.get("step", 0), "epoch": state.get("epoch", 0),
+                     "network_size": state.get("network_size"), "published": dict(provenance)}, out)  # fmt: skip
+
+
+def resolve_checkpoint(path: str | os.PathLike[str]) -> Path:
+    """``published`` (when no such file exists) -> :data:`PUBLISHED`; any other path unchanged."""
+    if str(path) == "published" and not Path(path).exists():
+        return PUBLISHED
+    return Path(path)
+
+
 def _first_line(exc: BaseException) -> str:
     text = str(exc).strip().splitlines()
     return text[0] if text else type(exc).__name__
@@ -107,8 +135,11 @@ def _unpickling_detail(exc: BaseException) -> str:
 
 
 def load_checkpoint(path: str | os.PathLike[str], map_location: Any = "cpu") -> dict[str, Any]:
-    """Read a checkpoint (tensors and plain types only); a one-line UserError naming the file otherwise."""
-    path = Path(path)
+    """Read a checkpoint (tensors and plain types only); a one-line UserError naming the file otherwise.
+
+    ``published`` reads the published model (:func:`resolve_checkpoint`).
+    """
+    path = resolve_checkpoint(path)
     if not path.is_file():
         raise UserError(f"checkpoint {path} does not exist")
     try:

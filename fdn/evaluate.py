@@ -288,7 +288,8 @@ def main(argv: Sequence[str] | None = None, prog: str = "fdn eval") -> int:
 
         return kitti_main(argv, prog)
     parser = argparse.ArgumentParser(prog=prog, description="Evaluate a checkpoint against ground-truth distance (or depth, for a depth network).")
-    parser.add_argument("--checkpoint", required=True, help="checkpoint written by fdn train (.pt)")
+    parser.add_argument("--checkpoint", required=True,
+                        help="checkpoint written by fdn train (.pt), or published (the shipped benchmark model)")
     parser.add_argument("--data", required=True, help="dataset folder with manifest.json, or one sequence folder")
     parser.add_argument("--split", default="test", help="split of the manifest (default: test)")
     parser.add_argument("--out", default="runs/eval", help="output folder (metrics.json, metrics.md, pictures/)")

@@ -53,7 +53,7 @@ import torch
 from torch import Tensor, nn
 
 from fdn.atomic import atomic_write_bytes, file_sha256, write_json
-from fdn.checkpoint import check_output_dir, load_distance_net
+from fdn.checkpoint import check_output_dir, load_distance_net, resolve_checkpoint
 from fdn.config import Config
 from fdn.errors import UserError
 from fdn.nn import DistanceNet
@@ -302,7 +302,7 @@ def export_checkpoint(checkpoint: str | os.PathLike[str], out: str | os.PathLike
     a maximum relative error above ``tolerance`` raises :class:`ExportError` and
     writes nothing. Returns the sidecar dict. Both files are written atomically.
     """
-    out, checkpoint = Path(out), Path(checkpoint)
+    out, checkpoint = Path(out), resolve_checkpoint(checkpoint)  # 'published': the shipped model
     _check_writable(out)
     net, cfg, state = load_distance_net(checkpoint, "cpu")
     width, height = size if size is not None else (cfg.data.width, cfg.data.height)
@@ -337,7 +337,8 @@ def main(argv: Sequence[str] | None = None, prog: str = "fdn export") -> int:
         description="Export a checkpoint's DistanceNet (with its distance head, full resolution) to ONNX, "
                     "with a JSON sidecar (<out>.json) describing input, preprocessing and output.",
     )
-    parser.add_argument("--checkpoint", required=True, help="checkpoint written by fdn train (.pt)")
+    parser.add_argument("--checkpoint", required=True,
+                        help="checkpoint written by fdn train (.pt), or published (the shipped benchmark model)")
     parser.add_argument("--out", required=True, help="ONNX file to write, e.g. model.onnx")
     parser.add_argument("--size", default=None,
                         help="input WIDTHxHEIGHT, multiples of 32 (default: the checkpoint's network size)")

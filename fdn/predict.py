@@ -138,7 +138,8 @@ def iter_inputs(path: str | os.PathLike[str], every: int = 1, max_frames: int = 
 
 def main(argv: Sequence[str] | None = None, prog: str = "fdn predict") -> int:
     parser = argparse.ArgumentParser(prog=prog, description="Distance maps from a checkpoint for images, folders or videos.")
-    parser.add_argument("--checkpoint", required=True, help="checkpoint written by fdn train (.pt)")
+    parser.add_argument("--checkpoint", required=True,
+                        help="checkpoint written by fdn train (.pt), or published (the shipped benchmark model)")
     parser.add_argument("--calib", required=True, help="WoodScape calibration JSON of the input camera")
     parser.add_argument("--input", required=True, help="an image, a folder of images or a video")
     parser.add_argument("--out", required=True, help="output folder")

@@ -25,10 +25,13 @@ import cv2
 import synth
 from fdn.atomic import atomic_write_text, write_json
 from fdn.camera import FisheyeCamera
+from fdn.baselines import BASELINE_NAMES
 from fdn.camera_info import describe
+from fdn.checkpoint import PUBLISHED, load_checkpoint
 from fdn.config import load_config
 from fdn.errors import UserError
-from fdn.evaluate import evaluate, metrics_markdown
+from fdn.evaluate import PAPER_WOODSCAPE, evaluate, metrics_markdown
+from fdn.metrics import comparison_markdown
 from fdn.paths import default_calibration, default_image
 from fdn.train import Trainer
 from fdn.viz import draw_theta_isolines, save_png
@@ -99,6 +102,11 @@ def run_demo(
     results = evaluate(summary["checkpoint"], data_dir, split="test", out_dir=eval_dir, pictures=4)
     table = metrics_markdown(results, curve=False)  # the report links the curve itself, from its own folder
     print(table)
+    # the published benchmark model (fdn.checkpoint.PUBLISHED) on the same frames: what longer training gives
+    published = (evaluate(PUBLISHED, data_dir, split="test", out_dir=eval_dir / "published", pictures=2,
+                          baselines=False) if PUBLISHED.is_file() else None)  # fmt: skip
+    comparison = _comparison(results, summary, published)
+    print(comparison)
     _done(t0)
 
     t0 = _stage(5, "report")
@@ -116,11 +124,15 @@ def run_demo(
         "",
         table,
         "",
-        _prior_sentence(results),
+        "## At 40 m beside the image-blind baselines and the published model",
         "",
-        "A few minutes on a CPU is far from the paper's 25 epochs on 39k frames: these",
-        "numbers show the pipeline working end to end, not the method's accuracy (see",
-        "benchmarks/results/ladder_128x64_300steps.json for the longer benchmark).",
+        comparison,
+        "",
+        _prior_sentence(results, published),
+        "",
+        "A few minutes on a CPU is far from the paper's 25 epochs on 39k frames. The published",
+        "model (fdn/resources/weights, trained for the Abs Rel benchmark: benchmarks/results/absrel.json)",
+        "is evaluated on the same frames without any training, to show what a longer run reaches.",
         "",
     ]
     if results.get("curve_png"):
@@ -138,7 +150,29 @@ def run_demo(
     return results
 
 
-def _prior_sentence(results: dict) -> str:
+def _comparison(results: dict, summary: dict, published: dict | None) -> str:
+    """One table at 40 m: this run, the published model, the image-blind baselines, the paper."""
+    rows: dict = {f"this demo run ({summary['step']} steps)": results["metrics"].get("40")}
+    extra = {next(iter(rows)): {"median(gt/pred)": _scale(results)}}
+    if published is not None:
+        state = load_checkpoint(PUBLISHED)
+        name = f"published model ({state.get('step', 0)} steps)"
+        rows[name] = published["metrics"].get("40")
+        extra[name] = {"median(gt/pred)": _scale(published)}
+    for key, title in BASELINE_NAMES.items():
+        if results.get("baselines"):
+            rows[title] = results["baselines"][key]["metrics"]["40"]
+            extra[title] = {"median(gt/pred)": f"{results['baselines'][key]['scale']['40']:.3f}"}
+    rows["Paper (WoodScape, 25 epochs of 39k frames)"] = PAPER_WOODSCAPE["40"]
+    reference = BASELINE_NAMES["prior"] if results.get("baselines") else None
+    return comparison_markdown(rows, reference=reference, extra=extra)
+
+
+def _scale(results: dict) -> str:
+    return "–" if results.get("scale_ratio") is None else f"{results['scale_ratio']:.3f}"
+
+
+def _prior_sentence(results: dict, published: dict | None = None) -> str:
     """Which rows of the table beat the image-blind per-pixel prior at 40 m (Abs Rel)."""
     base = results.get("baselines")
     ours = (results.get("metrics") or {}).get("40")
@@ -146,8 +180,11 @@ def _prior_sentence(results: dict) -> str:
         return "No image-blind baseline: the set has no training split with ground truth to fit it on."
     prior = base["prior"]["metrics"]["40"]["abs_rel"]
     const = base["constant"]["metrics"]["40"]["abs_rel"]
-    beat = [name for name, v in (("this checkpoint", ours["abs_rel"]), ("the constant training median", const),
-                                 ("the paper (WoodScape)", 0.152)) if v < prior]  # fmt: skip
+    candidates = [("this demo run", ours["abs_rel"])]
+    if published is not None and published["metrics"].get("40"):
+        candidates.append(("the published model", published["metrics"]["40"]["abs_rel"]))
+    candidates += [("the constant training median", const), ("the paper (WoodScape)", 0.152)]
+    beat = [name for name, v in candidates if v < prior]
     return (f"At 40 m the image-blind per-pixel prior scores Abs Rel {prior:.3f}; rows that beat it: "
             f"{', '.join(beat) if beat else 'none'}. A model that does not beat it has not yet learnt to read "
             "distance from the image.")
