@@ -16,7 +16,10 @@ a rerun reuses finished frames). Writes benchmarks/results/absrel.json
 Markdown table next to the paper's WoodScape rows. ``--ablation`` trains the same
 preset once per ablation flag (backward sequence, super-resolution, CSDCL,
 deformable convolutions switched off; each with ``--ablation-budget``) plus the
-full configuration at that budget, and writes benchmarks/results/ablation.json.
+full configuration at that budget, once per seed of ``--ablation-seeds`` (default
+0,1), and writes benchmarks/results/ablation.json with the mean and spread over the
+seeds; ``--summarise A.json B.json`` merges the records of seeds trained by separate
+processes (e.g. one per core) into ablation<tag>.json.
 ``--tiny`` results go to *_tiny.json so the recorded benchmark is never overwritten.
 
 ``--ladder`` trains the oracle ladder with the same data, architecture and number
@@ -289,6 +292,94 @@ def check_against_record(args: argparse.Namespace, dataset: Path) -> int:
     return 1 if problems else 0
 
 
+def summarise_seeds(records: list[dict[str, Any]]) -> dict[str, Any]:
+    """Per configuration (run name without its ``_seedN``): mean and spread over the seeds.
+
+    {"full": {"seeds": [0, 1], "abs_rel": [..], "abs_rel_mean", "abs_rel_std", "a1_mean", ...}, ...};
+    std is the sample standard deviation (0 with one seed).
+    """
+    import statistics
+
+    groups: dict[str, dict[str, list[float]]] = {}
+    for record in records:
+        for name, run in record["runs"].items():
+            config, _, seed = name.rpartition("_seed")
+            g = groups.setdefault(config, {"seeds": [], "abs_rel": [], "a1": [], "rmse": [], "scale": [], "steps": []})
+            g["seeds"].append(int(seed))
+            m = run["metrics"]["40"]
+            g["abs_rel"].append(m["abs_rel"]), g["a1"].append(m["a1"]), g["rmse"].append(m["rmse"])
+            g["scale"].append(run["scale_ratio"]), g["steps"].append(run["steps"])
+    out: dict[str, Any] = {}
+    for config, g in groups.items():
+        entry: dict[str, Any] = dict(g)
+        for key in ("abs_rel", "a1", "rmse", "scale", "steps"):
+            entry[f"{key}_mean"] = statistics.fmean(g[key])
+            entry[f"{key}_std"] = statistics.stdev(g[key]) if len(g[key]) > 1 else 0.0
+        out[config] = entry
+    return out
+
+
+def summary_markdown(summary: dict[str, Any], baselines: dict[str, Any]) -> str:
+    """The ablation table: mean +- spread over seeds at 40 m, the prior's row below."""
+    lines = ["| configuration | seeds | Abs Rel | d<1.25 | RMSE | median(gt/pred) | steps |", "|---|---|---|---|---|---|---|"]
+    for config, e in summary.items():
+        lines.append(f"| {config} | {len(e['seeds'])} | {e['abs_rel_mean']:.3f} ± {e['abs_rel_std']:.3f} | "
+                     f"{e['a1_mean']:.3f} ± {e['a1_std']:.3f} | {e['rmse_mean']:.2f} ± {e['rmse_std']:.2f} | "
+                     f"{e['scale_mean']:.3f} | {e['steps_mean']:.0f} |")  # fmt: skip
+    prior = baselines["prior"]["metrics"]["40"]
+    lines.append(f"| per-pixel prior (image-blind) | | {prior['abs_rel']:.3f} | {prior['a1']:.3f} | {prior['rmse']:.2f} | "
+                 f"{baselines['prior']['scale']['40']:.3f} | |")  # fmt: skip
+    return "\n".join(lines)
+
+
+def breakdown_command(suffix: str, dataset: Path) -> int:
+    """Where the recorded model's error is, beside the prior's: absrel<suffix>_breakdown.json.
+
+    Abs Rel and d<1.25 pooled per ground-truth distance band and per image band (top,
+    middle, bottom third) on the test split at 40 m (fdn.metrics.error_breakdown), for
+    the recorded run's checkpoint and for the image-blind per-pixel prior.
+    """
+    from fdn.baselines import fit_baselines
+    from fdn.checkpoint import load_distance_net
+    from fdn.config import load_config
+    from fdn.validation import HeldOutFrames
+
+    record = json.loads((RESULTS / f"absrel{suffix}.json").read_text())
+    run = record["runs"]["self"]
+    cfg = load_config(record["preset"], [f"data.dataset={dataset}", *run["overrides"]])
+    frames = HeldOutFrames(cfg, dataset, split="test")
+    net, _, _ = load_distance_net(WORK / "runs" / f"absrel{suffix}_self" / "checkpoints" / "last.pt")
+    out = {"commit": commit(), "machine": machine(), "record": f"absrel{suffix}.json", "record_commit": record["commit"],
+           "split": "test", "cap": 40.0, "frames": len(frames),
+           "model": frames.breakdown(net), "prior": frames.breakdown(fit_baselines(cfg, dataset).net("prior"))}  # fmt: skip
+    lines = ["| ground truth | share of pixels | Abs Rel model | Abs Rel prior | d<1.25 model | d<1.25 prior |",
+             "|---|---|---|---|---|---|"]
+    for key, label in (("by_distance", "range"), ("by_rows", "rows")):
+        for m, b in zip(out["model"][key], out["prior"][key]):
+            lo, hi = m[label]
+            name = f"{lo:g}-{hi:g} m" if label == "range" else f"image rows {lo:.2f}-{hi:.2f}"
+            cells = [f"{m['fraction']:.2f}"] + [("–" if v is None else f"{v:.3f}")
+                                                for v in (m["abs_rel"], b["abs_rel"], m["a1"], b["a1"])]  # fmt: skip
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    out["table"] = "\n".join(lines)
+    print(out["table"])
+    print(f"wrote {write_json(RESULTS / f'absrel{suffix}_breakdown.json', out)}")
+    return 0
+
+
+def summarise_command(files: list[str], suffix: str) -> int:
+    """Merge ablation records (one per seed, e.g. from two processes) into ablation<suffix>.json."""
+    records = [json.loads(Path(f).read_text()) for f in files]
+    merged = {**records[0], "runs": {k: v for r in records for k, v in r["runs"].items()},
+              "seeds": sorted({s for r in records for s in r.get("seeds", [])}),
+              "commits": sorted({r["commit"] for r in records}), "merged_from": [Path(f).name for f in files]}  # fmt: skip
+    merged["summary"] = summarise_seeds(records)
+    merged["table_40"] = summary_markdown(merged["summary"], merged["baselines_test"])
+    print(merged["table_40"])
+    print(f"wrote {write_json(RESULTS / f'ablation{suffix}.json', merged)}")
+    return 0
+
+
 def parse_variants(specs: list[str], parser: argparse.ArgumentParser) -> dict[str, list[str]]:
     """``["base:", "hi:data.width=256,data.height=128"]`` -> {"base": [], "hi": ["data.width=256", ...]}."""
     variants: dict[str, list[str]] = {}
@@ -320,6 +411,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--ablation", action="store_true", help="also train once per ablation flag")
     parser.add_argument("--ablation-only", action="store_true", help="run the ablation without the main benchmark")
     parser.add_argument("--ablation-budget", type=float, default=None, help="seconds per ablation run (default budget/3)")
+    parser.add_argument("--ablation-seeds", default="0,1", metavar="S,S", help="ablation: train.seed values (default 0,1)")
+    parser.add_argument("--summarise", nargs="+", metavar="JSON", default=[],
+                        help="merge ablation records of other seeds (e.g. two processes) into ablation<tag>.json")
     parser.add_argument("--device", default="auto")
     parser.add_argument("--override", action="append", default=[], metavar="key=value",
                         help="extra config override for every run (repeatable)")
@@ -338,6 +432,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="one sweep configuration: a label and its overrides (repeatable)")
     parser.add_argument("--check", action="store_true",
                         help="re-train absrel.json's configuration for its recorded steps and say pass or regress")
+    parser.add_argument("--breakdown", action="store_true",
+                        help="the recorded model's error per distance band and image band, beside the prior's")
     parser.add_argument("--note", default="", help="a sentence stored in the record (the machine's state, the purpose)")
     parser.add_argument("--only", default="", metavar="NAME,NAME",
                         help="ladder / pose ablation: train only these runs (e.g. gt_distance)")
@@ -345,6 +441,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     kind = "tiny" if args.tiny else "full"
     suffix = ("_tiny" if args.tiny else "") + args.tag
+    if args.summarise:  # merges records: nothing is rendered or trained
+        return summarise_command(args.summarise, suffix)
     dataset = render(kind)
     overrides = list(args.override)
     if args.tiny:
@@ -354,6 +452,8 @@ def main(argv: list[str] | None = None) -> int:
             "test_frames": count_frames(dataset, "test")}  # fmt: skip
     if args.check:
         return check_against_record(args, dataset)
+    if args.breakdown:
+        return breakdown_command(suffix, dataset)
     if args.sweep:
         if not args.variant:
             parser.error("--sweep needs at least one --variant LABEL:key=value,...")
@@ -378,20 +478,19 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\nscale check median(gt/pred) = {run['scale_ratio']:.3f}; {run['steps']} steps in "
               f"{run['train_seconds']:.0f} s; wrote {RESULTS / f'absrel{suffix}.json'}")
     if args.ablation or args.ablation_only:
-        # As the paper's ablation table: the full method (every component on,
-        # deformable convolutions included, whatever the preset says), then each
-        # component switched off, all with the same training budget.
-        budget = args.ablation_budget or args.budget / 3
-        full = overrides + ["model.deformable=true"]
-        runs: dict[str, Any] = {"full": train_and_evaluate(f"ablation{suffix}_full", args.preset, dataset, budget,
-                                                           full, args.device)}  # fmt: skip
-        for name, flags in ABLATIONS.items():
-            runs[name] = train_and_evaluate(f"ablation{suffix}_{name}", args.preset, dataset, budget,
-                                            full + flags, args.device)  # fmt: skip
-        write_json(RESULTS / f"ablation{suffix}.json", {**info, "budget_s": budget, "runs": runs})
-        print()
-        print(table({k: (v["metrics"].get("40") if "metrics" in v else None) for k, v in runs.items()}))
-        print(f"wrote {RESULTS / f'ablation{suffix}.json'}")
+        # As the paper's ablation table: the full method (every component on, deformable
+        # convolutions included, whatever the preset says), then each component switched
+        # off, all with the same budget; every configuration once per seed.
+        seeds = [int(x) for x in args.ablation_seeds.split(",") if x != ""]
+        spec = {f"{name}_seed{seed}": ["model.deformable=true", *flags, f"train.seed={seed}"]
+                for seed in seeds for name, flags in {"full": [], **ABLATIONS}.items()}  # fmt: skip
+        args.budget, args.steps = args.ablation_budget or args.budget / 3, 0
+        record = run_set("ablation", spec, args, dataset, overrides, info, suffix)
+        record["seeds"] = seeds
+        record["summary"] = summarise_seeds([record])
+        record["table_40_seeds"] = summary_markdown(record["summary"], record["baselines_test"])
+        write_json(RESULTS / f"ablation{suffix}.json", record)
+        print(record["table_40_seeds"])
     return 0
 
 

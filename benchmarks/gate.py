@@ -48,16 +48,11 @@ fps = 15
 spp = 8
 shading = "path"
 
-[splits.train]
-city = [1]
-
 [splits.test]
 city = [101]
 residential = [102]
 suburban = [103]
 """
-#: The training scene above is rendered too (the image-blind baselines are fitted on
-#: a train split) but only the test split is scored.
 GATE_KEYS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1")
 
 

@@ -164,7 +164,9 @@ def main(argv: Sequence[str] | None = None, prog: str = "fdn predict") -> int:
             colour = viz.colorize_distance(distance, args.max_distance, 0.5)
             viz.save_png(out / f"{name}.png", colour)
             if args.panel:
-                viz.save_png(out / f"{name}_panel.png", viz.side_by_side([rgb, colour], ["input", "distance"]))
+                # the picture for people carries the colour bar in metres; name.png stays pixel-aligned
+                panel = viz.side_by_side([rgb, colour], ["input", "distance"])
+                viz.save_png(out / f"{name}_panel.png", viz.with_colorbar(panel, 0.5, args.max_distance))
         count += 1
     c = predictor.crop
     print(f"{prog}: {count} distance map(s) in {out} (crop {c.x0},{c.y0},{c.width}x{c.height} -> "

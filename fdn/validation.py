@@ -33,7 +33,7 @@ from torch import Tensor
 from fdn.config import Config
 from fdn.data import FrameDataset, SnippetDataset, collate_snippets, sequences_for_split
 from fdn.errors import UserError
-from fdn.metrics import MetricAccumulator
+from fdn.metrics import MetricAccumulator, error_breakdown
 
 __all__ = [
     "HeldOutFrames",
@@ -171,6 +171,12 @@ class HeldOutFrames:
         res = acc.results()
         return {"metrics": {f"{c:g}": res[c]["mean"] for c in self.caps},
                 "scale": {f"{c:g}": res[c]["scale_median"] for c in self.caps}, "frames": len(self)}  # fmt: skip
+
+    def breakdown(self, net: torch.nn.Module, cap: float = 40.0, batch_size: int = 8, **bands: Any) -> dict[str, Any]:
+        """fdn.metrics.error_breakdown of ``net`` on these frames: Abs Rel per distance band and image band."""
+        ups = [F.interpolate(torch.from_numpy(p)[None, None], size=gt.shape, mode="bilinear",
+                             align_corners=False)[0, 0].numpy() for p, gt in zip(self.predict(net, batch_size), self.gt)]  # fmt: skip
+        return error_breakdown(ups, self.gt, self.valid, cap, **bands)
 
 
 class HeldOutSnippets:

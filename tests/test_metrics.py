@@ -198,3 +198,22 @@ def test_comparison_table_marks_rows_against_the_prior():
     assert lines[2] == "| model | 0.250 | 1.000 | 3.000 | 0.400 | 0.810 | 0.900 | 0.950 | 400 | yes |"
     assert lines[3].endswith("| (reference) |") and lines[4].endswith("|  | no |")
     assert lines[5] == "| missing | – | – | – | – | – | – | – |  | – |"
+
+
+def test_error_breakdown_pools_pixels_per_distance_band_and_image_band():
+    from fdn.metrics import error_breakdown
+
+    gt = np.array([[2.0, 8.0], [15.0, 30.0], [0.0, 50.0]])  # 0: no surface; 50 > cap 40
+    pred = np.array([[3.0, 8.0], [13.0, 60.0], [5.0, 5.0]])  # 60 is clamped to the cap
+    valid = np.array([[True, True], [True, True], [True, True]])
+    out = error_breakdown([pred, pred], [gt, gt], [valid, valid], cap=40.0, edges=(0, 5, 10, 20, 40), row_bands=3)
+    d = out["by_distance"]
+    assert [b["pixels"] for b in d] == [2, 2, 2, 2]  # one pixel per band, two images
+    assert d[0]["abs_rel"] == pytest.approx(0.5) and d[0]["a1"] == 0.0  # 3 vs 2
+    assert d[1]["abs_rel"] == pytest.approx(0.0) and d[1]["a1"] == 1.0
+    assert d[2]["abs_rel"] == pytest.approx(2 / 15) and d[2]["a1"] == 1.0  # 15 / 13 < 1.25
+    assert d[3]["abs_rel"] == pytest.approx(10 / 30) and d[3]["a1"] == 0.0  # clamped 40 vs 30
+    assert sum(b["fraction"] for b in d) == pytest.approx(1.0)
+    r = out["by_rows"]
+    assert [b["pixels"] for b in r] == [4, 4, 0] and r[2]["abs_rel"] is None  # the bottom row has no valid gt
+    assert r[0]["abs_rel"] == pytest.approx((0.5 + 0.0) / 2)

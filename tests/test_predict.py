@@ -38,7 +38,8 @@ def test_predict_real_woodscape_image(tiny_checkpoint, front_json_path, front_jp
     assert distance.shape == (966, 1280) and distance.dtype == np.float32
     png = cv2.imread(str(out / "front.png"))
     assert png.shape == (966, 1280, 3)
-    assert (out / "front_panel.png").is_file()
+    panel = cv2.imread(str(out / "front_panel.png"))
+    assert panel.shape[1] == 2 * 1280 + 2 + 2 + 70  # input | distance | the colour bar in metres (70 px)
     # crop [128, 64, 1024, 512] of the 1280x966 frame (the preset's reference size): 0 outside
     inside = np.zeros_like(distance, bool)
     inside[64:576, 128:1152] = True
