@@ -57,10 +57,13 @@ def scrub_paths(value: Any) -> Any:
         return [scrub_paths(v) for v in value]
     if isinstance(value, str) and os.path.isabs(value):
         path = Path(value)
-        try:
-            return path.resolve().relative_to(ROOT).as_posix()
-        except ValueError:
-            return path.name
+        # as written first: a folder linked into the tree (benchmarks/work -> elsewhere) stays in it
+        for candidate in (path, path.resolve()):
+            try:
+                return candidate.relative_to(ROOT).as_posix()
+            except ValueError:
+                continue
+        return path.name
     return value
 
 

@@ -24,3 +24,12 @@ def test_dirty_record_is_diverted_and_clean_one_written(tmp_path, monkeypatch):
     assert json.loads(written.read_text())["p"] == "."
     written = common.write_json(tmp_path / "x.json", {"commit": "0" * 40})
     assert written == tmp_path / "x.json" and json.loads(written.read_text())["commit"] == "0" * 40
+
+
+def test_scrub_paths_keeps_a_folder_linked_into_the_tree_relative(tmp_path, monkeypatch):
+    root, elsewhere = tmp_path / "root", tmp_path / "elsewhere"
+    root.mkdir(), elsewhere.mkdir()
+    (root / "work").symlink_to(elsewhere, target_is_directory=True)
+    monkeypatch.setattr(common, "ROOT", root.resolve())
+    assert common.scrub_paths(str(root.resolve() / "work" / "runs" / "last.pt")) == "work/runs/last.pt"
+    assert common.scrub_paths(str(elsewhere / "x.pt")) == "x.pt"  # outside the tree: the name only
