@@ -6,7 +6,8 @@
 3. train     FisheyeDistanceNet, self-supervised and scale-aware, for a few minutes;
 4. evaluate  against the rendered ground truth (caps 80/40/30 m, no median scaling);
 5. report    report.md with the metrics table beside the paper's and the image-blind
-             baselines (fdn.baselines), which rows beat the per-pixel prior, the
+             baselines (fdn.baselines), the published benchmark model (fdn.checkpoint.PUBLISHED)
+             evaluated on the same frames, which rows beat the per-pixel prior, the
              learning curve (ground-truth validation while training) and the pictures.
 
 Every stage resumes: a second run reuses the rendered frames and continues training
