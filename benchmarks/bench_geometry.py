@@ -30,7 +30,14 @@ OUT = RESULTS / "geometry.json"
 
 
 def bench_lookup_table(calibration: dict, repeats: int, n_roots: int = 2000) -> dict[str, Any]:
-    """Per-camera lookup table + pixel_rays (1280x966) vs numpy.roots per pixel."""
+    """Per-camera lookup table + pixel_rays (1280x966) vs numpy.roots per pixel.
+
+    Times, in one run: the whole set-up of a camera (from_woodscape, whose constructor
+    builds the lookup table, then the float32 ray table and validity), the constructor
+    alone (the lookup table's share), the same set-up on the pure-torch fallback, and
+    numpy.roots on a sample of pixels. Wall and process-CPU medians; the C++ pass splits
+    its rows across torch's intra-op threads (``torch_threads``).
+    """
     cam = FisheyeCamera.from_woodscape(calibration)
     width, height = cam.width, cam.height
 
@@ -39,6 +46,7 @@ def bench_lookup_table(calibration: dict, repeats: int, n_roots: int = 2000) -> 
         fresh.pixel_rays(dtype=torch.float32)
 
     lut = time_repeats(build, repeats)
+    constructor = time_repeats(lambda: FisheyeCamera.from_woodscape(calibration), repeats)
     with _ext.disabled():  # the pure-torch fallback of the same algorithm, same run
         lut_torch = time_repeats(build, repeats)
     rng = np.random.default_rng(0)
@@ -57,15 +65,22 @@ def bench_lookup_table(calibration: dict, repeats: int, n_roots: int = 2000) -> 
     per_sample = time_repeats(roots, max(1, repeats // 2))
     pixels = width * height
     extrapolated = per_sample["median_s"] / n_roots * pixels
+    extrapolated_cpu = per_sample["median_cpu_s"] / n_roots * pixels
     return {
         "image": f"{width}x{height}",
+        "torch_threads": torch.get_num_threads(),
+        "target_s": 0.035,
         "lut_and_pixel_rays": lut,
+        "constructor_with_lut": constructor,
         "cpp_kernel": _ext.available(),
         "lut_and_pixel_rays_torch_fallback": lut_torch,
         "kernel_speedup_vs_torch_fallback": lut_torch["median_s"] / lut["median_s"],
+        "kernel_speedup_vs_torch_fallback_cpu": lut_torch["median_cpu_s"] / lut["median_cpu_s"],
         "numpy_roots_sample": {"pixels": n_roots, **per_sample},
         "numpy_roots_all_pixels_extrapolated_s": extrapolated,
+        "numpy_roots_all_pixels_extrapolated_cpu_s": extrapolated_cpu,
         "speedup_vs_numpy_roots": extrapolated / lut["median_s"],
+        "speedup_vs_numpy_roots_cpu": extrapolated_cpu / lut["median_cpu_s"],
     }
 
 
@@ -121,11 +136,20 @@ def bench_inverse_warp(calibration: dict, repeats: int, batch: int = 8) -> dict[
 
 def markdown_table(results: dict[str, Any], machine: dict[str, Any]) -> str:
     lut, pu, warp = results["lookup_table"], results["project_unproject"], results["inverse_warp"]
+
+    def wall_cpu(t: dict[str, Any]) -> str:
+        return f"{t['median_s'] * 1e3:.1f} ms wall, {t['median_cpu_s'] * 1e3:.1f} ms CPU"
+
+    kernel = "C++ pass" if lut["cpp_kernel"] else "pure torch: the C++ kernel is not built"
     rows = [
-        ("LUT + pixel_rays, 1280x966 (float32)", f"{lut['lut_and_pixel_rays']['median_s'] * 1e3:.1f} ms"),
-        ("the same, pure-torch fallback", f"{lut['lut_and_pixel_rays_torch_fallback']['median_s'] * 1e3:.1f} ms"),
+        (f"LUT + pixel_rays, 1280x966 (float32, {kernel}, {lut['torch_threads']} threads)",
+         f"{wall_cpu(lut['lut_and_pixel_rays'])} (target {lut['target_s'] * 1e3:.0f} ms wall)"),
+        ("of which the camera constructor (LUT)", wall_cpu(lut["constructor_with_lut"])),
+        ("the same, pure-torch fallback", f"{wall_cpu(lut['lut_and_pixel_rays_torch_fallback'])} "
+         f"({lut['kernel_speedup_vs_torch_fallback']:.1f}x / {lut['kernel_speedup_vs_torch_fallback_cpu']:.1f}x slower)"),
         ("numpy.roots per pixel, 1280x966 (extrapolated from 2000 px)",
-         f"{lut['numpy_roots_all_pixels_extrapolated_s']:.1f} s ({lut['speedup_vs_numpy_roots']:.0f}x slower)"),
+         f"{lut['numpy_roots_all_pixels_extrapolated_s']:.1f} s ({lut['speedup_vs_numpy_roots']:.0f}x slower wall, "
+         f"{lut['speedup_vs_numpy_roots_cpu']:.0f}x CPU)"),
         ("project, 1e6 points float32", f"{pu['project']['points_per_s'] / 1e6:.1f} M points/s"),
         ("unproject, 1e6 points float32", f"{pu['unproject']['points_per_s'] / 1e6:.1f} M points/s"),
         ("inverse_warp 512x256 x8, forward", f"{warp['forward']['median_s'] * 1e3:.0f} ms"),

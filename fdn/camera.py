@@ -124,12 +124,19 @@ class CameraModel(ABC):
         device = torch.device(device) if device is not None else torch.device("cpu")
         key = (str(device), dtype)
         if key not in self._ray_cache:
-            directions, valid = self._pixel_rays_numpy()
-            self._ray_cache[key] = (
-                torch.from_numpy(directions).to(device=device, dtype=dtype),
-                torch.from_numpy(valid).to(device=device),
-            )
+            directions, valid = self._pixel_rays_tensors(dtype)
+            self._ray_cache[key] = (directions.to(device=device, dtype=dtype), valid.to(device=device))
         return self._ray_cache[key]
+
+    def _pixel_rays_tensors(self, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
+        """Unit rays [H, W, 3] and valid [H, W] (bool) on the CPU, computed in float64.
+
+        The rays come in ``dtype`` where the model can produce it directly (the fisheye
+        C++ kernel rounds float64 results to float32 as it stores them), float64 otherwise;
+        ``pixel_rays`` converts.
+        """
+        directions, valid = self._pixel_rays_numpy()
+        return torch.from_numpy(directions), torch.from_numpy(valid)
 
     def pixel_grid(self) -> np.ndarray:
         """Pixel centres [H, W, 2] (u, v), float64."""
@@ -532,33 +539,35 @@ class FisheyeCamera(CameraModel):
         # sin(theta) / rho -> 1 / k1 on the optical axis
         sin_over_rho = torch.sin(theta) / rho
         directions = torch.stack([sin_over_rho * xi, sin_over_rho * yi, torch.cos(theta)], dim=-1)
-        tol = 1e-9 * max(1.0, self.rho_limit)
-        rho_max = float(self.rho_numpy(self.theta_max))
-        valid = (rho <= rho_max + tol) & torch.isfinite(directions).all(dim=-1)
+        valid = (rho <= self._valid_radius) & torch.isfinite(directions).all(dim=-1)
         return directions, valid
 
+    @property
+    def _valid_radius(self) -> float:
+        """Largest image radius (pixels) of a valid ray: rho(theta_max), plus round-off slack."""
+        return float(self.rho_numpy(self.theta_max)) + 1e-9 * max(1.0, self.rho_limit)
+
     def _pixel_rays_numpy(self) -> tuple[np.ndarray, np.ndarray]:
-        valid = self._pixel_radius() <= self.rho_numpy(self.theta_max) + 1e-9 * max(1.0, self.rho_limit)
-        if _ext.available():  # the same algorithm in one C++ pass (fdn/nn/csrc/fisheye_rays.cpp)
+        directions, valid = self._pixel_rays_tensors(torch.float64)
+        return directions.numpy(), valid.numpy()
+
+    def _pixel_rays_tensors(self, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
+        if _ext.available() and dtype in (torch.float32, torch.float64):
+            # the reference algorithm (_pixel_rays_torch) in one vectorised C++ pass over the
+            # rows, validity included, stored directly in dtype (fdn/nn/csrc/fisheye_rays.cpp)
             k = torch.tensor(self.k, dtype=torch.float64)
-            directions = torch.ops.fdn.fisheye_pixel_rays(k, self._lut_theta_uniform_rho, self.width, self.height,
-                                                          self.cx, self.cy, self.aspect_ratio, self.rho_limit,
-                                                          self.theta_limit)
-            return directions.numpy(), valid
-        return self._pixel_rays_torch(), valid
+            return torch.ops.fdn.fisheye_pixel_rays(k, self._lut_theta_uniform_rho, self.width, self.height,
+                                                    self.cx, self.cy, self.aspect_ratio, self.rho_limit,
+                                                    self.theta_limit, self._valid_radius, dtype)
+        return self._pixel_rays_torch()
 
-    def _pixel_radius(self) -> np.ndarray:
-        """Image radius rho [H, W] (pixels, float64) of every pixel centre."""
-        xi = np.arange(self.width, dtype=np.float64) - self.cx
-        yi = (np.arange(self.height, dtype=np.float64) - self.cy) / self.aspect_ratio
-        return np.hypot(xi[None, :], yi[:, None])
+    def _pixel_rays_torch(self) -> tuple[Tensor, Tensor]:
+        """Unit rays [H, W, 3] (float64) and valid [H, W] (bool) of every pixel centre, pure torch.
 
-    def _pixel_rays_torch(self) -> np.ndarray:
-        """Unit rays [H, W, 3] (float64) of every pixel centre, pure torch (no C++ kernel).
-
-        Theta from the radius-uniform lookup table by index, then two Newton steps
-        (quadratic convergence: the table's interpolation error, ~1e-8 rad, ends at
-        float64 round-off).
+        The reference of the C++ kernel and the fallback without it. Theta from the
+        radius-uniform lookup table by index, then two Newton steps (quadratic
+        convergence: the table's interpolation error, ~1e-9 rad, ends at float64
+        round-off); valid where the radius is within rho(theta_max).
         """
         f64 = torch.float64
         xi = torch.arange(self.width, dtype=f64) - self.cx  # [W]
@@ -580,7 +589,7 @@ class FisheyeCamera(CameraModel):
         directions[..., 0] = sin_over_rho * xi[None, :]
         directions[..., 1] = sin_over_rho * yi[:, None]
         directions[..., 2] = torch.cos(theta)
-        return directions.numpy()
+        return directions, rho <= self._valid_radius
 
     def pixel_theta(self) -> np.ndarray:
         """Incidence angle [H, W] (radians, float64) of every pixel centre."""

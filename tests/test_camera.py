@@ -796,20 +796,68 @@ def test_pinhole_gradcheck(pinhole):
     assert torch.autograd.gradcheck(lambda a, b: pinhole.unproject(a, b), (uv, d), eps=1e-6, atol=1e-6)
 
 
-@pytest.mark.parametrize("size", [None, (333, 251)])
-def test_pixel_rays_kernel_matches_torch_path_and_is_unit(front_calibration, size):
-    """The C++ ray table (when built) against the pure-torch path of the same algorithm, and both
-    against the documented projection (ray -> pixel round trip)."""
+# Cameras for the kernel / pure-torch equivalence: the real one (theta up to ~2 rad, past
+# pi/2, where the kernel's sin/cos reflect), resized to an odd size, a non-square pixel
+# with an offset principal point, rho peaking inside the monotonic range (theta_max < pi),
+# and an image circle smaller than the image (invalid corners, radii past rho_limit).
+KERNEL_CAMERAS = {
+    "front": None,
+    "front_333x251": (333, 251),
+    "aspect_1.07": dict(k1=339.749, k2=-31.988, k3=48.275, k4=-7.201, aspect_ratio=1.07, cx_offset=17.3,
+                        cy_offset=-9.1),
+    "theta_max_2": dict(k1=300.0, k4=-9.375, width=640, height=480),
+    "image_circle": dict(k1=200.0, width=1280, height=966),
+}
+
+
+@pytest.mark.parametrize("case", sorted(KERNEL_CAMERAS))
+def test_pixel_rays_kernel_matches_torch_path_and_is_unit(front_calibration, make_calibration, case):
+    """The C++ ray table (when built) against the pure-torch path of the same algorithm (rays and
+    validity, float64 and float32), and the reference against the documented projection."""
     from fdn.nn import _ext
 
-    cam = FisheyeCamera.from_woodscape(front_calibration)
-    if size is not None:
-        cam = cam.resized(*size)
-    torch_dirs = cam._pixel_rays_torch()
+    spec = KERNEL_CAMERAS[case]
+    if spec is None or isinstance(spec, tuple):
+        cam = FisheyeCamera.from_woodscape(front_calibration)
+        cam = cam.resized(*spec) if spec else cam
+    else:
+        cam = fisheye(make_calibration(**spec))
+    torch_dirs, torch_valid = cam._pixel_rays_torch()
+    assert torch_dirs.dtype == torch.float64 and torch_valid.dtype == torch.bool
+    assert torch_dirs.shape == (cam.height, cam.width, 3) and torch_valid.shape == (cam.height, cam.width)
     if _ext.available():
-        kernel_dirs, _ = cam._pixel_rays_numpy()
-        np.testing.assert_allclose(kernel_dirs, torch_dirs, rtol=0, atol=1e-13)
-    assert np.abs(np.linalg.norm(torch_dirs, axis=-1) - 1.0).max() < 1e-12
-    uv, _ = cam.project(torch.from_numpy(torch_dirs[::7, ::7].reshape(-1, 3)))
-    grid = cam.pixel_grid()[::7, ::7].reshape(-1, 2)
-    assert np.abs(uv.numpy() - grid).max() < 1e-6
+        kernel_dirs, kernel_valid = cam._pixel_rays_tensors(torch.float64)
+        assert kernel_dirs.dtype == torch.float64
+        np.testing.assert_allclose(npy(kernel_dirs), npy(torch_dirs), rtol=0, atol=1e-13)
+        assert torch.equal(kernel_valid, torch_valid)
+        # float32 is stored from the same float64 arithmetic: exactly the float64 table rounded
+        kernel32, valid32 = cam._pixel_rays_tensors(torch.float32)
+        assert kernel32.dtype == torch.float32 and torch.equal(kernel32, kernel_dirs.float())
+        assert torch.equal(valid32, kernel_valid)
+    dirs = npy(torch_dirs)
+    assert np.abs(np.linalg.norm(dirs, axis=-1) - 1.0).max() < 1e-12
+    # validity: the image radius within rho(theta_max), from the documented formula
+    grid = cam.pixel_grid()
+    radius = np.hypot(grid[..., 0] - cam.cx, (grid[..., 1] - cam.cy) / cam.aspect_ratio)
+    rim = float(cam.rho_numpy(cam.theta_max))
+    band = np.abs(radius - rim) < 1e-6
+    np.testing.assert_array_equal(npy(torch_valid)[~band], (radius <= rim)[~band])
+    if case == "image_circle":
+        assert (~npy(torch_valid)).sum() > 1000
+    keep = npy(torch_valid)[::7, ::7].reshape(-1)
+    uv, _ = cam.project(torch.from_numpy(dirs[::7, ::7].reshape(-1, 3)))
+    assert np.abs(uv.numpy()[keep] - grid[::7, ::7].reshape(-1, 2)[keep]).max() < 1e-6
+
+
+def test_pixel_rays_without_kernel_equal_the_torch_path(front_calibration):
+    """With the C++ kernel disabled, pixel_rays is the pure-torch reference (the fallback where
+    g++ is missing), in both dtypes."""
+    from fdn.nn import _ext
+
+    with _ext.disabled():
+        cam = FisheyeCamera.from_woodscape(front_calibration).resized(320, 241)
+        rays64, valid64 = cam.pixel_rays(dtype=torch.float64)
+        rays32, valid32 = cam.pixel_rays(dtype=torch.float32)
+        ref, ref_valid = cam._pixel_rays_torch()
+    assert torch.equal(rays64, ref) and torch.equal(valid64, ref_valid)
+    assert torch.equal(rays32, ref.float()) and torch.equal(valid32, ref_valid)

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import torch
 
-__all__ = ["SOURCES", "BUILD_DIR", "library_path", "build", "load", "available", "why_unavailable", "disabled"]
+__all__ = ["SOURCES", "FLAGS", "BUILD_DIR", "library_path", "build", "load", "available", "why_unavailable", "disabled"]
 
 SOURCES = (Path(__file__).resolve().parent / "csrc" / "deform_im2col.cpp",
            Path(__file__).resolve().parent / "csrc" / "fisheye_rays.cpp")
@@ -37,9 +37,18 @@ _DISABLE_ENV = "FDN_DISABLE_CPP_EXT"
 _state: dict[str, object] = {"loaded": None, "why": ""}
 
 
+# -fno-math-errno -fno-trapping-math: sqrt need not set errno and floating-point
+# operations are not treated as traps (nothing here reads errno or the FP exception
+# flags). Neither changes a result (unlike -ffast-math: no reassociation, no FMA
+# contraction under -std=c++17, NaN and inf kept), and together they let g++ vectorise
+# loops with sqrt and selections (fisheye_rays.cpp's row loops stay scalar without them).
+FLAGS = ("-O3", "-std=c++17", "-shared", "-fPIC", "-fopenmp", "-fno-math-errno", "-fno-trapping-math", "-DNDEBUG")
+
+
 def library_path() -> Path:
-    """The shared library for this source and this torch (a hash of both names it)."""
-    digest = hashlib.sha256(b"".join(p.read_bytes() for p in SOURCES) + torch.__version__.encode()).hexdigest()[:12]
+    """The shared library for these sources, flags and torch version (a hash of all three names it)."""
+    payload = b"".join(p.read_bytes() for p in SOURCES) + " ".join(FLAGS).encode() + torch.__version__.encode()
+    digest = hashlib.sha256(payload).hexdigest()[:12]
     return BUILD_DIR / f"fdn_deform_cpu_{digest}.so"
 
 
@@ -50,7 +59,7 @@ def _compile_command(out: Path) -> list[str]:
     if shutil.which(cxx) is None:
         raise RuntimeError(f"no C++ compiler ({cxx!r} not found)")
     abi = int(torch._C._GLIBCXX_USE_CXX11_ABI)
-    cmd = [cxx, "-O3", "-std=c++17", "-shared", "-fPIC", "-fopenmp", "-DNDEBUG", f"-D_GLIBCXX_USE_CXX11_ABI={abi}"]
+    cmd = [cxx, *FLAGS, f"-D_GLIBCXX_USE_CXX11_ABI={abi}"]
     # -march=native: the library is built on the machine that runs it (setup.sh);
     # it lets g++ vectorise the channel loops with the CPU's widest registers.
     if os.environ.get("FDN_EXT_PORTABLE") != "1":
