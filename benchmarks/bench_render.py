@@ -12,7 +12,21 @@ On the city preset (seed 3, t = 1 s) at 640x483 and 1280x966:
   * noise floor of the default shading: two renders with different sampler
     seeds -> mean abs difference and PSNR (8-bit sRGB images), with and
     without the denoiser;
-  * peak resident memory (getrusage ru_maxrss).
+  * peak resident memory (getrusage ru_maxrss);
+  * ``stock_path``: our fisheye path shading against Mitsuba's stock ``path``
+    integrator (the limit) on the same scene, emitter, integrator settings
+    (max_depth, rr_depth), spp and pixel count, the stock one rendered by
+    ``mi.render`` through a built-in perspective sensor at the camera's pose
+    (STOCK_FOV_DEG across the width; the fisheye cannot be a stock sensor):
+    at 640x483 / 16 spp and at the dataset settings (320x240 / 8 spp), timed
+    alternately in rounds (medians of >= 3 after a warm-up), wall and process
+    CPU; the ratio ours / stock of the shading alone, the denoiser timed on its
+    own, and the share of primary rays that hit geometry in each view (the two
+    views see different amounts of sky, which costs nothing to shade);
+  * ``datasets``: frames/s of ``render_sequence`` (rendering and writing the
+    files, as ``fdn dataset`` does) at the settings of synth/configs/demo.toml
+    and of benchmarks/absrel.py's "full" dataset, one short sequence per scene
+    category after a warm-up sequence (JIT compilation excluded).
 Writes benchmarks/results/render.json atomically: {"commit", "machine", "results"}.
 Timings are medians over repeats after one warm-up render (JIT compilation).
 """
@@ -28,9 +42,12 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks.common import RESULTS, commit, machine, time_repeats, write_json
+from benchmarks.common import ROOT, RESULTS, commit, machine, time_alternating, time_repeats, write_json
 
 OUT = RESULTS / "render.json"
+#: Horizontal field of view of the stock perspective sensor (degrees): as wide as a
+#: perspective projection usefully goes; the fisheye sees ~190 degrees.
+STOCK_FOV_DEG = 120.0
 
 
 def _psnr(a: np.ndarray, b: np.ndarray) -> float:
@@ -38,10 +55,162 @@ def _psnr(a: np.ndarray, b: np.ndarray) -> float:
     return float("inf") if mse == 0 else 10 * np.log10(255.0**2 / mse)
 
 
+def _perspective_sensor(mi: Any, renderer: Any, time_s: float, spp: int) -> Any:
+    """Mitsuba's stock perspective sensor at the renderer's camera pose and pixel count (box filter)."""
+    T = renderer.T_world_camera(time_s).copy()
+    T[:3, 3] -= renderer.origin  # the scene handed to Mitsuba is shifted by the renderer's origin
+    # OpenCV camera axes (x right, y down, z forward) -> Mitsuba's sensor axes (x left, y up, z forward)
+    to_world = T @ np.diag([-1.0, -1.0, 1.0, 1.0])
+    return mi.load_dict({
+        "type": "perspective", "fov": STOCK_FOV_DEG, "fov_axis": "x",
+        "to_world": mi.ScalarTransform4f(to_world.tolist()),
+        "film": {"type": "hdrfilm", "width": renderer.width, "height": renderer.height, "pixel_format": "rgb",
+                 "rfilter": {"type": "box"}},
+        "sampler": {"type": "independent", "sample_count": spp},
+    })  # fmt: skip
+
+
+def _sensor_hit_fraction(mi: Any, scene: Any, sensor: Any, width: int, height: int) -> float:
+    """Share of the sensor's pixel-centre rays that hit geometry."""
+    import drjit as dr
+
+    idx = dr.arange(mi.UInt32, width * height)
+    pos = mi.Vector2f(mi.Float(idx % width) + 0.5, mi.Float(idx // width) + 0.5) / mi.ScalarVector2f(width, height)
+    ray, _ = sensor.sample_ray(0.0, 0.5, pos, mi.Point2f(0.5, 0.5))
+    return float(np.mean(np.array(scene.ray_intersect(ray).is_valid())))
+
+
+def bench_stock_path(world: Any, cam: Any, spp: int, time_s: float, repeats: int) -> dict[str, Any]:
+    """Our fisheye path shading vs Mitsuba's stock path integrator, same scene and sample budget.
+
+    ours: ``Renderer._path_radiance`` without the denoiser (sub-pixel rays from the
+    fisheye model, the scene's ``path`` integrator, the albedo and coverage the
+    denoiser needs, accumulation into numpy); stock: ``mi.render`` of the same
+    scene object (so the same emitter and integrator) through a perspective sensor
+    with the same W x H and spp, evaluated. The frame (distance pass + shading +
+    denoiser + tone mapping, as a dataset renders it) and the denoiser alone are
+    timed in the same rounds.
+    """
+    import drjit as dr
+
+    from synth.render import Renderer, denoise_demodulated, select_variant
+
+    mi = select_variant()
+    r = Renderer(world, cam, shading="path", spp=spp)
+    r.set_time(time_s)
+    sensor = _perspective_sensor(mi, r, time_s, spp)
+    origin, dirs, valid = r.world_rays(time_s)
+    hit_t, hit_idx, _, _ = r._trace_geometry(origin, dirs, want_albedo=False)
+    distance, surface = hit_t.reshape(r.height, r.width), hit_idx.reshape(r.height, r.width)
+    calls = {"ours": 0, "stock": 0, "frame": 0}
+
+    def ours() -> None:
+        calls["ours"] += 1
+        r.denoise = False
+        try:
+            r._path_radiance(time_s, 1000 + calls["ours"], origin, distance, surface)
+        finally:
+            r.denoise = True
+
+    def stock() -> None:
+        calls["stock"] += 1
+        image = mi.render(r.scene, sensor=sensor, spp=spp, seed=calls["stock"])
+        dr.eval(image)
+        dr.sync_thread()
+
+    def frame() -> None:
+        calls["frame"] += 1
+        r.frame(time_s, 2000 + calls["frame"])
+
+    def denoiser() -> None:
+        denoise_demodulated(r.last_raw_radiance, r.last_albedo, r.last_coverage, distance, surface)
+
+    timed = time_alternating({"ours": ours, "stock": stock, "frame": frame, "denoiser": denoiser}, max(3, repeats))
+    paths = r.width * r.height * spp
+    out: dict[str, Any] = {
+        "image": f"{r.width}x{r.height}", "spp": spp, "max_depth": r.max_depth, "paths": paths,
+        "stock_sensor": f"perspective, {STOCK_FOV_DEG:g} deg across the width, box filter, same pose",
+        "primary_hit_fraction": {"ours_fisheye": float(np.mean(distance[valid] > 0)),
+                                 "stock_perspective": _sensor_hit_fraction(mi, r.scene, sensor, r.width, r.height)},
+    }  # fmt: skip
+    for name, rec in timed.items():
+        out[name] = {**rec, "paths_per_s": paths / rec["median_s"]} if name in ("ours", "stock") else rec
+    out["frame"]["frames_per_s"] = 1.0 / timed["frame"]["median_s"]
+    out["ratio_ours_over_stock"] = timed["ours"]["median_s"] / timed["stock"]["median_s"]
+    out["ratio_ours_over_stock_cpu"] = timed["ours"]["median_cpu_s"] / timed["stock"]["median_cpu_s"]
+    out["target_ratio"] = 1.5
+    return out
+
+
+def _dataset_settings() -> dict[str, dict[str, Any]]:
+    """The per-frame render settings of the demo dataset and of absrel's "full" dataset."""
+    import tomllib
+
+    from benchmarks.absrel import DATASETS
+    from synth.dataset import DATASET_SCHEMA
+    from synth.sequence import parse_size
+
+    configs = {"demo": tomllib.loads((ROOT / "synth" / "configs" / "demo.toml").read_text(encoding="utf-8")),
+               "absrel_full": tomllib.loads(DATASETS["full"])}  # fmt: skip
+    out = {}
+    for name, cfg in configs.items():
+        width, height = parse_size(cfg["size"])
+        out[name] = {
+            "size": [width, height], "spp": cfg.get("spp"), "shading": cfg.get("shading", "path"),
+            "fps": float(cfg.get("fps", DATASET_SCHEMA["fps"].default)),
+            "max_depth": cfg.get("max_depth", DATASET_SCHEMA["max_depth"].default),
+            "denoise": cfg.get("denoise", DATASET_SCHEMA["denoise"].default),
+            # one scene per category, the first seed of the config's train split
+            "scenes": [(preset, seeds[0]) for preset, seeds in sorted(cfg["splits"]["train"].items())],
+        }  # fmt: skip
+    return out
+
+
+def bench_datasets(frames: int, quick: bool) -> dict[str, Any]:
+    """frames/s of render_sequence (rendering + writing the files) at the dataset configs' settings."""
+    import tempfile
+
+    from synth.sequence import render_sequence
+
+    out: dict[str, Any] = {}
+    settings = _dataset_settings()
+    measured: dict[str, str] = {}
+    for name, st in settings.items():
+        size = (160, 120) if quick else tuple(st["size"])
+        key = repr((size, st["spp"], st["shading"], st["max_depth"], st["denoise"], st["fps"], st["scenes"]))
+        if key in measured:  # the same render settings: one measurement serves both
+            out[name] = {"same_as": measured[key], **{k: v for k, v in st.items() if k != "scenes"}}
+            continue
+        measured[key] = name
+        kwargs = dict(size=size, fps=st["fps"], spp=st["spp"], shading=st["shading"], max_depth=st["max_depth"],
+                      denoise=st["denoise"], progress=False)  # fmt: skip
+        per_scene = {}
+        with tempfile.TemporaryDirectory(prefix="bench_render_") as tmp:
+            preset, seed = st["scenes"][0]
+            render_sequence(os.path.join(tmp, "warmup"), preset, seed, frames=1, **kwargs)  # JIT compilation
+            for preset, seed in st["scenes"]:
+                t0, c0 = time.perf_counter(), time.process_time()
+                res = render_sequence(os.path.join(tmp, f"{preset}_{seed}"), preset, seed, frames=frames, **kwargs)
+                wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+                per_scene[f"{preset}_{seed}"] = {
+                    "frames": frames, "seconds": wall, "cpu_seconds": cpu, "frames_per_s": frames / wall,
+                    "render_seconds": res["seconds"],  # renderer set-up + frames (no world build, no scene.ply)
+                }  # fmt: skip
+        total_frames = sum(v["frames"] for v in per_scene.values())
+        total_s = sum(v["seconds"] for v in per_scene.values())
+        out[name] = {
+            **{k: v for k, v in st.items() if k != "scenes"}, "size": list(size),
+            "what": "render_sequence of a fresh sequence per scene (world build, renderer set-up, frames, files)",
+            "scenes": per_scene, "frames_per_s": total_frames / total_s,
+        }  # fmt: skip
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="bench_render", description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="small sizes only (smoke run)")
     p.add_argument("--out", default=str(OUT))
+    p.add_argument("--repeats", type=int, default=3, help="rounds of the stock comparison (median; at least 3)")
     args = p.parse_args(argv)
 
     import drjit as dr
@@ -132,6 +301,24 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{key} path {spp} spp: {entry['seconds']:.1f} s/frame", flush=True)
         results[key] = res
         print(f"{key}: distance {res['distance_pass']['rays_per_s'] / 1e6:.2f} Mrays/s, raw {res['raw_ray_intersect']['rays_per_s'] / 1e6:.2f} Mrays/s", flush=True)
+    # -- the stock path integrator on the same scene: at the issue's 640x483 / 16 spp and
+    # at the dataset settings (demo.toml; absrel's "full" renders the same)
+    demo = _dataset_settings()["demo"]
+    stock_cases = [(160, 120, 4)] if args.quick else [(640, 483, 16), (*demo["size"], demo["spp"])]
+    results["stock_path"] = {}
+    for w, h, spp in stock_cases:
+        entry = bench_stock_path(world, base.resized(w, h), spp, time_s, args.repeats)
+        results["stock_path"][f"{w}x{h}_{spp}spp"] = entry
+        print(f"{w}x{h} {spp} spp: ours {entry['ours']['median_s']:.2f} s, stock {entry['stock']['median_s']:.2f} s "
+              f"(ours / stock {entry['ratio_ours_over_stock']:.2f} wall, {entry['ratio_ours_over_stock_cpu']:.2f} CPU), "
+              f"denoiser {entry['denoiser']['median_s']:.2f} s, frame {entry['frame']['median_s']:.2f} s", flush=True)
+    # -- frames/s at the dataset settings (render_sequence: rendering and files)
+    results["datasets"] = bench_datasets(frames=2 if args.quick else 6, quick=args.quick)
+    for name, entry in results["datasets"].items():
+        if "frames_per_s" in entry:
+            print(f"dataset {name}: {entry['frames_per_s']:.2f} frames/s", flush=True)
+        else:
+            print(f"dataset {name}: the same settings as {entry['same_as']}", flush=True)
     results["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     results["total_seconds"] = time.perf_counter() - t_start
     machine_info["load_average_at_end"] = list(os.getloadavg())

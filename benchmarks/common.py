@@ -25,7 +25,7 @@ from typing import Any, Callable
 
 from fdn import atomic
 
-__all__ = ["ROOT", "RESULTS", "commit", "machine", "write_json", "time_repeats"]
+__all__ = ["ROOT", "RESULTS", "commit", "machine", "write_json", "time_repeats", "time_alternating"]
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
@@ -131,3 +131,28 @@ def time_repeats(fn: Callable[[], Any], repeats: int, warmup: int = 1) -> dict[s
         cpu.append(time.process_time() - c0)
     return {"median_s": statistics.median(wall), "min_s": min(wall), "median_cpu_s": statistics.median(cpu),
             "times": wall, "repeats": repeats}  # fmt: skip
+
+
+def time_alternating(fns: dict[str, Callable[[], Any]], repeats: int, warmup: int = 1) -> dict[str, dict[str, Any]]:
+    """Time several functions in turn, round after round, for ratios between them.
+
+    Each gets ``warmup`` untimed calls, then the rounds call every function once in
+    the order given, ``repeats`` rounds, so a change of load on a shared machine
+    falls on all of them alike. Returns {name: the record of :func:`time_repeats`}.
+    """
+    if repeats < 1:
+        raise ValueError(f"time_alternating: repeats must be >= 1, got {repeats}")
+    for fn in fns.values():
+        for _ in range(warmup):
+            fn()
+    wall: dict[str, list[float]] = {name: [] for name in fns}
+    cpu: dict[str, list[float]] = {name: [] for name in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            t0, c0 = time.perf_counter(), time.process_time()
+            fn()
+            wall[name].append(time.perf_counter() - t0)
+            cpu[name].append(time.process_time() - c0)
+    return {name: {"median_s": statistics.median(wall[name]), "min_s": min(wall[name]),
+                   "median_cpu_s": statistics.median(cpu[name]), "times": wall[name], "repeats": repeats}
+            for name in fns}  # fmt: skip

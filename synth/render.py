@@ -673,11 +673,13 @@ class Renderer:
             done += k
             pass_no += 1
         radiance = (acc / self.spp).reshape(H, W, 3)
-        # the un-denoised estimate, for noise measurements (benchmarks)
+        albedo = (acc_alb / self.spp).reshape(H, W, 3)
+        coverage = (acc_hit / self.spp).reshape(H, W)
+        # the un-denoised estimate and the denoiser's guides, for noise measurements and
+        # for timing the denoiser on its own (benchmarks/bench_render.py)
         self.last_raw_radiance = radiance
+        self.last_albedo, self.last_coverage = albedo, coverage
         if self.denoise and self.spp < 4096:
-            albedo = (acc_alb / self.spp).reshape(H, W, 3)
-            coverage = (acc_hit / self.spp).reshape(H, W)
             radiance = denoise_demodulated(radiance, albedo, coverage, distance, surface)
         return radiance
 
@@ -728,24 +730,41 @@ def denoise_demodulated(
     restricted to the same surface, and multiplied back by the albedo: texture
     detail stays sharp, only the smooth illumination is filtered. Pixels not
     fully covered by geometry (sky, silhouettes) are left untouched.
+
+    Inputs: radiance, albedo [H, W, 3]; coverage [H, W] (fraction of samples that
+    hit geometry); distance [H, W] metres; surface [H, W] int (-1 = none).
+    Returns the filtered radiance [H, W, 3] float64. Neighbours outside the
+    image do not count (as if on another surface).
+
+    One pass per tap of the (2 radius + 1)^2 window over shifted views of the
+    padded maps, accumulating the weighted sum and the weight in float32: the
+    memory stays O(H W) (the earlier unfold of all taps at once held 49 copies of
+    the image and took 5-10x longer at 640x483).
     """
     H, W, _ = radiance.shape
+    r = int(radius)
     full = (coverage >= 1.0 - 1e-6) & (surface >= 0) & (albedo.min(axis=2) > 1e-3)
     irr = np.where(full[..., None], radiance / np.maximum(albedo, 1e-3), 0.0)
-    k = 2 * radius + 1
-    t_irr = torch.from_numpy(irr.transpose(2, 0, 1)[None]).float()
-    t_d = torch.from_numpy(np.where(full, distance, 0.0)[None, None]).float()
-    t_s = torch.from_numpy(np.where(full, surface, -2)[None, None].astype(np.float32))
     pad = torch.nn.functional.pad
-    unfold = torch.nn.functional.unfold
-    P_irr = unfold(pad(t_irr, (radius,) * 4, mode="constant"), k).view(3, k * k, H, W)
-    P_d = unfold(pad(t_d, (radius,) * 4, mode="constant"), k).view(k * k, H, W)
-    P_s = unfold(pad(t_s, (radius,) * 4, mode="constant", value=-3.0), k).view(k * k, H, W)
-    dy, dx = np.meshgrid(np.arange(-radius, radius + 1), np.arange(-radius, radius + 1), indexing="ij")
-    w_sp = torch.from_numpy(np.exp(-(dx**2 + dy**2) / (2 * sigma_spatial**2)).reshape(-1, 1, 1)).float()
-    d0 = t_d[0, 0].clamp_min(1e-6)
-    w_d = torch.exp(-(((P_d - d0) / d0) ** 2) / (2 * sigma_distance**2))
-    w = w_sp * w_d * (P_s == t_s[0, 0]).float()
-    filtered = (P_irr * w[None]).sum(1) / w.sum(0).clamp_min(1e-12)[None]
+    # padded maps [.., H + 2r, W + 2r]: outside the image a surface id (-3) that never
+    # matches a pixel's own (>= 0 where filtered, -2 elsewhere)
+    p_irr = pad(torch.from_numpy(np.ascontiguousarray(irr.transpose(2, 0, 1))).float()[None], (r,) * 4)[0]
+    p_d = pad(torch.from_numpy(np.where(full, distance, 0.0)).float()[None, None], (r,) * 4)[0, 0]
+    p_s = pad(torch.from_numpy(np.where(full, surface, -2).astype(np.float32))[None, None], (r,) * 4, value=-3.0)[0, 0]
+    d_centre = p_d[r:r + H, r:r + W]
+    s_centre = p_s[r:r + H, r:r + W]
+    d0 = d_centre.clamp_min(1e-6)
+    two_var = 2 * sigma_distance**2
+    num = torch.zeros(3, H, W)
+    den = torch.zeros(H, W)
+    for dy in range(-r, r + 1):
+        for dx in range(-r, r + 1):
+            w_sp = float(np.exp(-(dx**2 + dy**2) / (2 * sigma_spatial**2)))
+            rows, cols = slice(r + dy, r + dy + H), slice(r + dx, r + dx + W)
+            w = torch.exp(-(((p_d[rows, cols] - d0) / d0) ** 2) / two_var)
+            w.mul_(w_sp).mul_(p_s[rows, cols] == s_centre)
+            num.addcmul_(p_irr[:, rows, cols], w)
+            den.add_(w)
+    filtered = num / den.clamp_min(1e-12)
     out = filtered.numpy().transpose(1, 2, 0).astype(np.float64) * albedo
     return np.where(full[..., None], out, radiance)

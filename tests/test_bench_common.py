@@ -24,3 +24,13 @@ def test_dirty_record_is_diverted_and_clean_one_written(tmp_path, monkeypatch):
     assert json.loads(written.read_text())["p"] == "."
     written = common.write_json(tmp_path / "x.json", {"commit": "0" * 40})
     assert written == tmp_path / "x.json" and json.loads(written.read_text())["commit"] == "0" * 40
+
+
+def test_time_alternating_calls_in_rounds_after_warmup():
+    calls: list[str] = []
+    out = common.time_alternating({"a": lambda: calls.append("a"), "b": lambda: calls.append("b")}, repeats=3, warmup=1)
+    assert calls == ["a", "b"] + ["a", "b"] * 3  # warm-ups, then rounds a, b, a, b, ...
+    for name in ("a", "b"):
+        rec = out[name]
+        assert rec["repeats"] == 3 and len(rec["times"]) == 3
+        assert rec["min_s"] <= rec["median_s"] and rec["median_cpu_s"] >= 0

@@ -4,12 +4,14 @@ ray-box intersections, the camera's projection, a bilinear texture lookup)."""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import torch
 
 from fdn.camera import FisheyeCamera
-from synth.render import AnalyticSphere, Renderer, SensorEffects, srgb_decode, srgb_encode
+from synth.render import AnalyticSphere, Renderer, SensorEffects, denoise_demodulated, srgb_decode, srgb_encode
 from synth.sequence import default_calibration_path
 from synth.trajectory import Centreline, EgoTrajectory, PathFollower, SpeedProfile
 from synth.world import MovingObject, Surface, World
@@ -390,6 +392,48 @@ def test_sensor_effects(front):
     assert np.abs(ratio - gain[sel]).max() < 0.03
     jpg = Renderer(world, cam, shading="albedo", sensor=SensorEffects(jpeg_quality=30)).frame(0.0, 0)["rgb"]
     assert 0 < np.abs(jpg - clean).mean() < 0.05
+
+
+def _denoise_reference(radiance, albedo, coverage, distance, surface, radius=3, sigma_spatial=2.0, sigma_distance=0.02):
+    """The documented cross-bilateral filter, per pixel and per tap in float64 (no torch, no padding tricks)."""
+    H, W, _ = radiance.shape
+    full = (coverage >= 1.0 - 1e-6) & (surface >= 0) & (albedo.min(axis=2) > 1e-3)
+    out = radiance.astype(np.float64).copy()
+    for i in range(H):
+        for j in range(W):
+            if not full[i, j]:
+                continue
+            num, den = np.zeros(3), 0.0
+            for a in range(max(0, i - radius), min(H, i + radius + 1)):
+                for b in range(max(0, j - radius), min(W, j + radius + 1)):
+                    if not full[a, b] or surface[a, b] != surface[i, j]:
+                        continue
+                    w = math.exp(-((a - i) ** 2 + (b - j) ** 2) / (2 * sigma_spatial**2))
+                    w *= math.exp(-(((distance[a, b] - distance[i, j]) / distance[i, j]) ** 2) / (2 * sigma_distance**2))
+                    num += w * radiance[a, b] / np.maximum(albedo[a, b], 1e-3)
+                    den += w
+            out[i, j] = num / den * albedo[i, j]
+    return out
+
+
+def test_denoiser_matches_the_per_pixel_formula():
+    """denoise_demodulated (shifted views, float32 accumulation) against the formula evaluated pixel by
+    pixel: surfaces split the window, distance edges down-weight, uncovered / sky / black pixels pass."""
+    rng = np.random.default_rng(11)
+    H, W = 23, 31
+    radiance = rng.uniform(0.0, 2.0, (H, W, 3))
+    albedo = rng.uniform(0.05, 0.9, (H, W, 3))
+    albedo[3, 4] = 0.0  # no albedo: left as is
+    coverage = np.where(rng.uniform(size=(H, W)) < 0.9, 1.0, 0.5)
+    distance = np.where(np.arange(W)[None, :] < 15, 5.0, 5.3) * rng.uniform(0.99, 1.01, (H, W))
+    surface = np.where(np.arange(H)[:, None] < 11, 0, 1) + np.zeros((1, W), int)
+    surface[:2, :3] = -1  # sky
+    out = denoise_demodulated(radiance, albedo, coverage, distance.astype(np.float32), surface.astype(np.int32))
+    ref = _denoise_reference(radiance, albedo, coverage, distance.astype(np.float32).astype(np.float64), surface)
+    assert out.shape == (H, W, 3) and out.dtype == np.float64
+    np.testing.assert_allclose(out, ref, rtol=1e-5, atol=1e-6)
+    untouched = (coverage < 1) | (surface < 0) | (albedo.min(-1) <= 1e-3)
+    assert np.array_equal(out[untouched], radiance[untouched])
 
 
 @pytest.mark.slow
