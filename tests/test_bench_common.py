@@ -33,3 +33,13 @@ def test_scrub_paths_keeps_a_folder_linked_into_the_tree_relative(tmp_path, monk
     monkeypatch.setattr(common, "ROOT", root.resolve())
     assert common.scrub_paths(str(root.resolve() / "work" / "runs" / "last.pt")) == "work/runs/last.pt"
     assert common.scrub_paths(str(elsewhere / "x.pt")) == "x.pt"  # outside the tree: the name only
+
+
+def test_time_alternating_calls_in_rounds_after_warmup():
+    calls: list[str] = []
+    out = common.time_alternating({"a": lambda: calls.append("a"), "b": lambda: calls.append("b")}, repeats=3, warmup=1)
+    assert calls == ["a", "b"] + ["a", "b"] * 3  # warm-ups, then rounds a, b, a, b, ...
+    for name in ("a", "b"):
+        rec = out[name]
+        assert rec["repeats"] == 3 and len(rec["times"]) == 3
+        assert rec["min_s"] <= rec["median_s"] and rec["median_cpu_s"] >= 0
