@@ -2,10 +2,7 @@
 
 from __future__ import annotations
 
-import pytest
-
 from fdn.baselines import BASELINE_NAMES
-from fdn.checkpoint import PUBLISHED
 from fdn.metrics import METRIC_NAMES
 from fdn_cli import demo
 
@@ -20,7 +17,6 @@ def _results(abs_rel: float, scale: float = 1.01) -> dict:
                           "prior": {"metrics": {"40": _metrics(0.31)}, "scale": {"40": 1.0}}}}  # fmt: skip
 
 
-@pytest.mark.skipif(not PUBLISHED.is_file(), reason="needs the published weights")
 def test_comparison_has_the_run_the_published_model_and_the_baselines():
     text = demo._comparison(_results(0.45), {"step": 120}, {"metrics": {"40": _metrics(0.2)}, "scale_ratio": 0.99})
     rows = {line.split("|")[1].strip(): line for line in text.splitlines()[2:]}

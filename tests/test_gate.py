@@ -70,7 +70,6 @@ def test_drift_reports_each_metric_that_moved_beyond_the_tolerance():
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(not gate.RECORD.is_file(), reason="no published.json recorded yet")
 def test_published_weights_reproduce_the_recorded_gate_abs_rel(tmp_path):
     """The regression gate: render the fixed set, evaluate the committed weights, compare with the record."""
     record = json.loads(gate.RECORD.read_text())
