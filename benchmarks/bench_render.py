@@ -25,8 +25,9 @@ On the city preset (seed 3, t = 1 s) at 640x483 and 1280x966:
     views see different amounts of sky, which costs nothing to shade);
   * ``datasets``: frames/s of ``render_sequence`` (rendering and writing the
     files, as ``fdn dataset`` does) at the settings of synth/configs/demo.toml
-    and of benchmarks/absrel.py's "full" dataset, one short sequence per scene
-    category after a warm-up sequence (JIT compilation excluded).
+    and of benchmarks/absrel.py's "full" dataset, one scene per category, after
+    a warm-up sequence (JIT compilation excluded): the cost of a frame and of a
+    sequence's set-up, and frames/s over a sequence of the config's length.
 Writes benchmarks/results/render.json atomically: {"commit", "machine", "results"}.
 Timings are medians over repeats after one warm-up render (JIT compilation).
 """
@@ -143,7 +144,7 @@ def bench_stock_path(world: Any, cam: Any, spp: int, time_s: float, repeats: int
 
 
 def _dataset_settings() -> dict[str, dict[str, Any]]:
-    """The per-frame render settings of the demo dataset and of absrel's "full" dataset."""
+    """The render settings of the demo dataset and of absrel's "full" dataset (one scene per category)."""
     import tomllib
 
     from benchmarks.absrel import DATASETS
@@ -157,6 +158,7 @@ def _dataset_settings() -> dict[str, dict[str, Any]]:
         width, height = parse_size(cfg["size"])
         out[name] = {
             "size": [width, height], "spp": cfg.get("spp"), "shading": cfg.get("shading", "path"),
+            "frames": int(cfg.get("frames", DATASET_SCHEMA["frames"].default)),
             "fps": float(cfg.get("fps", DATASET_SCHEMA["fps"].default)),
             "max_depth": cfg.get("max_depth", DATASET_SCHEMA["max_depth"].default),
             "denoise": cfg.get("denoise", DATASET_SCHEMA["denoise"].default),
@@ -167,41 +169,54 @@ def _dataset_settings() -> dict[str, dict[str, Any]]:
 
 
 def bench_datasets(frames: int, quick: bool) -> dict[str, Any]:
-    """frames/s of render_sequence (rendering + writing the files) at the dataset configs' settings."""
+    """frames/s of render_sequence (rendering + writing the files) at the dataset configs' settings.
+
+    Per scene two fresh sequences, of 1 and of ``frames`` frames, through the same
+    code as ``fdn dataset``: their difference gives the cost of a frame, the rest
+    is the per-sequence set-up (world build, scene.ply, renderer and exposure
+    calibration). From the two, frames/s for a sequence of the config's length.
+    One warm-up sequence first: the first render of a process compiles kernels.
+    """
     import tempfile
 
     from synth.sequence import render_sequence
 
+    if frames < 2:
+        raise ValueError(f"bench_datasets: frames must be >= 2, got {frames}")
     out: dict[str, Any] = {}
-    settings = _dataset_settings()
-    measured: dict[str, str] = {}
-    for name, st in settings.items():
+    for name, st in _dataset_settings().items():
         size = (160, 120) if quick else tuple(st["size"])
-        key = repr((size, st["spp"], st["shading"], st["max_depth"], st["denoise"], st["fps"], st["scenes"]))
-        if key in measured:  # the same render settings: one measurement serves both
-            out[name] = {"same_as": measured[key], **{k: v for k, v in st.items() if k != "scenes"}}
-            continue
-        measured[key] = name
         kwargs = dict(size=size, fps=st["fps"], spp=st["spp"], shading=st["shading"], max_depth=st["max_depth"],
                       denoise=st["denoise"], progress=False)  # fmt: skip
         per_scene = {}
         with tempfile.TemporaryDirectory(prefix="bench_render_") as tmp:
-            preset, seed = st["scenes"][0]
-            render_sequence(os.path.join(tmp, "warmup"), preset, seed, frames=1, **kwargs)  # JIT compilation
-            for preset, seed in st["scenes"]:
+
+            def sequence(tag: str, preset: str, seed: int, n: int) -> tuple[float, float]:
                 t0, c0 = time.perf_counter(), time.process_time()
-                res = render_sequence(os.path.join(tmp, f"{preset}_{seed}"), preset, seed, frames=frames, **kwargs)
-                wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+                render_sequence(os.path.join(tmp, f"{tag}_{preset}_{seed}"), preset, seed, frames=n, **kwargs)
+                return time.perf_counter() - t0, time.process_time() - c0
+
+            sequence("warmup", *st["scenes"][0], 1)
+            for preset, seed in st["scenes"]:
+                one, one_cpu = sequence("one", preset, seed, 1)
+                many, many_cpu = sequence("many", preset, seed, frames)
+                frame_s = max(many - one, 0.0) / (frames - 1)
+                setup_s = max(one - frame_s, 0.0)
                 per_scene[f"{preset}_{seed}"] = {
-                    "frames": frames, "seconds": wall, "cpu_seconds": cpu, "frames_per_s": frames / wall,
-                    "render_seconds": res["seconds"],  # renderer set-up + frames (no world build, no scene.ply)
+                    "sequence_1_frame_s": one, "sequence_1_frame_cpu_s": one_cpu,
+                    f"sequence_{frames}_frames_s": many, f"sequence_{frames}_frames_cpu_s": many_cpu,
+                    "frame_s": frame_s, "frame_cpu_s": max(many_cpu - one_cpu, 0.0) / (frames - 1), "setup_s": setup_s,
                 }  # fmt: skip
-        total_frames = sum(v["frames"] for v in per_scene.values())
-        total_s = sum(v["seconds"] for v in per_scene.values())
+        frame_s = float(np.mean([v["frame_s"] for v in per_scene.values()]))
+        setup_s = float(np.mean([v["setup_s"] for v in per_scene.values()]))
+        n = st["frames"]
         out[name] = {
             **{k: v for k, v in st.items() if k != "scenes"}, "size": list(size),
-            "what": "render_sequence of a fresh sequence per scene (world build, renderer set-up, frames, files)",
-            "scenes": per_scene, "frames_per_s": total_frames / total_s,
+            "what": "render_sequence (as fdn dataset: world, scene.ply, renderer, frames, files) of 1 and of "
+                    f"{frames} frames per scene; frame_s from their difference, setup_s the rest",
+            "scenes": per_scene, "frame_s": frame_s, "setup_s": setup_s,
+            "frames_per_s": 1.0 / frame_s if frame_s > 0 else None,
+            f"frames_per_s_sequence_of_{n}": n / (setup_s + n * frame_s),
         }  # fmt: skip
     return out
 
@@ -315,10 +330,9 @@ def main(argv: list[str] | None = None) -> int:
     # -- frames/s at the dataset settings (render_sequence: rendering and files)
     results["datasets"] = bench_datasets(frames=2 if args.quick else 6, quick=args.quick)
     for name, entry in results["datasets"].items():
-        if "frames_per_s" in entry:
-            print(f"dataset {name}: {entry['frames_per_s']:.2f} frames/s", flush=True)
-        else:
-            print(f"dataset {name}: the same settings as {entry['same_as']}", flush=True)
+        n = entry["frames"]
+        print(f"dataset {name}: {entry['frame_s']:.2f} s a frame + {entry['setup_s']:.2f} s a sequence: "
+              f"{entry[f'frames_per_s_sequence_of_{n}']:.2f} frames/s over its {n}-frame sequences", flush=True)
     results["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     results["total_seconds"] = time.perf_counter() - t_start
     machine_info["load_average_at_end"] = list(os.getloadavg())
