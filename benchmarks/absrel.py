@@ -110,13 +110,16 @@ _TITLES = ("Abs Rel", "Sq Rel", "RMSE", "RMSE log", "δ<1.25", "δ<1.25²", "δ<
 
 def render(kind: str) -> Path:
     """Render (or resume) the fixed dataset; returns its folder (with manifest.json)."""
+    return render_config_text(DATASETS[kind], WORK / f"dataset_{kind}.toml", WORK / f"data_{kind}")
+
+
+def render_config_text(text: str, config: Path, out: Path) -> Path:
+    """Write the dataset config ``text`` to ``config`` (when it differs) and render (or resume) it into ``out``."""
     from synth.dataset import render_dataset
 
-    WORK.mkdir(parents=True, exist_ok=True)
-    config = WORK / f"dataset_{kind}.toml"
-    if not config.exists() or config.read_text() != DATASETS[kind]:
-        atomic_write_text(config, DATASETS[kind])
-    out = WORK / f"data_{kind}"
+    config.parent.mkdir(parents=True, exist_ok=True)
+    if not config.exists() or config.read_text() != text:
+        atomic_write_text(config, text)
     render_dataset(config, out, progress=sys.stderr.isatty())
     return out
 

@@ -30,8 +30,9 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from benchmarks.absrel import render, render_config_text
 from benchmarks.common import RESULTS, commit, machine, write_json
-from fdn.atomic import atomic_write_text, file_sha256
+from fdn.atomic import file_sha256
 from fdn.checkpoint import PUBLISHED, publish_distance_net
 from fdn.errors import UserError
 
@@ -58,15 +59,7 @@ GATE_KEYS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1")
 
 def render_gate(folder: Path) -> Path:
     """Render (or resume) the gate set into ``folder``; returns the dataset folder."""
-    from synth.dataset import render_dataset
-
-    folder.mkdir(parents=True, exist_ok=True)
-    config = folder / "gate.toml"
-    if not config.exists() or config.read_text() != GATE_DATASET:
-        atomic_write_text(config, GATE_DATASET)
-    data = folder / "data"
-    render_dataset(config, data, progress=False)
-    return data
+    return render_config_text(GATE_DATASET, folder / "gate.toml", folder / "data")
 
 
 def evaluate_weights(weights: Path, data: Path, split: str = "test", baselines: bool = False) -> dict[str, Any]:
@@ -123,8 +116,6 @@ def main(argv: list[str] | None = None) -> int:
         print(f"wrote {PUBLISHED} ({PUBLISHED.stat().st_size / 2**20:.1f} MiB) from {args.publish}")
         return 0
     if args.record:
-        from benchmarks.absrel import render
-
         gate = evaluate_weights(PUBLISHED, render_gate(args.work))
         test = evaluate_weights(PUBLISHED, render("full"), baselines=True)
         path = write_json(RECORD, {"commit": commit(), "machine": machine(), "weights": str(PUBLISHED),

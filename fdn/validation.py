@@ -161,12 +161,15 @@ class HeldOutFrames:
         finally:
             net.train(was_training)
 
+    def predict_upsampled(self, net: torch.nn.Module, batch_size: int = 8) -> list[np.ndarray]:
+        """:meth:`predict` upsampled bilinearly to each frame's ground truth [H, W] (as fdn.evaluate compares)."""
+        return [F.interpolate(torch.from_numpy(p)[None, None], size=gt.shape, mode="bilinear",
+                              align_corners=False)[0, 0].numpy() for p, gt in zip(self.predict(net, batch_size), self.gt)]  # fmt: skip
+
     def evaluate(self, net: torch.nn.Module, batch_size: int = 8) -> dict[str, Any]:
         """{"metrics": {cap: mean-over-images metrics}, "scale": {cap: median of per-image median(gt/pred)}, "frames"}."""
         acc = MetricAccumulator(caps=self.caps)
-        for p, gt, valid, name in zip(self.predict(net, batch_size), self.gt, self.valid, self.names):
-            up = F.interpolate(torch.from_numpy(p)[None, None], size=gt.shape, mode="bilinear",
-                               align_corners=False)[0, 0].numpy()  # fmt: skip
+        for up, gt, valid, name in zip(self.predict_upsampled(net, batch_size), self.gt, self.valid, self.names):
             acc.add(up, gt, valid=valid, name=name)
         res = acc.results()
         return {"metrics": {f"{c:g}": res[c]["mean"] for c in self.caps},
@@ -174,9 +177,7 @@ class HeldOutFrames:
 
     def breakdown(self, net: torch.nn.Module, cap: float = 40.0, batch_size: int = 8, **bands: Any) -> dict[str, Any]:
         """fdn.metrics.error_breakdown of ``net`` on these frames: Abs Rel per distance band and image band."""
-        ups = [F.interpolate(torch.from_numpy(p)[None, None], size=gt.shape, mode="bilinear",
-                             align_corners=False)[0, 0].numpy() for p, gt in zip(self.predict(net, batch_size), self.gt)]  # fmt: skip
-        return error_breakdown(ups, self.gt, self.valid, cap, **bands)
+        return error_breakdown(self.predict_upsampled(net, batch_size), self.gt, self.valid, cap, **bands)
 
 
 class HeldOutSnippets:

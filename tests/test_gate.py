@@ -9,9 +9,7 @@ from __future__ import annotations
 
 import copy
 import json
-import os
 
-import numpy as np
 import pytest
 import torch
 
