@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 
 from benchmarks.common import RESULTS, commit, machine, time_repeats, write_json
-from benchmarks.bench_train import _perturb_offsets
+from benchmarks.step_timer import perturb_offsets
 from fdn.nn import DistanceNet, _ext, deform_conv2d, deform_conv2d_reference
 from fdn.nn.precision import autocast
 
@@ -30,7 +30,7 @@ def bench_distancenet(height: int, width: int, batch: int, repeats: int) -> dict
 
     plain / deformable (C++ kernel) / deformable_reference (pure torch, the path before
     issue 8), float32, and plain / deformable under bfloat16 autocast; deformable
-    layers with offsets of about a pixel (see bench_train._perturb_offsets).
+    layers with offsets of about a pixel (see step_timer.perturb_offsets).
     """
     out = {}
     image = torch.rand(batch, 3, height, width)
@@ -40,7 +40,7 @@ def bench_distancenet(height: int, width: int, batch: int, repeats: int) -> dict
     for name, deformable, kernel, precision in variants:
         torch.manual_seed(0)
         net = DistanceNet(18, deformable=deformable)
-        _perturb_offsets(net)
+        perturb_offsets(net)
 
         def step() -> None:
             net.zero_grad(set_to_none=True)

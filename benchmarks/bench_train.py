@@ -1,95 +1,81 @@
 """Training and inference speed on this machine: training samples/s (one optimiser
-step of fdn.train.Trainer on a batch of N=3 snippets, the full objective) at 256x128
-(and 512x256 with --paper-size), and DistanceNet inference frames/s at 512x256; medians.
+step of fdn.train.Trainer on a batch of snippets of 3 frames, the full objective) at
+256x128 (and 512x256 with --paper-size), and DistanceNet inference frames/s at 512x256;
+medians, with the roofline of each.
 
-Two paths are timed in the same run, so their ratio is meaningful on a shared box:
-"baseline" (float32, pure-torch deformable convolution: the path before issue 8) and
-"fast" (train.precision=auto: bfloat16 autocast where the CPU has AMX/AVX512-BF16,
-the C++ deformable kernel). Deformable networks get non-zero offsets (a trained
-network's, about a pixel) so the gathers are not the trivial zero-offset case.
+Timed in the same run, so that their ratios mean something on a shared box:
 
-Run: .venv/bin/python -m benchmarks.bench_train [--repeats 3] [--batch 2] [--threads T] [--paper-size]
+- "baseline" (float32, pure-torch deformable convolution) and "fast"
+  (``train.precision=auto``: bfloat16 autocast where the CPU has AMX/AVX512-BF16, the
+  C++ deformable kernel) of today's code, in this process;
+- with ``--against REV``: today's tree and the tree of commit REV (exported with
+  ``git archive``, its C++ kernels built if it has any), each in its own subprocess
+  (benchmarks/step_timer.py), alternated round after round. ``--against 1b9a203`` is
+  the code as it was when the throughput issue was filed.
+
+The roofline: the step's floating-point operations are counted
+(torch.utils.flop_counter: convolutions forward and backward, matrix products) and
+divided by the float32 ``torch.mm`` speed of this machine measured in the same run
+(``gemm_peak``). That is a lower bound on the step's time for any float32
+implementation of the same network on this CPU, so ``ceiling_samples_per_s`` (and
+``ceiling_speedup`` against the old code) say how far a speed-up can go here at all.
+
+Run: .venv/bin/python -m benchmarks.bench_train [--repeats 3] [--batch 2] [--threads 1]
+     [--paper-size] [--against REV] [--rounds 3] [--out PATH]
 Writes benchmarks/results/train_speed.json atomically:
-{"commit", "machine", "results": {...}}.
-
-The batch is synthetic (random images, 0.5 m per frame, the real WoodScape front
-camera cropped and resized exactly as in training), so only compute is measured.
-Both the cpu preset's network (plain convolutions) and the paper's (deformable)
-are timed; wall and process-CPU seconds are both recorded (the CPU time is less
-sensitive to other jobs on a shared box).
+{"commit", "machine", "gemm_peak", "results": {...}, "against": {...}}.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import json
+import os
+import shutil
+import subprocess
 import sys
-from typing import Any
+import tempfile
+from pathlib import Path
+from typing import Any, Iterator
 
 import torch
 
-from benchmarks.common import RESULTS, commit, machine, time_repeats, write_json
-from fdn.nn import DeformConv2d, _ext
+import fdn
+from benchmarks.common import RESULTS, ROOT, commit, count_flops, gemm_peak, machine, time_repeats, write_json
+from benchmarks.step_timer import make_trainer, perturb_offsets
+from fdn.nn import _ext
 from fdn.nn.precision import autocast, resolve_precision
 
-
-def _batch(width: int, height: int, batch: int) -> dict[str, Any]:
-    from fdn.config import load_config
-    from fdn.data import network_camera, scaled_crop
-    from fdn.paths import default_calibration
-    from fdn.io_woodscape import load_calibration
-
-    cfg = load_config("paper", [f"data.width={width}", f"data.height={height}"])
-    cam = load_calibration(default_calibration())
-    camera = network_camera(cam, scaled_crop(cfg.data, cam.width, cam.height), width, height)
-    g = torch.Generator().manual_seed(0)
-    images = torch.rand(batch, 3, 3, height, width, generator=g)
-    dx = torch.full((batch, 3, 3), 0.5)
-    dx[:, [0, 1, 2], [0, 1, 2]] = 0.0
-    dx[:, 0, 2] = dx[:, 2, 0] = 1.0
-    return {"images": images, "images_aug": images, "dx": dx, "camera": camera,
-            "sequence": ["synthetic"] * batch, "frames": torch.zeros(batch, 3, dtype=torch.int64)}  # fmt: skip
-
-
-class _FixedDataset(torch.utils.data.Dataset):
-    def __len__(self) -> int:
-        return 1
-
-    def __getitem__(self, i: int) -> dict:  # pragma: no cover - never iterated here
-        raise IndexError
-
-
-def _perturb_offsets(*nets: torch.nn.Module) -> None:
-    """Offsets of about a pixel and masks around 1, as a trained DCN has (zero offsets at init)."""
-    g = torch.Generator().manual_seed(1)
-    for net in nets:
-        for m in net.modules():
-            if isinstance(m, DeformConv2d):
-                with torch.no_grad():
-                    m.offset_conv.weight.normal_(0.0, 0.002, generator=g)
-                    m.offset_conv.bias.normal_(0.0, 0.5, generator=g)
+OUT = RESULTS / "train_speed.json"
+STEP_TIMER = Path(__file__).resolve().parent / "step_timer.py"
 
 
 def _path(fast: bool) -> Any:
     return contextlib.nullcontext() if fast else _ext.disabled()
 
 
-def bench_train_step(width: int, height: int, batch: int, deformable: bool, repeats: int,
-                     fast: bool = True) -> dict[str, Any]:
-    from fdn.config import load_config
-    from fdn.train import Trainer
+def _roofline(timing: dict[str, Any], gflop: float, peak: float, per_call: int) -> None:
+    """Add the counted work and the float32 ceiling to a timing record (in place)."""
+    timing["gflop"] = gflop
+    timing["achieved_gflop_per_s"] = gflop / timing["median_s"]
+    timing["roofline_s"] = gflop / peak
+    timing["fraction_of_roofline"] = timing["roofline_s"] / timing["median_s"]
+    timing["ceiling_per_s"] = per_call / timing["roofline_s"]
 
+
+def bench_train_step(width: int, height: int, batch: int, deformable: bool, repeats: int,
+                     fast: bool = True, peak: float | None = None) -> dict[str, Any]:  # fmt: skip
+    """Median train_step of the paper preset; with ``peak`` (GFLOP/s) also its roofline."""
     precision = "auto" if fast else "float32"
-    cfg = load_config("paper", [f"data.width={width}", f"data.height={height}", f"train.batch_size={batch}",
-                                f"model.deformable={str(deformable).lower()}", "train.device=cpu",
-                                f"train.precision={precision}"])  # fmt: skip
-    ds = _FixedDataset()
-    ds.num_static_dropped = 0
-    trainer = Trainer(cfg, out_dir=None, dataset=ds)  # type: ignore[arg-type]
-    _perturb_offsets(trainer.distance_net, trainer.pose_net)
-    b = _batch(width, height, batch)
+    trainer, b = make_trainer(width, height, batch, deformable, [f"train.precision={precision}"])
     with _path(fast):
         timing = time_repeats(lambda: trainer.train_step(b), repeats)
+        if peak:
+            work = count_flops(lambda: trainer.train_step(b))
+            _roofline(timing, work["gflop"], peak, batch)
+            timing["gflop_by_op"] = work["by_op"]
+            timing["ceiling_samples_per_s"] = timing.pop("ceiling_per_s")
     timing["precision"] = str(resolve_precision(precision, "cpu")).replace("torch.", "")
     timing["samples_per_s"] = batch / timing["median_s"]
     timing["samples_per_cpu_s"] = batch / timing["median_cpu_s"]
@@ -97,7 +83,9 @@ def bench_train_step(width: int, height: int, batch: int, deformable: bool, repe
 
 
 @torch.no_grad()
-def bench_inference(width: int, height: int, deformable: bool, repeats: int, fast: bool = True) -> dict[str, Any]:
+def bench_inference(width: int, height: int, deformable: bool, repeats: int, fast: bool = True,
+                    peak: float | None = None) -> dict[str, Any]:  # fmt: skip
+    """Median DistanceNet forward (the paper preset's network) on one image."""
     from fdn.config import load_config
     from fdn.train import build_networks
 
@@ -105,7 +93,7 @@ def bench_inference(width: int, height: int, deformable: bool, repeats: int, fas
                                 f"model.deformable={str(deformable).lower()}"])  # fmt: skip
     net, _ = build_networks(cfg)
     net.eval()
-    _perturb_offsets(net)
+    perturb_offsets(net)
     image = torch.rand(1, 3, height, width, generator=torch.Generator().manual_seed(0))
     precision = "auto" if fast else "float32"
 
@@ -115,9 +103,101 @@ def bench_inference(width: int, height: int, deformable: bool, repeats: int, fas
 
     with _path(fast):
         timing = time_repeats(run, repeats)
+        if peak:
+            _roofline(timing, count_flops(run)["gflop"], peak, 1)
+            timing["ceiling_frames_per_s"] = timing.pop("ceiling_per_s")
     timing["precision"] = str(resolve_precision(precision, "cpu")).replace("torch.", "")
     timing["frames_per_s"] = 1.0 / timing["median_s"]
     return timing
+
+
+# ----------------------------------------------------------------------------- against an older commit
+
+
+@contextlib.contextmanager
+def exported_tree(rev: str) -> Iterator[tuple[Path, str]]:
+    """``git archive REV`` unpacked into a temporary folder (its C++ kernels built); yields (folder, sha)."""
+    sha = subprocess.run(["git", "rev-parse", "--verify", f"{rev}^{{commit}}"], cwd=ROOT, capture_output=True,
+                         text=True)  # fmt: skip
+    if sha.returncode != 0:
+        raise SystemExit(f"bench_train: --against {rev!r}: not a commit of this repository ({sha.stderr.strip()})")
+    folder = Path(tempfile.mkdtemp(prefix="fdn-against-"))
+    try:
+        archive = subprocess.run(["git", "archive", "--format=tar", sha.stdout.strip()], cwd=ROOT,
+                                 capture_output=True, check=True)  # fmt: skip
+        subprocess.run(["tar", "-x", "-C", str(folder)], input=archive.stdout, check=True)
+        if (folder / "fdn" / "nn" / "build.py").exists():  # that commit has C++ kernels: time them built
+            subprocess.run([sys.executable, "-m", "fdn.nn.build"], cwd=folder, env=_env(folder), check=True,
+                           capture_output=True)  # fmt: skip
+        yield folder, sha.stdout.strip()
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+def _env(tree: Path) -> dict[str, str]:
+    """The environment of a step_timer run in ``tree``: as this process's, less what today's fdn
+    defaulted (fdn/__init__.py) when ``tree`` is another commit's, so old code runs as it did."""
+    env = {**os.environ, "PYTHONPATH": str(tree), "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
+    if tree.resolve() != ROOT.resolve() and fdn.HUGE_PAGES_DEFAULTED:
+        env.pop("THP_MEM_ALLOC_ENABLE", None)
+    return env
+
+
+def run_step_timer(tree: Path, what: str, width: int, height: int, batch: int, deformable: bool, steps: int,
+                   threads: int, overrides: list[str]) -> dict[str, list[float]]:  # fmt: skip
+    """benchmarks/step_timer.py in a subprocess with ``tree`` first on sys.path; its JSON result."""
+    cmd = [sys.executable, str(STEP_TIMER), what, "--width", str(width), "--height", str(height),
+           "--batch", str(batch), "--steps", str(steps), "--threads", str(threads)]  # fmt: skip
+    if deformable:
+        cmd.append("--deformable")
+    for item in overrides:
+        cmd += ["--set", item]
+    proc = subprocess.run(cmd, cwd=tree, env=_env(tree), capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise RuntimeError(f"bench_train: step_timer in {tree.name} failed ({' '.join(cmd[2:])}):\n"
+                           f"{proc.stderr[-2000:]}")  # fmt: skip
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def _summary(samples: dict[str, list[float]]) -> dict[str, Any]:
+    import statistics
+
+    return {"median_s": statistics.median(samples["times"]), "min_s": min(samples["times"]),
+            "median_cpu_s": statistics.median(samples["cpu_times"]), "times": samples["times"],
+            "repeats": len(samples["times"])}  # fmt: skip
+
+
+def bench_against(rev: str, cases: list[dict[str, Any]], rounds: int, steps: int, threads: int,
+                  peak: float, gflop: dict[str, float]) -> dict[str, Any]:  # fmt: skip
+    """Today's tree against REV's, alternated over ``rounds`` rounds of ``steps`` timed calls each.
+
+    ``cases``: [{"key", "what", "width", "height", "batch", "deformable"}]; today's tree
+    runs with ``train.precision=auto`` (its default), the old one with its defaults.
+    Returns {"commit": sha, key: {"before", "now", "speedup", "ceiling_speedup"}}.
+    """
+    out: dict[str, Any] = {}
+    with exported_tree(rev) as (old_tree, sha):
+        out["commit"] = sha
+        samples = {c["key"]: {side: {"times": [], "cpu_times": []} for side in ("before", "now")} for c in cases}
+        for r in range(rounds):
+            for case in cases:
+                for side, tree in (("before", old_tree), ("now", ROOT)):
+                    args = {k: case[k] for k in ("what", "width", "height", "batch", "deformable")}
+                    got = run_step_timer(tree, **args, steps=steps, threads=threads, overrides=[])
+                    for k in ("times", "cpu_times"):
+                        samples[case["key"]][side][k] += got[k]
+                print(f"against {sha[:7]} round {r + 1}/{rounds} {case['key']}: before "
+                      f"{samples[case['key']]['before']['times'][-1]:.2f} s, now "
+                      f"{samples[case['key']]['now']['times'][-1]:.2f} s", flush=True)  # fmt: skip
+        for case in cases:
+            key = case["key"]
+            before, now = _summary(samples[key]["before"]), _summary(samples[key]["now"])
+            roofline_s = gflop[key] / peak
+            out[key] = {"before": before, "now": now, "speedup": before["median_s"] / now["median_s"],
+                        "speedup_cpu": before["median_cpu_s"] / now["median_cpu_s"],
+                        "gflop_now": gflop[key], "roofline_s": roofline_s,
+                        "ceiling_speedup": before["median_s"] / roofline_s}  # fmt: skip
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -125,12 +205,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--batch", type=int, default=2)
     parser.add_argument("--paper-size", action="store_true", help="also time training at 512x256 (slow)")
-    parser.add_argument("--threads", type=int, default=0, help="torch.set_num_threads (0 = default)")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch intra-op threads (default 1: stable medians on a shared box; 0: torch default)")
+    parser.add_argument("--against", metavar="REV", help="also time the code of commit REV, alternated with today's")
+    parser.add_argument("--rounds", type=int, default=3, help="alternated rounds of --against (2 timed calls each)")
+    parser.add_argument("--out", type=Path, default=OUT, help="output JSON path")
     args = parser.parse_args(argv)
+    if args.repeats < 1 or args.rounds < 1:
+        parser.error("--repeats and --rounds must be >= 1")
     if args.threads:
         torch.set_num_threads(args.threads)
-    info = {"commit": commit(), "machine": machine(), "batch": args.batch,
-            "cpp_kernel": _ext.available(), "cpp_kernel_why_not": _ext.why_unavailable()}
+    peak = gemm_peak()
+    print(f"float32 torch.mm: {peak['gflop_per_s']:.1f} GFLOP/s with {peak['threads']} thread(s)", flush=True)
+    info = {"commit": commit(), "machine": machine(), "batch": args.batch, "gemm_peak": peak,
+            "cpp_kernel": _ext.available(), "cpp_kernel_why_not": _ext.why_unavailable()}  # fmt: skip
     results: dict[str, Any] = {}
     sizes = ((256, 128), (512, 256)) if args.paper_size else ((256, 128),)
     for width, height in sizes:
@@ -138,26 +226,41 @@ def main(argv: list[str] | None = None) -> int:
             kind = "deformable" if deformable else "plain"
             for fast in (False, True):
                 key = f"train_{width}x{height}_{kind}_{'fast' if fast else 'baseline'}"
-                results[key] = bench_train_step(width, height, args.batch, deformable, args.repeats, fast)
-                print(f"{key}: {results[key]['samples_per_s']:.3f} samples/s "
-                      f"(median {results[key]['median_s']:.2f} s/step)", flush=True)  # fmt: skip
+                results[key] = bench_train_step(width, height, args.batch, deformable, args.repeats, fast,
+                                                peak=peak["gflop_per_s"])  # fmt: skip
+                r = results[key]
+                print(f"{key}: {r['samples_per_s']:.3f} samples/s (median {r['median_s']:.2f} s/step; "
+                      f"{r['gflop']:.1f} GFLOP, roofline {r['roofline_s']:.2f} s)", flush=True)  # fmt: skip
             base, new = results[f"train_{width}x{height}_{kind}_baseline"], results[f"train_{width}x{height}_{kind}_fast"]
             results[f"train_{width}x{height}_{kind}_speedup"] = base["median_s"] / new["median_s"]
-        results[f"train_{width}x{height}_deformable_over_plain_fast"] = (
-            results[f"train_{width}x{height}_deformable_fast"]["median_s"]
-            / results[f"train_{width}x{height}_plain_fast"]["median_s"])
-        results[f"train_{width}x{height}_deformable_over_plain_baseline"] = (
-            results[f"train_{width}x{height}_deformable_baseline"]["median_s"]
-            / results[f"train_{width}x{height}_plain_baseline"]["median_s"])
+        for path in ("fast", "baseline"):
+            results[f"train_{width}x{height}_deformable_over_plain_{path}"] = (
+                results[f"train_{width}x{height}_deformable_{path}"]["median_s"]
+                / results[f"train_{width}x{height}_plain_{path}"]["median_s"])
     for deformable in (False, True):
         kind = "deformable" if deformable else "plain"
         for fast in (False, True):
             key = f"inference_512x256_{kind}_{'fast' if fast else 'baseline'}"
-            results[key] = bench_inference(512, 256, deformable, args.repeats, fast)
-            print(f"{key}: {results[key]['frames_per_s']:.2f} frames/s", flush=True)
+            results[key] = bench_inference(512, 256, deformable, args.repeats, fast, peak=peak["gflop_per_s"])
+            r = results[key]
+            print(f"{key}: {r['frames_per_s']:.2f} frames/s ({r['gflop']:.1f} GFLOP, ceiling "
+                  f"{r['ceiling_frames_per_s']:.1f} frames/s)", flush=True)  # fmt: skip
         results[f"inference_512x256_{kind}_speedup"] = (results[f"inference_512x256_{kind}_baseline"]["median_s"]
                                                         / results[f"inference_512x256_{kind}_fast"]["median_s"])
-    path = write_json(RESULTS / "train_speed.json", {**info, "results": results})
+    payload: dict[str, Any] = {**info, "results": results}
+    if args.against:
+        cases = [{"key": f"train_{w}x{h}_{'deformable' if d else 'plain'}", "what": "train", "width": w,
+                  "height": h, "batch": args.batch, "deformable": d} for w, h in sizes for d in (False, True)]
+        cases += [{"key": f"inference_512x256_{'deformable' if d else 'plain'}", "what": "inference", "width": 512,
+                   "height": 256, "batch": 1, "deformable": d} for d in (False, True)]  # fmt: skip
+        gflop = {c["key"]: results[f"{c['key']}_fast"]["gflop"] for c in cases}
+        payload["against"] = bench_against(args.against, cases, args.rounds, 2, torch.get_num_threads(),
+                                           peak["gflop_per_s"], gflop)  # fmt: skip
+        for c in cases:
+            a = payload["against"][c["key"]]
+            print(f"{c['key']}: {a['speedup']:.2f}x the code of {payload['against']['commit'][:7]} "
+                  f"(at most {a['ceiling_speedup']:.2f}x for any float32 implementation here)", flush=True)
+    path = write_json(args.out, payload)
     print(f"wrote {path}")
     return 0
 

@@ -25,7 +25,8 @@ from typing import Any, Callable
 
 from fdn import atomic
 
-__all__ = ["ROOT", "RESULTS", "commit", "machine", "write_json", "time_repeats", "time_alternating"]
+__all__ = ["ROOT", "RESULTS", "commit", "machine", "write_json", "time_repeats", "time_alternating",
+           "count_flops", "gemm_peak"]
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
@@ -108,6 +109,12 @@ def machine() -> dict[str, Any]:
         "torch_threads": torch.get_num_threads(),
         "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
     }
+    info["thp_mem_alloc"] = os.environ.get("THP_MEM_ALLOC_ENABLE")  # torch's huge pages (fdn/__init__.py)
+    try:
+        with open("/sys/kernel/mm/transparent_hugepage/enabled", encoding="utf-8") as f:
+            info["transparent_hugepage"] = f.read().strip()
+    except OSError:
+        pass
     try:
         info["loadavg_at_start"] = os.getloadavg()[0]
     except OSError:
@@ -159,3 +166,41 @@ def time_alternating(fns: dict[str, Callable[[], Any]], repeats: int, warmup: in
     return {name: {"median_s": statistics.median(wall[name]), "min_s": min(wall[name]),
                    "median_cpu_s": statistics.median(cpu[name]), "times": wall[name], "repeats": repeats}
             for name in fns}  # fmt: skip
+
+
+def count_flops(fn: Callable[[], Any]) -> dict[str, Any]:
+    """Floating-point operations of one call of ``fn``, counted by torch.utils.flop_counter.
+
+    Returns {"gflop": total, "by_op": {aten op: GFLOP}}: the matrix products (convolutions
+    forward and backward, mm, bmm), which bound a network's speed on a CPU; elementwise
+    work is not counted (it is memory-bound, not compute-bound).
+    """
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False) as counter:
+        fn()
+    by_op = {str(op).removeprefix("aten."): n / 1e9 for op, n in counter.get_flop_counts().get("Global", {}).items()}
+    return {"gflop": counter.get_total_flops() / 1e9, "by_op": dict(sorted(by_op.items(), key=lambda kv: -kv[1]))}
+
+
+def gemm_peak(threads: int | None = None, size: int = 2048, repeats: int = 5) -> dict[str, Any]:
+    """The machine's float32 matrix-product speed: median GFLOP/s of a size^3 ``torch.mm``.
+
+    The practical ceiling of any float32 network on this CPU with this many threads
+    (MKL's sgemm runs near the FMA units' peak): dividing a step's counted GFLOP by it
+    bounds the step from below, whatever the implementation.
+    """
+    import torch
+
+    previous = torch.get_num_threads()
+    if threads:
+        torch.set_num_threads(threads)
+    try:
+        g = torch.Generator().manual_seed(0)
+        a, b = torch.randn(size, size, generator=g), torch.randn(size, size, generator=g)
+        timing = time_repeats(lambda: torch.mm(a, b), repeats, warmup=2)
+        used = torch.get_num_threads()
+    finally:
+        torch.set_num_threads(previous)
+    return {"gflop_per_s": 2 * size**3 / timing["median_s"] / 1e9, "size": size, "threads": used,
+            "median_s": timing["median_s"]}  # fmt: skip

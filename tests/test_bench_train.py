@@ -1,0 +1,106 @@
+"""benchmarks.bench_train and its helpers: the step is timed, its work counted against closed
+forms, and the --against comparison runs an exported older tree beside today's."""
+
+from __future__ import annotations
+
+import math
+import subprocess
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from benchmarks import bench_train, common, step_timer
+
+
+def test_count_flops_matches_closed_forms():
+    g = torch.Generator().manual_seed(0)
+    x, w = torch.randn(2, 8, 12, 20, generator=g), torch.randn(16, 8, 3, 3, generator=g)
+    conv = common.count_flops(lambda: F.conv2d(x, w, stride=2, padding=1))
+    # 2 flops (multiply, add) per weight tap per output element: 2 * B * Ho * Wo * C_out * C_in * 9
+    assert conv["gflop"] * 1e9 == pytest.approx(2 * 2 * 6 * 10 * 16 * 8 * 9)
+    a, b = torch.randn(30, 40, generator=g), torch.randn(40, 50, generator=g)
+    mm = common.count_flops(lambda: a @ b)
+    assert mm["gflop"] * 1e9 == pytest.approx(2 * 30 * 40 * 50) and set(mm["by_op"]) == {"mm"}
+
+
+def test_gemm_peak_is_a_positive_speed_and_restores_threads():
+    before = torch.get_num_threads()
+    peak = common.gemm_peak(threads=1, size=256, repeats=2)
+    assert peak["threads"] == 1 and peak["gflop_per_s"] > 0 and math.isfinite(peak["gflop_per_s"])
+    assert peak["gflop_per_s"] == pytest.approx(2 * 256**3 / peak["median_s"] / 1e9)
+    assert torch.get_num_threads() == before
+
+
+@pytest.mark.slow
+def test_train_step_bench_runs_both_paths_with_the_same_work():
+    """The trainer builds from the stand-in dataset (a regression: it once needed ``cameras``),
+    the step is finite and timed, and the pure-torch and C++ deformable paths do the same
+    matrix work: the kernel's GEMM has the reference's shape."""
+    base = bench_train.bench_train_step(64, 32, 1, True, 1, fast=False, peak=50.0)
+    fast = bench_train.bench_train_step(64, 32, 1, True, 1, fast=True, peak=50.0)
+    for r in (base, fast):
+        assert r["median_s"] > 0 and r["samples_per_s"] == pytest.approx(1 / r["median_s"])
+        assert r["roofline_s"] == pytest.approx(r["gflop"] / 50.0)
+        assert 0 < r["fraction_of_roofline"] < 1  # no implementation beats the matrix products' time
+    assert fast["gflop"] == pytest.approx(base["gflop"], rel=1e-6)
+    # the convolutions' work grows with the pixels: 4x the pixels, close to 4x the work
+    bigger = bench_train.bench_train_step(128, 64, 1, True, 1, fast=True, peak=50.0)
+    assert bigger["gflop"] / fast["gflop"] == pytest.approx(4.0, rel=0.05)
+
+
+def test_step_timer_batch_has_the_snippet_layout():
+    from fdn.config import load_config
+
+    cfg = load_config("paper", ["data.width=64", "data.height=32"])
+    batch = step_timer.synthetic_batch(cfg, 2)
+    assert batch["images"].shape == (2, 3, 3, 32, 64)
+    assert torch.equal(batch["dx"][0], torch.tensor([[0.0, 0.5, 1.0], [0.5, 0.0, 0.5], [1.0, 0.5, 0.0]]))
+    assert batch["camera"].width == 64 and batch["camera"].height == 32
+
+
+@pytest.mark.slow
+def test_against_times_an_exported_tree_beside_todays(tmp_path):
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=common.ROOT, capture_output=True, text=True)
+    if head.returncode != 0:
+        pytest.skip("not a git checkout")
+    cases = [{"key": "t", "what": "train", "width": 64, "height": 32, "batch": 1, "deformable": False},
+             {"key": "i", "what": "inference", "width": 64, "height": 32, "batch": 1, "deformable": True}]
+    out = bench_train.bench_against("HEAD", cases, rounds=1, steps=1, threads=1, peak=50.0,
+                                    gflop={"t": 2.0, "i": 0.5})  # fmt: skip
+    assert out["commit"] == head.stdout.strip()
+    for key in ("t", "i"):
+        rec = out[key]
+        assert rec["before"]["repeats"] == rec["now"]["repeats"] == 1
+        assert rec["speedup"] == pytest.approx(rec["before"]["median_s"] / rec["now"]["median_s"])
+        assert rec["ceiling_speedup"] == pytest.approx(rec["before"]["median_s"] / (rec["gflop_now"] / 50.0))
+
+
+def test_against_rejects_an_unknown_revision():
+    with pytest.raises(SystemExit, match="not a commit"):
+        with bench_train.exported_tree("no-such-revision-xyz"):
+            pass
+
+
+def test_importing_fdn_turns_on_torchs_huge_pages_and_keeps_a_users_choice():
+    import os
+    import sys
+
+    code = "import fdn, os, sys; print(os.environ['THP_MEM_ALLOC_ENABLE'], fdn.HUGE_PAGES_DEFAULTED, 'torch' in sys.modules)"
+    env = {k: v for k, v in os.environ.items() if k != "THP_MEM_ALLOC_ENABLE"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["1", "True", "False"]  # set, by fdn, before torch is loaded
+    out = subprocess.run([sys.executable, "-c", code], env={**env, "THP_MEM_ALLOC_ENABLE": "0"},
+                         capture_output=True, text=True, check=True)  # fmt: skip
+    assert out.stdout.split() == ["0", "False", "False"]
+
+
+def test_old_trees_run_without_what_todays_fdn_defaulted(tmp_path, monkeypatch):
+    import fdn
+
+    monkeypatch.setenv("THP_MEM_ALLOC_ENABLE", "1")
+    monkeypatch.setattr(fdn, "HUGE_PAGES_DEFAULTED", True)
+    assert "THP_MEM_ALLOC_ENABLE" not in bench_train._env(tmp_path)
+    assert bench_train._env(common.ROOT)["THP_MEM_ALLOC_ENABLE"] == "1"
+    monkeypatch.setattr(fdn, "HUGE_PAGES_DEFAULTED", False)  # the user's own setting travels to both
+    assert bench_train._env(tmp_path)["THP_MEM_ALLOC_ENABLE"] == "1"
