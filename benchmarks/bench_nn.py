@@ -20,23 +20,31 @@ import torch.nn.functional as F
 from benchmarks.common import RESULTS, commit, machine, time_repeats, write_json
 from benchmarks.step_timer import perturb_offsets
 from fdn.nn import DistanceNet, _ext, deform_conv2d, deform_conv2d_reference
-from fdn.nn.precision import autocast
+from fdn.nn.precision import autocast, cpu_has_bf16
 
 OUT = RESULTS / "nn.json"
 
 
-def bench_distancenet(height: int, width: int, batch: int, repeats: int) -> dict:
+def bench_distancenet(height: int, width: int, batch: int, repeats: int, bf16: bool | None = None) -> dict:
     """Median forward+backward of DistanceNet (ResNet18, group norm, pixel shuffle).
 
     plain / deformable (C++ kernel) / deformable_reference (pure torch, the path before
     issue 8), float32, and plain / deformable under bfloat16 autocast; deformable
-    layers with offsets of about a pixel (see step_timer.perturb_offsets).
+    layers with offsets of about a pixel (see step_timer.perturb_offsets). ``bf16``
+    (default: when the CPU runs bfloat16 natively, fdn.nn.precision.cpu_has_bf16): time
+    the bfloat16 variants; on other CPUs oneDNN emulates bfloat16, many times slower than
+    float32, which ``precision=auto`` never chooses, so there is nothing to measure.
     """
-    out = {}
+    out: dict = {}
     image = torch.rand(batch, 3, height, width)
-    variants = (("plain", False, False, "float32"), ("deformable", True, True, "float32"),
-                ("deformable_reference", True, False, "float32"), ("plain_bf16", False, False, "bfloat16"),
-                ("deformable_bf16", True, True, "bfloat16"))
+    if bf16 is None:
+        bf16 = cpu_has_bf16()
+    variants = [("plain", False, False, "float32"), ("deformable", True, True, "float32"),
+                ("deformable_reference", True, False, "float32")]
+    if bf16:
+        variants += [("plain_bf16", False, False, "bfloat16"), ("deformable_bf16", True, True, "bfloat16")]
+    else:
+        out["bf16_skipped"] = "no native bfloat16 on this CPU (AMX-BF16 / AVX512-BF16): precision=auto is float32"
     for name, deformable, kernel, precision in variants:
         torch.manual_seed(0)
         net = DistanceNet(18, deformable=deformable)
@@ -51,7 +59,7 @@ def bench_distancenet(height: int, width: int, batch: int, repeats: int) -> dict
 
         with contextlib.nullcontext() if kernel else _ext.disabled():
             out[name] = time_repeats(step, repeats)
-    for name in ("deformable", "deformable_reference", "deformable_bf16"):
+    for name in ("deformable", "deformable_reference", "deformable_bf16")[: 3 if bf16 else 2]:
         base = "plain_bf16" if name.endswith("bf16") else "plain"
         out[f"overhead_ratio_{name}"] = out[name]["median_s"] / out[base]["median_s"]
         out[f"overhead_ratio_cpu_{name}"] = out[name]["median_cpu_s"] / out[base]["median_cpu_s"]
@@ -108,6 +116,7 @@ def bench_layer(name: str, batch: int, in_ch: int, out_ch: int, height: int, wid
 def main(argv: list[str] | None = None, prog: str = "bench_nn") -> int:
     parser = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=3, help="timed runs per case (median reported)")
+    parser.add_argument("--quick", action="store_true", help="small sizes only (smoke run; not a record)")
     parser.add_argument("--out", type=Path, default=OUT, help="output JSON path")
     parser.add_argument("--threads", type=int, default=1,
                         help="torch intra-op threads (default 1: stable medians on a shared box; 0: torch default)")
@@ -119,14 +128,16 @@ def main(argv: list[str] | None = None, prog: str = "bench_nn") -> int:
     started = time.perf_counter()
     machine_info = machine()
     results: dict = {}
-    for width, height in ((256, 128),):
+    for width, height in ((64, 32),) if args.quick else ((256, 128),):
         key = f"distancenet_fwd_bwd_{width}x{height}_b6"  # 6 frames: a batch of 2 snippets of 3
         results[key] = bench_distancenet(height, width, batch=6, repeats=args.repeats)
         print(key, json.dumps({k: (v["median_s"] if isinstance(v, dict) else v) for k, v in results[key].items()}),
               flush=True)
     # Typical layers at 512x256 input: encoder layer2 (stride 8) and the full-resolution decoder block.
-    for name, spec in (("layer_encoder_128ch_64x32", (2, 128, 128, 32, 64)),
-                       ("layer_decoder_16ch_256x512", (2, 16, 16, 256, 512))):
+    layers = (("layer_encoder_128ch_64x32", (2, 128, 128, 32, 64)), ("layer_decoder_16ch_256x512", (2, 16, 16, 256, 512)))
+    if args.quick:
+        layers = (("layer_encoder_32ch_16x8", (1, 32, 32, 8, 16)), ("layer_decoder_16ch_64x32", (1, 16, 16, 32, 64)))
+    for name, spec in layers:
         results[name] = bench_layer(name, *spec, repeats=args.repeats)
         print(name, json.dumps({k: v for k, v in results[name].items() if "ratio" in k}), flush=True)
     payload = {"commit": commit(), "machine": machine_info, "torch": torch.__version__, "cpp_kernel": _ext.available(),

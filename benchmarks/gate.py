@@ -62,15 +62,17 @@ def render_gate(folder: Path) -> Path:
     return render_config_text(GATE_DATASET, folder / "gate.toml", folder / "data")
 
 
-def evaluate_weights(weights: Path, data: Path, split: str = "test", baselines: bool = False) -> dict[str, Any]:
+def evaluate_weights(weights: Path, data: Path, split: str = "test", baselines: bool = False,
+                     precision: str = "float32") -> dict[str, Any]:  # fmt: skip
     """Metrics of ``weights`` on ``split`` (caps 80 / 40 m, no median scaling, no pictures).
 
-    ``baselines``: also the image-blind per-pixel prior's Abs Rel at 40 m ("prior_40_abs_rel").
+    ``baselines``: also the image-blind per-pixel prior's Abs Rel at 40 m ("prior_40_abs_rel");
+    ``precision``: the network's (fdn.evaluate.predict_frame).
     """
     from fdn.evaluate import evaluate
 
     result = evaluate(weights, data, split, out_dir=None, caps=(80.0, 40.0), pictures=0, device="cpu",
-                      baselines=baselines)  # fmt: skip
+                      baselines=baselines, precision=precision)  # fmt: skip
     out = {"metrics": result["metrics"], "scale_ratio": result["scale_ratio"], "frames": result["frames"]}
     if baselines and result.get("baselines"):
         out["prior_40_abs_rel"] = result["baselines"]["prior"]["metrics"]["40"]["abs_rel"]

@@ -65,6 +65,7 @@ from fdn.curve import draw_run_curve
 from fdn.errors import UserError
 from fdn.io_woodscape_release import is_woodscape_release
 from fdn.metrics import METRIC_NAMES, MetricAccumulator, eigen_crop_mask
+from fdn.nn.precision import PRECISIONS, autocast, resolve_precision, to_float32
 
 __all__ = ["PAPER_WOODSCAPE", "PAPER_KITTI", "evaluate", "predict_frame", "metrics_markdown", "main"]
 
@@ -85,18 +86,24 @@ def _cap_key(cap: float) -> str:
 
 @torch.no_grad()
 def predict_frame(
-    distance_net: torch.nn.Module, image: torch.Tensor, camera: Any, cfg: Config, quantity: str = "distance"
-) -> torch.Tensor:
+    distance_net: torch.nn.Module, image: torch.Tensor, camera: Any, cfg: Config, quantity: str = "distance",
+    precision: str = "float32",
+) -> torch.Tensor:  # fmt: skip
     """image [3, h, w] (network size, [0, 1]) -> distance (or depth) [h, w] in metres (full-resolution output).
 
     ``quantity = "distance"``: a depth network's output is converted to Euclidean
     distance with ``camera``; ``"depth"``: a distance network's output is converted to
-    depth z, a depth network's returned as is.
+    depth z, a depth network's returned as is. ``precision`` (fdn.nn.precision): the
+    network under autocast ("bfloat16", "auto") or not ("float32", the default: the
+    evaluation's exact-equality tests compare with the float32 network); the output is
+    float32 either way.
     """
     if quantity not in ("distance", "depth"):
         raise ValueError(f"predict_frame: quantity must be 'distance' or 'depth', got {quantity!r}")
     device = next(distance_net.parameters()).device
-    out = distance_net(image[None].to(device))
+    with autocast(device, precision):
+        out = distance_net(image[None].to(device))
+    out = to_float32(out)
     pred = out[min(out)][:, :1]
     if cfg.model.output == "depth" and quantity == "distance":
         pred = depth_to_distance(pred, camera)
@@ -158,6 +165,7 @@ def evaluate(
     max_frames: int = 0,
     eigen_crop: bool | None = None,
     baselines: bool = True,
+    precision: str = "float32",
 ) -> dict[str, Any]:
     """Evaluate ``checkpoint`` on the ``split`` of the dataset (or sequence folder / KITTI drive) ``data``.
 
@@ -166,11 +174,17 @@ def evaluate(
     on for a depth network and off for a distance network.
     Returns the dict written to ``out_dir/metrics.json`` (when ``out_dir`` is given).
     ``save_predictions`` also writes ``predictions/<sequence>_<frame>.npy`` (the
-    prediction at the comparison resolution, float32 metres).
+    prediction at the comparison resolution, float32 metres). ``precision``: the
+    network's (predict_frame: "float32", "bfloat16" or "auto"); "bfloat16" measures
+    what mixed precision costs the metrics.
     """
     if compare_at not in ("gt", "network"):
         raise UserError(f"--compare-at must be 'gt' or 'network', got {compare_at!r}")
     dev = resolve_device(device)
+    try:
+        resolve_precision(precision, dev)
+    except ValueError as err:  # unknown, or float16 on CPU: one line naming the value
+        raise UserError(f"--precision: {str(err).split(': ', 1)[-1]}") from None
     net, cfg, state = load_distance_net(checkpoint, dev)
     quantity = "depth" if cfg.model.output == "depth" else "distance"
     if median_scaling is None:
@@ -197,7 +211,7 @@ def evaluate(
         si, frame = frames.items[idx]
         seq = frames.sequences[si]
         name = f"{seq.path.name}/{frame:06d}"
-        pred = predict_frame(net, item["image"], item["camera"], cfg, quantity)
+        pred = predict_frame(net, item["image"], item["camera"], cfg, quantity, precision)
         if not item["has_distance"]:
             continue
         depth_full = seq.depth_full(frame) if quantity == "depth" else None
@@ -259,6 +273,7 @@ def evaluate(
         "frames": evaluated,
         "compare_at": compare_at,
         "median_scaling": median_scaling,
+        "precision": str(resolve_precision(precision, dev)).removeprefix("torch."),
         "quantity": quantity,
         "eigen_crop": eigen_crop,
         "network_size": [cfg.data.width, cfg.data.height],
@@ -304,6 +319,8 @@ def main(argv: Sequence[str] | None = None, prog: str = "fdn eval") -> int:
     parser.add_argument("--save-predictions", action="store_true", help="write predictions/*.npy")
     parser.add_argument("--max-frames", type=int, default=0, help="evaluate an evenly spaced subset (0 = all)")
     parser.add_argument("--device", default="auto", help="auto, cpu, cuda")
+    parser.add_argument("--precision", choices=PRECISIONS, default="float32",
+                        help="the network's precision (default float32; bfloat16 / auto: mixed, fdn.nn.precision)")
     parser.add_argument("--kitti-split", choices=("eigen", "eigen_benchmark"),
                         help="KITTI test split as released (--data RAW --split-file FILE [--benchmark DIR]); "
                              "see fdn/kitti_eigen.py")  # fmt: skip
@@ -312,12 +329,15 @@ def main(argv: Sequence[str] | None = None, prog: str = "fdn eval") -> int:
     if is_woodscape_release(args.data):  # a rendered WoodScape release (pairs): fdn/eval_release.py
         from fdn.eval_release import evaluate_release  # here: it imports this module
 
+        if args.precision != "float32":
+            raise UserError(f"{args.data}: --precision {args.precision} is not supported for a WoodScape release "
+                            "(its pairs are evaluated in float32)")
         result = evaluate_release(args.checkpoint, args.data, args.split, args.out, args.caps, args.device,
                                   args.max_frames)  # fmt: skip
     else:
         result = evaluate(args.checkpoint, args.data, args.split, args.out, args.caps, args.compare_at,
                           args.median_scaling, args.pictures, args.device, args.save_predictions, args.max_frames,
-                          args.eigen_crop)  # fmt: skip
+                          args.eigen_crop, precision=args.precision)  # fmt: skip
     print(metrics_markdown(result))
     print(f"{prog}: wrote {Path(args.out) / 'metrics.json'}")
     return 0

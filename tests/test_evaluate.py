@@ -111,3 +111,23 @@ def test_compare_at_network_resolution_and_median_scaling(setup, tmp_path):
     assert result["per_image"][0]["name"] == "seq_a/000000"
     for key in METRIC_NAMES:
         assert got[key] == pytest.approx(expected[key], rel=1e-5)
+
+
+def test_precision_bfloat16_is_close_to_float32_and_recorded(setup, tmp_path):
+    """--precision bfloat16 runs the network under autocast (the metrics move, a little) and says so;
+    float16 on CPU is refused with one line naming the value."""
+    from fdn.errors import UserError
+
+    root, ckpt, _, _ = setup
+    results = {}
+    for precision in ("float32", "bfloat16"):
+        out = tmp_path / precision
+        assert main(["--checkpoint", str(ckpt), "--data", str(root / "ds" / "seq_a"), "--out", str(out),
+                     "--pictures", "0", "--device", "cpu", "--precision", precision]) == 0  # fmt: skip
+        results[precision] = json.loads((out / "metrics.json").read_text())
+    assert results["float32"]["precision"] == "float32" and results["bfloat16"]["precision"] == "bfloat16"
+    a, b = (results[p]["caps"]["40"]["mean"]["abs_rel"] for p in ("float32", "bfloat16"))
+    assert a != b and abs(a - b) <= 0.01 * a
+    with pytest.raises(UserError, match="--precision: precision 'float16' is for CUDA"):
+        main(["--checkpoint", str(ckpt), "--data", str(root / "ds" / "seq_a"), "--out", str(tmp_path / "h"),
+              "--device", "cpu", "--precision", "float16"])  # fmt: skip
