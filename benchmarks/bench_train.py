@@ -33,6 +33,7 @@ import contextlib
 import json
 import os
 import shutil
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -55,13 +56,13 @@ def _path(fast: bool) -> Any:
     return contextlib.nullcontext() if fast else _ext.disabled()
 
 
-def _roofline(timing: dict[str, Any], gflop: float, peak: float, per_call: int) -> None:
-    """Add the counted work and the float32 ceiling to a timing record (in place)."""
+def _roofline(timing: dict[str, Any], gflop: float, peak: float, per_call: int, unit: str) -> None:
+    """Add the counted work and the float32 ceiling (``ceiling_{unit}_per_s``) to a timing record, in place."""
     timing["gflop"] = gflop
     timing["achieved_gflop_per_s"] = gflop / timing["median_s"]
     timing["roofline_s"] = gflop / peak
     timing["fraction_of_roofline"] = timing["roofline_s"] / timing["median_s"]
-    timing["ceiling_per_s"] = per_call / timing["roofline_s"]
+    timing[f"ceiling_{unit}_per_s"] = per_call / timing["roofline_s"]
 
 
 def bench_train_step(width: int, height: int, batch: int, deformable: bool, repeats: int,
@@ -73,9 +74,8 @@ def bench_train_step(width: int, height: int, batch: int, deformable: bool, repe
         timing = time_repeats(lambda: trainer.train_step(b), repeats)
         if peak:
             work = count_flops(lambda: trainer.train_step(b))
-            _roofline(timing, work["gflop"], peak, batch)
+            _roofline(timing, work["gflop"], peak, batch, "samples")
             timing["gflop_by_op"] = work["by_op"]
-            timing["ceiling_samples_per_s"] = timing.pop("ceiling_per_s")
     timing["precision"] = str(resolve_precision(precision, "cpu")).replace("torch.", "")
     timing["samples_per_s"] = batch / timing["median_s"]
     timing["samples_per_cpu_s"] = batch / timing["median_cpu_s"]
@@ -104,8 +104,7 @@ def bench_inference(width: int, height: int, deformable: bool, repeats: int, fas
     with _path(fast):
         timing = time_repeats(run, repeats)
         if peak:
-            _roofline(timing, count_flops(run)["gflop"], peak, 1)
-            timing["ceiling_frames_per_s"] = timing.pop("ceiling_per_s")
+            _roofline(timing, count_flops(run)["gflop"], peak, 1, "frames")
     timing["precision"] = str(resolve_precision(precision, "cpu")).replace("torch.", "")
     timing["frames_per_s"] = 1.0 / timing["median_s"]
     return timing
@@ -160,8 +159,6 @@ def run_step_timer(tree: Path, what: str, width: int, height: int, batch: int, d
 
 
 def _summary(samples: dict[str, list[float]]) -> dict[str, Any]:
-    import statistics
-
     return {"median_s": statistics.median(samples["times"]), "min_s": min(samples["times"]),
             "median_cpu_s": statistics.median(samples["cpu_times"]), "times": samples["times"],
             "repeats": len(samples["times"])}  # fmt: skip

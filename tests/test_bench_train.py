@@ -42,6 +42,7 @@ def test_train_step_bench_runs_both_paths_with_the_same_work():
     for r in (base, fast):
         assert r["median_s"] > 0 and r["samples_per_s"] == pytest.approx(1 / r["median_s"])
         assert r["roofline_s"] == pytest.approx(r["gflop"] / 50.0)
+        assert r["ceiling_samples_per_s"] == pytest.approx(1 / r["roofline_s"])  # batch 1
         assert 0 < r["fraction_of_roofline"] < 1  # no implementation beats the matrix products' time
     assert fast["gflop"] == pytest.approx(base["gflop"], rel=1e-6)
     # the convolutions' work grows with the pixels: 4x the pixels, close to 4x the work
