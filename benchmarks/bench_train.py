@@ -20,8 +20,13 @@ divided by the float32 ``torch.mm`` speed of this machine measured in the same r
 implementation of the same network on this CPU, so ``ceiling_samples_per_s`` (and
 ``ceiling_speedup`` against the old code) say how far a speed-up can go here at all.
 
+On a GPU (``--device cuda``) every timed call ends with a CUDA synchronisation, the
+"fast" path is CUDA autocast (bfloat16 where supported, float16 otherwise) and the C++
+kernel plays no part (it is the CPU's); the roofline is then a reference, not a bound
+(common.gemm_peak).
+
 Run: .venv/bin/python -m benchmarks.bench_train [--repeats 3] [--batch 2] [--threads 1]
-     [--paper-size] [--against REV] [--rounds 3] [--out PATH]
+     [--paper-size] [--against REV] [--rounds 3] [--device cpu|cuda] [--out PATH]
 Writes benchmarks/results/train_speed.json atomically:
 {"commit", "machine", "gemm_peak", "results": {...}, "against": {...}}.
 """
@@ -44,7 +49,7 @@ import torch
 
 import fdn
 from benchmarks.common import RESULTS, ROOT, commit, count_flops, gemm_peak, machine, time_repeats, write_json
-from benchmarks.step_timer import make_trainer, perturb_offsets
+from benchmarks.step_timer import make_trainer, perturb_offsets, synced
 from fdn.nn import _ext
 from fdn.nn.precision import autocast, resolve_precision
 
@@ -66,17 +71,18 @@ def _roofline(timing: dict[str, Any], gflop: float, peak: float, per_call: int, 
 
 
 def bench_train_step(width: int, height: int, batch: int, deformable: bool, repeats: int,
-                     fast: bool = True, peak: float | None = None) -> dict[str, Any]:  # fmt: skip
+                     fast: bool = True, peak: float | None = None, device: str = "cpu") -> dict[str, Any]:  # fmt: skip
     """Median train_step of the paper preset; with ``peak`` (GFLOP/s) also its roofline."""
     precision = "auto" if fast else "float32"
-    trainer, b = make_trainer(width, height, batch, deformable, [f"train.precision={precision}"])
+    trainer, b = make_trainer(width, height, batch, deformable, [f"train.precision={precision}"], device)
+    step = synced(lambda: trainer.train_step(b), device)
     with _path(fast):
-        timing = time_repeats(lambda: trainer.train_step(b), repeats)
+        timing = time_repeats(step, repeats)
         if peak:
-            work = count_flops(lambda: trainer.train_step(b))
+            work = count_flops(step)
             _roofline(timing, work["gflop"], peak, batch, "samples")
             timing["gflop_by_op"] = work["by_op"]
-    timing["precision"] = str(resolve_precision(precision, "cpu")).replace("torch.", "")
+    timing["precision"] = str(resolve_precision(precision, device)).replace("torch.", "")
     timing["samples_per_s"] = batch / timing["median_s"]
     timing["samples_per_cpu_s"] = batch / timing["median_cpu_s"]
     return timing
@@ -84,7 +90,7 @@ def bench_train_step(width: int, height: int, batch: int, deformable: bool, repe
 
 @torch.no_grad()
 def bench_inference(width: int, height: int, deformable: bool, repeats: int, fast: bool = True,
-                    peak: float | None = None) -> dict[str, Any]:  # fmt: skip
+                    peak: float | None = None, device: str = "cpu") -> dict[str, Any]:  # fmt: skip
     """Median DistanceNet forward (the paper preset's network) on one image."""
     from fdn.config import load_config
     from fdn.train import build_networks
@@ -94,18 +100,21 @@ def bench_inference(width: int, height: int, deformable: bool, repeats: int, fas
     net, _ = build_networks(cfg)
     net.eval()
     perturb_offsets(net)
-    image = torch.rand(1, 3, height, width, generator=torch.Generator().manual_seed(0))
+    net.to(device)
+    image = torch.rand(1, 3, height, width, generator=torch.Generator().manual_seed(0)).to(device)
     precision = "auto" if fast else "float32"
 
-    def run() -> None:
-        with autocast("cpu", precision):
+    def forward() -> None:
+        with autocast(device, precision):
             net(image)
+
+    run = synced(forward, device)
 
     with _path(fast):
         timing = time_repeats(run, repeats)
         if peak:
             _roofline(timing, count_flops(run)["gflop"], peak, 1, "frames")
-    timing["precision"] = str(resolve_precision(precision, "cpu")).replace("torch.", "")
+    timing["precision"] = str(resolve_precision(precision, device)).replace("torch.", "")
     timing["frames_per_s"] = 1.0 / timing["median_s"]
     return timing
 
@@ -143,10 +152,10 @@ def _env(tree: Path) -> dict[str, str]:
 
 
 def run_step_timer(tree: Path, what: str, width: int, height: int, batch: int, deformable: bool, steps: int,
-                   threads: int, overrides: list[str]) -> dict[str, list[float]]:  # fmt: skip
+                   threads: int, overrides: list[str], device: str = "cpu") -> dict[str, list[float]]:  # fmt: skip
     """benchmarks/step_timer.py in a subprocess with ``tree`` first on sys.path; its JSON result."""
     cmd = [sys.executable, str(STEP_TIMER), what, "--width", str(width), "--height", str(height),
-           "--batch", str(batch), "--steps", str(steps), "--threads", str(threads)]  # fmt: skip
+           "--batch", str(batch), "--steps", str(steps), "--threads", str(threads), "--device", device]  # fmt: skip
     if deformable:
         cmd.append("--deformable")
     for item in overrides:
@@ -165,7 +174,7 @@ def _summary(samples: dict[str, list[float]]) -> dict[str, Any]:
 
 
 def bench_against(rev: str, cases: list[dict[str, Any]], rounds: int, steps: int, threads: int,
-                  peak: float, gflop: dict[str, float]) -> dict[str, Any]:  # fmt: skip
+                  peak: float, gflop: dict[str, float], device: str = "cpu") -> dict[str, Any]:  # fmt: skip
     """Today's tree against REV's, alternated over ``rounds`` rounds of ``steps`` timed calls each.
 
     ``cases``: [{"key", "what", "width", "height", "batch", "deformable"}]; today's tree
@@ -180,7 +189,7 @@ def bench_against(rev: str, cases: list[dict[str, Any]], rounds: int, steps: int
             for case in cases:
                 for side, tree in (("before", old_tree), ("now", ROOT)):
                     args = {k: case[k] for k in ("what", "width", "height", "batch", "deformable")}
-                    got = run_step_timer(tree, **args, steps=steps, threads=threads, overrides=[])
+                    got = run_step_timer(tree, **args, steps=steps, threads=threads, overrides=[], device=device)
                     for k in ("times", "cpu_times"):
                         samples[case["key"]][side][k] += got[k]
                 print(f"against {sha[:7]} round {r + 1}/{rounds} {case['key']}: before "
@@ -206,15 +215,18 @@ def main(argv: list[str] | None = None) -> int:
                         help="torch intra-op threads (default 1: stable medians on a shared box; 0: torch default)")
     parser.add_argument("--against", metavar="REV", help="also time the code of commit REV, alternated with today's")
     parser.add_argument("--rounds", type=int, default=3, help="alternated rounds of --against (2 timed calls each)")
+    parser.add_argument("--device", default="cpu", choices=("cpu", "cuda"), help="where the networks run")
     parser.add_argument("--out", type=Path, default=OUT, help="output JSON path")
     args = parser.parse_args(argv)
     if args.repeats < 1 or args.rounds < 1:
         parser.error("--repeats and --rounds must be >= 1")
+    if args.device == "cuda" and not torch.cuda.is_available():
+        parser.error("--device cuda: CUDA is not available on this machine")
     if args.threads:
         torch.set_num_threads(args.threads)
-    peak = gemm_peak()
+    peak = gemm_peak(device=args.device)
     print(f"float32 torch.mm: {peak['gflop_per_s']:.1f} GFLOP/s with {peak['threads']} thread(s)", flush=True)
-    info = {"commit": commit(), "machine": machine(), "batch": args.batch, "gemm_peak": peak,
+    info = {"commit": commit(), "machine": machine(), "device": args.device, "batch": args.batch, "gemm_peak": peak,
             "cpp_kernel": _ext.available(), "cpp_kernel_why_not": _ext.why_unavailable()}  # fmt: skip
     results: dict[str, Any] = {}
     sizes = ((256, 128), (512, 256)) if args.paper_size else ((256, 128),)
@@ -224,7 +236,7 @@ def main(argv: list[str] | None = None) -> int:
             for fast in (False, True):
                 key = f"train_{width}x{height}_{kind}_{'fast' if fast else 'baseline'}"
                 results[key] = bench_train_step(width, height, args.batch, deformable, args.repeats, fast,
-                                                peak=peak["gflop_per_s"])  # fmt: skip
+                                                peak=peak["gflop_per_s"], device=args.device)  # fmt: skip
                 r = results[key]
                 print(f"{key}: {r['samples_per_s']:.3f} samples/s (median {r['median_s']:.2f} s/step; "
                       f"{r['gflop']:.1f} GFLOP, roofline {r['roofline_s']:.2f} s)", flush=True)  # fmt: skip
@@ -238,7 +250,8 @@ def main(argv: list[str] | None = None) -> int:
         kind = "deformable" if deformable else "plain"
         for fast in (False, True):
             key = f"inference_512x256_{kind}_{'fast' if fast else 'baseline'}"
-            results[key] = bench_inference(512, 256, deformable, args.repeats, fast, peak=peak["gflop_per_s"])
+            results[key] = bench_inference(512, 256, deformable, args.repeats, fast, peak=peak["gflop_per_s"],
+                                           device=args.device)  # fmt: skip
             r = results[key]
             print(f"{key}: {r['frames_per_s']:.2f} frames/s ({r['gflop']:.1f} GFLOP, ceiling "
                   f"{r['ceiling_frames_per_s']:.1f} frames/s)", flush=True)  # fmt: skip
@@ -252,7 +265,7 @@ def main(argv: list[str] | None = None) -> int:
                    "height": 256, "batch": 1, "deformable": d} for d in (False, True)]  # fmt: skip
         gflop = {c["key"]: results[f"{c['key']}_fast"]["gflop"] for c in cases}
         payload["against"] = bench_against(args.against, cases, args.rounds, 2, torch.get_num_threads(),
-                                           peak["gflop_per_s"], gflop)  # fmt: skip
+                                           peak["gflop_per_s"], gflop, args.device)  # fmt: skip
         for c in cases:
             a = payload["against"][c["key"]]
             print(f"{c['key']}: {a['speedup']:.2f}x the code of {payload['against']['commit'][:7]} "

@@ -183,12 +183,15 @@ def count_flops(fn: Callable[[], Any]) -> dict[str, Any]:
     return {"gflop": counter.get_total_flops() / 1e9, "by_op": dict(sorted(by_op.items(), key=lambda kv: -kv[1]))}
 
 
-def gemm_peak(threads: int | None = None, size: int = 2048, repeats: int = 5) -> dict[str, Any]:
+def gemm_peak(threads: int | None = None, size: int = 2048, repeats: int = 5, device: str = "cpu") -> dict[str, Any]:
     """The machine's float32 matrix-product speed: median GFLOP/s of a size^3 ``torch.mm``.
 
     The practical ceiling of any float32 network on this CPU with this many threads
     (MKL's sgemm runs near the FMA units' peak): dividing a step's counted GFLOP by it
-    bounds the step from below, whatever the implementation.
+    bounds the step from below, whatever the implementation. On ``device="cuda"``: the
+    GPU's, synchronised. There cuDNN's convolutions may use TF32 (torch's default for
+    cuDNN) while this float32 product does not (torch's default for matmul), so on a GPU
+    the figure is a reference, not a strict bound.
     """
     import torch
 
@@ -197,10 +200,17 @@ def gemm_peak(threads: int | None = None, size: int = 2048, repeats: int = 5) ->
         torch.set_num_threads(threads)
     try:
         g = torch.Generator().manual_seed(0)
-        a, b = torch.randn(size, size, generator=g), torch.randn(size, size, generator=g)
-        timing = time_repeats(lambda: torch.mm(a, b), repeats, warmup=2)
+        a, b = torch.randn(size, size, generator=g).to(device), torch.randn(size, size, generator=g).to(device)
+        cuda = torch.device(device).type == "cuda"
+
+        def product() -> None:
+            torch.mm(a, b)
+            if cuda:
+                torch.cuda.synchronize(device)
+
+        timing = time_repeats(product, repeats, warmup=2)
         used = torch.get_num_threads()
     finally:
         torch.set_num_threads(previous)
     return {"gflop_per_s": 2 * size**3 / timing["median_s"] / 1e9, "size": size, "threads": used,
-            "median_s": timing["median_s"]}  # fmt: skip
+            "device": device, "median_s": timing["median_s"]}  # fmt: skip

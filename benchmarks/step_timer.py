@@ -18,6 +18,7 @@ Script use (prints one JSON object {"times": [...], "cpu_times": [...]} on stdou
     PYTHONPATH=TREE python benchmarks/step_timer.py train --width 256 --height 128 \
         --batch 2 [--deformable] [--steps 2] [--warmup 1] [--set train.precision=auto ...]
     PYTHONPATH=TREE python benchmarks/step_timer.py inference --width 512 --height 256 [--deformable]
+    (both take --device cuda: the work is then synchronised before each timer stops)
 """
 
 from __future__ import annotations
@@ -31,7 +32,8 @@ from typing import Any, Callable, Sequence
 import fdn  # noqa: F401  before torch: fdn sets the allocator's environment (fdn/__init__.py)
 import torch
 
-__all__ = ["FixedDataset", "synthetic_batch", "perturb_offsets", "make_trainer", "make_inference", "measure"]
+__all__ = ["FixedDataset", "synthetic_batch", "perturb_offsets", "make_trainer", "make_inference", "synced",
+           "measure"]
 
 
 class FixedDataset(torch.utils.data.Dataset):
@@ -84,30 +86,45 @@ def _config(width: int, height: int, overrides: Sequence[str]) -> Any:
     return load_config("paper", [f"data.width={width}", f"data.height={height}", *overrides])
 
 
-def make_trainer(width: int, height: int, batch: int, deformable: bool,
-                 overrides: Sequence[str] = ()) -> tuple[Any, dict[str, Any]]:  # fmt: skip
-    """(Trainer of the paper preset at width x height on CPU, a synthetic batch)."""
+def make_trainer(width: int, height: int, batch: int, deformable: bool, overrides: Sequence[str] = (),
+                 device: str = "cpu") -> tuple[Any, dict[str, Any]]:  # fmt: skip
+    """(Trainer of the paper preset at width x height on ``device``, a synthetic batch on the CPU:
+    the trainer moves it, as it moves a loader's)."""
     from fdn.train import Trainer
 
     cfg = _config(width, height, [f"train.batch_size={batch}", f"model.deformable={str(deformable).lower()}",
-                                  "train.device=cpu", *overrides])  # fmt: skip
+                                  f"train.device={device}", *overrides])  # fmt: skip
     trainer = Trainer(cfg, out_dir=None, dataset=FixedDataset())  # type: ignore[arg-type]
     perturb_offsets(trainer.distance_net, trainer.pose_net)
     return trainer, synthetic_batch(cfg, batch)
 
 
-def make_inference(width: int, height: int, deformable: bool) -> Callable[[], Any]:
+def make_inference(width: int, height: int, deformable: bool, device: str = "cpu") -> Callable[[], Any]:
     """A call of the paper's DistanceNet (ResNet18, group norm) on one image, eval mode, no grad."""
     from fdn.nn import DistanceNet
 
     torch.manual_seed(0)
     net = DistanceNet(18, deformable=deformable).eval()
     perturb_offsets(net)
-    image = torch.rand(1, 3, height, width, generator=torch.Generator().manual_seed(0))
+    net.to(device)
+    image = torch.rand(1, 3, height, width, generator=torch.Generator().manual_seed(0)).to(device)
 
     def run() -> None:
         with torch.no_grad():
             net(image)
+
+    return run
+
+
+def synced(fn: Callable[[], Any], device: str) -> Callable[[], None]:
+    """``fn`` followed by a CUDA synchronisation on a CUDA device (kernels run asynchronously:
+    without it a timer measures the launches, not the work); ``fn`` itself on the CPU."""
+    if torch.device(device).type != "cuda":
+        return fn
+
+    def run() -> None:
+        fn()
+        torch.cuda.synchronize(device)
 
     return run
 
@@ -135,14 +152,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=2)
     parser.add_argument("--warmup", type=int, default=1)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--device", default="cpu", help="cpu or cuda")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override (train)")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     if args.what == "train":
-        trainer, batch = make_trainer(args.width, args.height, args.batch, args.deformable, args.set)
-        result = measure(lambda: trainer.train_step(batch), args.steps, args.warmup)
+        trainer, batch = make_trainer(args.width, args.height, args.batch, args.deformable, args.set, args.device)
+        result = measure(synced(lambda: trainer.train_step(batch), args.device), args.steps, args.warmup)
     else:
-        result = measure(make_inference(args.width, args.height, args.deformable), args.steps, args.warmup)
+        run = make_inference(args.width, args.height, args.deformable, args.device)
+        result = measure(synced(run, args.device), args.steps, args.warmup)
     print(json.dumps(result))
     return 0
 

@@ -105,3 +105,14 @@ def test_old_trees_run_without_what_todays_fdn_defaulted(tmp_path, monkeypatch):
     assert bench_train._env(common.ROOT)["THP_MEM_ALLOC_ENABLE"] == "1"
     monkeypatch.setattr(fdn, "HUGE_PAGES_DEFAULTED", False)  # the user's own setting travels to both
     assert bench_train._env(tmp_path)["THP_MEM_ALLOC_ENABLE"] == "1"
+
+
+def test_synced_is_the_call_itself_on_cpu_and_cuda_is_refused_without_a_gpu():
+    def fn():
+        return None
+
+    assert step_timer.synced(fn, "cpu") is fn
+    if not torch.cuda.is_available():
+        with pytest.raises(SystemExit) as exit_info:
+            bench_train.main(["--device", "cuda"])
+        assert exit_info.value.code == 2  # argparse's usage error, before any work
