@@ -38,7 +38,6 @@ import contextlib
 import json
 import os
 import shutil
-import statistics
 import subprocess
 import sys
 import tempfile
@@ -48,7 +47,8 @@ from typing import Any, Iterator
 import torch
 
 import fdn
-from benchmarks.common import RESULTS, ROOT, commit, count_flops, gemm_peak, machine, time_repeats, write_json
+from benchmarks.common import (RESULTS, ROOT, commit, count_flops, gemm_peak, machine, time_repeats,
+                               timing_record, write_json)  # fmt: skip
 from benchmarks.step_timer import make_trainer, perturb_offsets, synced
 from fdn.nn import _ext
 from fdn.nn.precision import autocast, resolve_precision
@@ -152,25 +152,17 @@ def _env(tree: Path) -> dict[str, str]:
 
 
 def run_step_timer(tree: Path, what: str, width: int, height: int, batch: int, deformable: bool, steps: int,
-                   threads: int, overrides: list[str], device: str = "cpu") -> dict[str, list[float]]:  # fmt: skip
+                   threads: int, device: str = "cpu") -> dict[str, list[float]]:  # fmt: skip
     """benchmarks/step_timer.py in a subprocess with ``tree`` first on sys.path; its JSON result."""
     cmd = [sys.executable, str(STEP_TIMER), what, "--width", str(width), "--height", str(height),
            "--batch", str(batch), "--steps", str(steps), "--threads", str(threads), "--device", device]  # fmt: skip
     if deformable:
         cmd.append("--deformable")
-    for item in overrides:
-        cmd += ["--set", item]
     proc = subprocess.run(cmd, cwd=tree, env=_env(tree), capture_output=True, text=True)
     if proc.returncode != 0:
         raise RuntimeError(f"bench_train: step_timer in {tree.name} failed ({' '.join(cmd[2:])}):\n"
                            f"{proc.stderr[-2000:]}")  # fmt: skip
     return json.loads(proc.stdout.strip().splitlines()[-1])
-
-
-def _summary(samples: dict[str, list[float]]) -> dict[str, Any]:
-    return {"median_s": statistics.median(samples["times"]), "min_s": min(samples["times"]),
-            "median_cpu_s": statistics.median(samples["cpu_times"]), "times": samples["times"],
-            "repeats": len(samples["times"])}  # fmt: skip
 
 
 def bench_against(rev: str, cases: list[dict[str, Any]], rounds: int, steps: int, threads: int,
@@ -189,7 +181,7 @@ def bench_against(rev: str, cases: list[dict[str, Any]], rounds: int, steps: int
             for case in cases:
                 for side, tree in (("before", old_tree), ("now", ROOT)):
                     args = {k: case[k] for k in ("what", "width", "height", "batch", "deformable")}
-                    got = run_step_timer(tree, **args, steps=steps, threads=threads, overrides=[], device=device)
+                    got = run_step_timer(tree, **args, steps=steps, threads=threads, device=device)
                     for k in ("times", "cpu_times"):
                         samples[case["key"]][side][k] += got[k]
                 print(f"against {sha[:7]} round {r + 1}/{rounds} {case['key']}: before "
@@ -197,7 +189,8 @@ def bench_against(rev: str, cases: list[dict[str, Any]], rounds: int, steps: int
                       f"{samples[case['key']]['now']['times'][-1]:.2f} s", flush=True)  # fmt: skip
         for case in cases:
             key = case["key"]
-            before, now = _summary(samples[key]["before"]), _summary(samples[key]["now"])
+            before, now = (timing_record(samples[key][side]["times"], samples[key][side]["cpu_times"])
+                           for side in ("before", "now"))  # fmt: skip
             roofline_s = gflop[key] / peak
             out[key] = {"before": before, "now": now, "speedup": before["median_s"] / now["median_s"],
                         "speedup_cpu": before["median_cpu_s"] / now["median_cpu_s"],

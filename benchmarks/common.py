@@ -26,7 +26,7 @@ from typing import Any, Callable
 from fdn import atomic
 
 __all__ = ["ROOT", "RESULTS", "commit", "machine", "write_json", "time_repeats", "time_alternating",
-           "count_flops", "gemm_peak"]
+           "timing_record", "count_flops", "gemm_peak"]
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
@@ -139,8 +139,14 @@ def time_repeats(fn: Callable[[], Any], repeats: int, warmup: int = 1) -> dict[s
         fn()
         wall.append(time.perf_counter() - t0)
         cpu.append(time.process_time() - c0)
+    return timing_record(wall, cpu)
+
+
+def timing_record(wall: list[float], cpu: list[float]) -> dict[str, Any]:
+    """The record of timed calls: {"median_s", "min_s", "median_cpu_s", "times", "repeats"}
+    from their wall (perf_counter) and process-CPU seconds."""
     return {"median_s": statistics.median(wall), "min_s": min(wall), "median_cpu_s": statistics.median(cpu),
-            "times": wall, "repeats": repeats}  # fmt: skip
+            "times": list(wall), "repeats": len(wall)}  # fmt: skip
 
 
 def time_alternating(fns: dict[str, Callable[[], Any]], repeats: int, warmup: int = 1) -> dict[str, dict[str, Any]]:
@@ -163,9 +169,7 @@ def time_alternating(fns: dict[str, Callable[[], Any]], repeats: int, warmup: in
             fn()
             wall[name].append(time.perf_counter() - t0)
             cpu[name].append(time.process_time() - c0)
-    return {name: {"median_s": statistics.median(wall[name]), "min_s": min(wall[name]),
-                   "median_cpu_s": statistics.median(cpu[name]), "times": wall[name], "repeats": repeats}
-            for name in fns}  # fmt: skip
+    return {name: timing_record(wall[name], cpu[name]) for name in fns}
 
 
 def count_flops(fn: Callable[[], Any]) -> dict[str, Any]:
