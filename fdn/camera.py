@@ -82,6 +82,7 @@ class CameraModel(ABC):
 
     def __init__(self) -> None:
         self._ray_cache: dict[tuple[str, torch.dtype], tuple[Tensor, Tensor]] = {}
+        self._size_cache: dict[tuple[int, int], "CameraModel"] = {}
 
     # -- the model ---------------------------------------------------------
     @abstractmethod
@@ -105,6 +106,18 @@ class CameraModel(ABC):
         """The same camera for the crop whose upper-left pixel is (x0, y0)."""
 
     # -- derived -----------------------------------------------------------
+    def at_size(self, width: int, height: int) -> "CameraModel":
+        """``resized(width, height)``, cached on this camera (with its pixel rays); self at its own size.
+
+        The training objective asks for every scale's camera at every step (fdn.objective.camera_at).
+        """
+        if (width, height) == (self.width, self.height):
+            return self
+        key = (int(width), int(height))
+        if key not in self._size_cache:
+            self._size_cache[key] = self.resized(width, height)
+        return self._size_cache[key]
+
     def unproject(self, uv: Tensor, distance: Tensor) -> Tensor:
         """Pixels uv [..., 2] and Euclidean distances [...] -> camera points [..., 3].
 

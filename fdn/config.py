@@ -57,6 +57,9 @@ __all__ = [
 
 PRESETS_DIR = Path(__file__).resolve().parent / "configs"
 
+#: loss.scale_resolution: where each scale's terms are computed (fdn.objective's module docstring).
+SCALE_RESOLUTIONS = ("own", "input")
+
 
 @dataclass
 class ModelConfig:
@@ -127,6 +130,10 @@ class LossConfig:
     backward_sequence: bool = True  # warps I_t -> I_{t-1}, I_{t+1} (ablation: false)
     csdcl: bool = True  # Eq. (12) over every pair of the snippet (ablation: false)
     num_scales: int = 4  # Eq. (13): scale n weighted 1/2^(n-1), averaged over the scales
+    # where scale n's terms are computed: "own" (its resolution, images area-averaged, camera
+    # resized: the coarse scales widen the photometric loss's basin, the paper's reason for
+    # 4 scales) | "input" (every map upsampled to the input size first, monodepth2)
+    scale_resolution: str = "own"
 
 
 @dataclass
@@ -225,6 +232,7 @@ RULES: dict[tuple[str, str], Field] = {
     ("loss", "gamma"): Float(0.0),
     ("loss", "percentile"): Float(0.0, 100.0, lo_open=True),
     ("loss", "num_scales"): Int(1, len(NUM_CH_DEC)),  # one distance head per decoder stage
+    ("loss", "scale_resolution"): Choice(*SCALE_RESOLUTIONS),
     ("optim", "lr"): Float(0.0, lo_open=True),
     ("optim", "lr_final"): Float(0.0, lo_open=True),
     ("optim", "final_fraction"): Float(0.0, 1.0, hi_open=True),

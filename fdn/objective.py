@@ -6,7 +6,7 @@ Inputs, for a batch of N-frame snippets with the target c = N // 2:
 - ``distances``: ``{scale s: {frame f: D [B, 1, H/2^s, W/2^s]}}`` (the network's
   output per frame and scale, or ground truth: ``{0: {f: D_gt}}``). A depth
   network's maps are depth z (``output="depth"``) and are converted to distance
-  after upsampling;
+  with the rays of the resolution they are warped at;
 - ``poses``: :data:`Poses`, ``{(a, b): T_a_b [B, 4, 4]}`` mapping camera b into
   camera a (CONVENTIONS.md), so the paper's T_{t->t'} is ``poses[(t', t)]``. Built
   from PoseNet (:func:`network_poses` + :func:`snippet_poses`) or from ground truth
@@ -16,9 +16,25 @@ Inputs, for a batch of N-frame snippets with the target c = N // 2:
 Nothing here knows about networks, the dataset or ground truth: the trainer and
 the oracle tests call the same code.
 
-Terms of one scale (each scale's maps are upsampled bilinearly to the input
-size first, monodepth2, so every photometric and consistency term is computed
-at full resolution):
+Where each scale's terms are computed (``ObjectiveOptions.scale_resolution``):
+
+- ``"own"`` (default; the paper's Sec. "Final Training Loss": 4 scales "to prevent the
+  training objective getting stuck in the local minima due to the gradient locality of
+  the bilinear sampler", as in Zhou et al. 2017 and Godard et al. 2017): scale s warps
+  and compares at its own resolution H/2^s x W/2^s, the images area-averaged to it and
+  the camera resized exactly (:func:`images_at`, :func:`camera_at`). A pixel of scale s
+  spans 2^s input pixels, so the coarse scales see motion errors 2^s times larger than
+  the bilinear sampler's one-pixel reach at full resolution (benchmarks/results/
+  resolution.json: between frames the nearest road, the bottom eighth of the rows, moves
+  7.5 px at 128x64 and 15 px at 256x128, and a constant 6 m start misses that by 5 and
+  10 px);
+- ``"input"`` (monodepth2): every scale's map is upsampled bilinearly to the input size
+  and every term is computed at full resolution. The gradient then reaches about one
+  input pixel at every scale, and the basin of the photometric loss shrinks as the
+  resolution grows: at 256x128 the nearest road stays far (README, "The resolution
+  failure").
+
+Terms of one scale:
 
 - ^nL_p^f (:func:`photometric_forward`): I_c from every source, Eq. 8-10;
 - ^nL_p^b (:func:`photometric_backward`): each source frame as target, I_c as
@@ -41,8 +57,9 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from fdn import losses
+from fdn.camera import CameraModel
 from fdn.camera_batch import Cameras, depth_to_distance, pixel_valid
-from fdn.config import LossConfig
+from fdn.config import SCALE_RESOLUTIONS, LossConfig
 from fdn.pose import invert_transform, pose_to_transform, scale_translation
 from fdn.warp import inverse_warp, warp_distance
 
@@ -54,10 +71,13 @@ __all__ = [
     "snippet_poses",
     "ground_truth_poses",
     "upsample_distances",
+    "images_at",
+    "camera_at",
     "photometric_forward",
     "photometric_backward",
     "distance_consistency",
     "smoothness",
+    "mask_at",
     "scale_terms",
     "objective",
 ]
@@ -79,12 +99,18 @@ class ObjectiveOptions:
     backward_sequence: bool = True
     csdcl: bool = True
     mean_over_scales: bool = True  # Eq. (13) "averaged over scale"
+    scale_resolution: str = "own"  # "own": scale s at H/2^s x W/2^s; "input": upsampled to H x W (monodepth2)
+
+    def __post_init__(self) -> None:
+        if self.scale_resolution not in SCALE_RESOLUTIONS:
+            raise ValueError(f"fdn.objective: scale_resolution must be one of {SCALE_RESOLUTIONS}, "
+                             f"got {self.scale_resolution!r}")
 
     @classmethod
     def from_config(cls, loss: LossConfig) -> "ObjectiveOptions":
         return cls(alpha=loss.alpha, beta=loss.beta, gamma=loss.gamma, percentile=loss.percentile,
                    automask=loss.automask, ego_mask=loss.ego_mask, backward_sequence=loss.backward_sequence,
-                   csdcl=loss.csdcl)  # fmt: skip
+                   csdcl=loss.csdcl, scale_resolution=loss.scale_resolution)  # fmt: skip
 
 
 @dataclass
@@ -241,46 +267,74 @@ def distance_consistency(
 
 
 def smoothness(
-    distances: Mapping[int, Tensor], images: Tensor, targets: Sequence[int], scale: int, valid_full: Tensor,
+    distances: Mapping[int, Tensor], images: Tensor, targets: Sequence[int], valid: Tensor,
     defined: Masks | None = None,
 ) -> Tensor:  # fmt: skip
-    """^nL_s, Eq. (11): edge-aware smoothness of each target's map at the scale's own resolution.
+    """^nL_s, Eq. (11): edge-aware smoothness of each target's map at its own resolution.
 
-    distances {frame: [B,1,H/2^s,W/2^s]} (the maps as predicted, not upsampled); images
-    [B,N,3,H,W] are area-averaged to the map's size; valid_full [B,1,H,W] the field of view;
-    ``defined[f]`` [B,1,H,W] (ground truth with holes) where frame f's distance is defined.
-    Averaged over the targets.
+    distances {frame: [B,1,h,w]} (the maps as predicted, not upsampled); images
+    [B,N,3,H,W] and valid [B,1,H,W] (the field of view) at the same or an integer multiple
+    of the maps' size: they are area-averaged to it (a coarse pixel is in the field of
+    view when most of its input pixels are). ``defined[f]`` (ground truth with holes)
+    where frame f's distance is defined. Averaged over the targets.
     """
-    factor = 2**scale
     sm = []
     for f in targets:
         d = distances[f]
-        img = images[:, f] if scale == 0 else F.avg_pool2d(images[:, f], factor)
-        if img.shape[-2:] != d.shape[-2:]:
-            img = F.interpolate(images[:, f], size=d.shape[-2:], mode="area")
-        vmask = valid_full if scale == 0 else (F.avg_pool2d(valid_full.float(), factor) > 0.5)
-        if vmask.shape[-2:] != d.shape[-2:]:
-            vmask = F.interpolate(valid_full.float(), size=d.shape[-2:], mode="nearest") > 0.5
+        size = tuple(d.shape[-2:])
+        img, vmask = images[:, f], valid
+        if tuple(img.shape[-2:]) != size:
+            img = F.interpolate(img, size=size, mode="area")
+            vmask = F.interpolate(valid.float(), size=size, mode="area") > 0.5
         if defined is not None and f in defined:
-            m = defined[f]
-            if m.shape[-2:] != d.shape[-2:]:
-                m = F.interpolate(m.float(), size=d.shape[-2:], mode="nearest") > 0.5
-            vmask = vmask & m
+            vmask = vmask & mask_at(defined[f], size)
         sm.append(losses.smoothness_loss(d, img, vmask))
     return torch.stack(sm).mean()
 
 
+def images_at(images: Tensor, size: tuple[int, int]) -> Tensor:
+    """[B,N,C,H,W] -> [B,N,C,h,w]: area-averaged (exact for the integer factors of the scales).
+
+    Under the pixel convention (centres on integers, CONVENTIONS.md) a 2^s x 2^s box mean
+    is the image of the camera resized by 2^-s (:func:`camera_at`).
+    """
+    b, n, c, h, w = images.shape
+    if (h, w) == tuple(size):
+        return images
+    return F.interpolate(images.reshape(b * n, c, h, w), size=size, mode="area").reshape(b, n, c, *size)
+
+
+def camera_at(camera: Cameras, size: tuple[int, int]) -> Cameras:
+    """The camera (or each of B cameras) for the image resized to ``size`` = (h, w), cached."""
+    if isinstance(camera, CameraModel):
+        return camera.at_size(size[1], size[0])
+    return [cam.at_size(size[1], size[0]) for cam in camera]
+
+
+def mask_at(mask: Tensor, size: tuple[int, int]) -> Tensor:
+    """[B,1,H,W] bool -> [B,1,h,w]: a coarse pixel is kept only when all its input pixels are."""
+    if tuple(mask.shape[-2:]) == tuple(size):
+        return mask
+    return F.interpolate(mask.float(), size=size, mode="area") > 1.0 - 1e-6
+
+
 def scale_terms(
-    images: Tensor, distances: Mapping[int, Tensor], poses: Poses, camera: Cameras, scale: int,
+    images: Tensor, distances: Mapping[int, Tensor], poses: Poses, camera: Cameras,
     options: ObjectiveOptions, output: str = "distance", keep: Masks | None = None,
-    defined: Masks | None = None, valid_full: Tensor | None = None,
+    defined: Masks | None = None, valid: Tensor | None = None,
 ) -> tuple[dict[str, Tensor], dict[str, Any]]:  # fmt: skip
-    """The terms of L_n for one scale (see the module docstring). Returns (terms, forward info)."""
+    """The terms of L_n for one scale (see the module docstring). Returns (terms, forward info).
+
+    images [B,N,3,H,W] and ``camera`` at the resolution where the terms are computed;
+    distances {frame: [B,1,h,w]} at that resolution or coarser (upsampled bilinearly to
+    it for the photometric and consistency terms; the smoothness uses them as they are);
+    ``keep``, ``defined`` and ``valid`` (the field of view) at the images' resolution.
+    """
     b, n, _, h, w = images.shape
     c = n // 2
     sources = [s for s in range(n) if s != c]
-    if valid_full is None:
-        valid_full = pixel_valid(camera, b, images.device)
+    if valid is None:
+        valid = pixel_valid(camera, b, images.device)
     full = upsample_distances(distances, (h, w), camera, output)
     terms: dict[str, Tensor] = {}
     loss_f, info, warped = photometric_forward(images, full[c], poses, camera, c, sources, options, keep)
@@ -292,7 +346,7 @@ def scale_terms(
         terms["distance_consistency"] = distance_consistency(full, poses, camera, range(n), keep, defined)
     if options.beta > 0:
         targets = [c] + (sources if options.backward_sequence else [])
-        terms["smoothness"] = smoothness(distances, images, targets, scale, valid_full, defined)
+        terms["smoothness"] = smoothness(distances, images, targets, valid, defined)
     return terms, info
 
 
@@ -305,18 +359,30 @@ def objective(
 
     images [B,N,3,H,W]; distances {scale: {frame: [B,1,H/2^s,W/2^s]}} with the centre frame
     at every scale, and every frame when the backward sequence or CSDCL is on; poses
-    {(a, b): T_a_b [B,4,4]}. Two optional masks {frame: [B,1,H,W] bool}, never used in
-    training (the networks' maps are defined everywhere and nothing is known to move):
-    ``keep`` removes target pixels from the photometric and consistency terms (e.g. moving
-    objects), ``defined`` says where a frame's distance is defined (ground truth: > 0) for
-    CSDCL's source samples and the smoothness term.
+    {(a, b): T_a_b [B,4,4]}; ``camera`` at the input size. Scale s is computed at its own
+    resolution or at the input's (``options.scale_resolution``, module docstring). Two
+    optional masks {frame: [B,1,H,W] bool}, never used in training (the networks' maps are
+    defined everywhere and nothing is known to move): ``keep`` removes target pixels from
+    the photometric and consistency terms (e.g. moving objects), ``defined`` says where a
+    frame's distance is defined (ground truth: > 0) for CSDCL's source samples and the
+    smoothness term. At a coarser resolution a pixel is kept or defined when all of its
+    input pixels are. ``info`` of the result is the finest scale's.
     """
     b = images.shape[0]
-    valid_full = pixel_valid(camera, b, images.device)
+    valid_input = pixel_valid(camera, b, images.device)
     per_scale: dict[int, dict[str, Tensor]] = {}
     info0: dict[str, Tensor] = {}
     for s in sorted(distances):
-        terms, info = scale_terms(images, distances[s], poses, camera, s, options, output, keep, defined, valid_full)
+        maps = distances[s]
+        size = tuple(next(iter(maps.values())).shape[-2:])
+        if options.scale_resolution == "own" and size != tuple(images.shape[-2:]):
+            cam_s = camera_at(camera, size)
+            keep_s = None if keep is None else {f: mask_at(m, size) for f, m in keep.items()}
+            defined_s = None if defined is None else {f: mask_at(m, size) for f, m in defined.items()}
+            terms, info = scale_terms(images_at(images, size), maps, poses, cam_s, options, output, keep_s,
+                                      defined_s, pixel_valid(cam_s, b, images.device))  # fmt: skip
+        else:
+            terms, info = scale_terms(images, maps, poses, camera, options, output, keep, defined, valid_input)
         per_scale[s] = terms
         if not info0:
             info0 = info

@@ -5,12 +5,13 @@ the target c = N // 2 (for N = 3: t-1, t, t+1 = 0, 1, 2):
 
 1. DistanceNet on the colour-jittered frames: D_f at 4 scales for every frame
    that is a target somewhere (c; and all frames with the backward sequence or
-   CSDCL). Each scale's map is upsampled bilinearly to the input resolution
-   before warping (monodepth2), so every photometric and consistency term is
-   computed at full resolution; the smoothness term uses each scale's own map
-   against the image area-averaged to that scale. A depth network
-   (``model.output = depth``, pinhole/KITTI) has its upsampled depth z
-   converted to distance z / cos(theta) before warping and CSDCL.
+   CSDCL). Scale s is warped and compared at its own resolution H/2^s x W/2^s
+   (images area-averaged, camera resized exactly; ``loss.scale_resolution =
+   "own"``), so the coarse scales reach motion errors of 2^s input pixels, or,
+   with ``"input"`` (monodepth2), every map is upsampled to the input size first
+   (fdn.objective's docstring says why "own" is the default). A depth network
+   (``model.output = depth``, pinhole/KITTI) has its depth z converted to
+   distance z / cos(theta) before warping and CSDCL.
 2. PoseNet on each (centre, source) pair -> T_{s}_{c} (the paper's T_{t->t'}) for
    every source s != c. ``model.pose_order = "temporal"`` (default, monodepth2)
    feeds each pair in temporal order (earlier, later) and inverts the past pair's

@@ -393,7 +393,8 @@ def test_evaluation_compares_depth_with_median_scaling_and_eigen_crop(drive, tmp
 
 
 def test_trainer_warps_a_depth_network_with_distance(drive, tmp_path, monkeypatch):
-    """A depth network predicting z = 5 m everywhere: fdn.train hands the warp 5 |(x, y, 1)|."""
+    """A depth network predicting z = 5 m everywhere: fdn.train hands the warp 5 |(x, y, 1)|, at every
+    scale with the rays of that scale's resolution (loss.scale_resolution = "own")."""
     import fdn.objective as objective
     import fdn.train as train
     from fdn.data import collate_snippets
@@ -416,10 +417,13 @@ def test_trainer_warps_a_depth_network_with_distance(drive, tmp_path, monkeypatc
 
     monkeypatch.setattr(objective, "inverse_warp", spy)
     trainer.compute_losses(collate_snippets([trainer.dataset[0]]))
-    sx, sy = 128 / W, 64 / H
-    fx, fy, cx, cy = sx * FX, sy * FY, sx * (CX + 0.5) - 0.5, sy * (CY + 0.5) - 0.5
-    u, v = np.meshgrid(np.arange(128.0), np.arange(64.0))
-    expected = 5.0 * np.sqrt(((u - cx) / fx) ** 2 + ((v - cy) / fy) ** 2 + 1.0)
-    assert seen
+    sizes = set()
     for d in seen:
+        h, w = d.shape[-2:]
+        sizes.add((w, h))
+        sx, sy = w / W, h / H  # the closed-form resize of K (CONVENTIONS.md)
+        fx, fy, cx, cy = sx * FX, sy * FY, sx * (CX + 0.5) - 0.5, sy * (CY + 0.5) - 0.5
+        u, v = np.meshgrid(np.arange(float(w)), np.arange(float(h)))
+        expected = 5.0 * np.sqrt(((u - cx) / fx) ** 2 + ((v - cy) / fy) ** 2 + 1.0)
         np.testing.assert_allclose(d[0, 0].numpy(), expected, rtol=1e-5)
+    assert sizes == {(128 >> s, 64 >> s) for s in range(4)}

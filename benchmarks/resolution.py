@@ -1,0 +1,247 @@
+"""Why the method depends on the input resolution: the measurements behind loss.scale_resolution.
+
+On the Abs Rel benchmark's training snippets (benchmarks/absrel.py, data "full"), with
+their ground-truth distance and poses, at each network size (default 128x64, 256x128,
+512x256), no training involved:
+
+* ``flow``: the ground-truth optical flow between the target and its sources, in pixels
+  of the network input, per distance band and per band of image rows, and how far the
+  flow of a constant start (model.init_distance) lands from it. The photometric loss's
+  gradient reaches about a pixel around the current match (bilinear sampler, 3x3 SSIM).
+* ``landscape``: the forward photometric term (ego mask, automask, percentile clipping
+  as in training) inside one band of rows when the distance there is the truth times k
+  (the truth elsewhere), at the input resolution and, for the coarsest scale, at its own
+  resolution (images area-averaged, camera resized) and upsampled to the input
+  (monodepth2). A narrow valley with a flat floor outside it means: no gradient back to
+  the truth from there.
+* ``gradients``: a freshly initialised DistanceNet (the preset's init) and PoseNet on a
+  batch: each (scale, term)'s share of the distance network's gradient norm, and the
+  fraction of pixels whose distance gradient points toward the ground truth, per
+  distance band, for both settings of loss.scale_resolution.
+
+    python -m benchmarks.resolution [--sizes 128x64,256x128,512x256] [--snippets 12]
+
+Writes benchmarks/results/resolution.json (a clean commit; see benchmarks/common.py).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from benchmarks.common import RESULTS, commit, machine, write_json
+
+__all__ = ["flow_bands", "landscape", "gradient_shares", "main"]
+
+DISTANCE_BANDS = ((0.0, 5.0), (5.0, 20.0), (20.0, 40.0))
+#: Row bands as fractions of the height, bottom first: the nearest road is the bottom eighth.
+ROW_BANDS = ((0.875, 1.0), (0.75, 0.875), (0.5, 0.75), (0.0, 0.5))
+SCALES_K = (0.5, 0.7, 0.85, 1.0, 1.2, 1.5, 2.0, 3.0)
+
+
+def _band_name(lo: float, hi: float) -> str:
+    return f"{lo:g}-{hi:g}"
+
+
+def _snippets(dataset: str, width: int, height: int, count: int, overrides: Sequence[str] = ()) -> tuple[Any, dict]:
+    """(config, a collated batch of ``count`` evenly spaced training snippets with ground truth)."""
+    from fdn.config import load_config
+    from fdn.data import SnippetDataset, collate_snippets
+    from fdn.validation import evenly_spaced
+
+    cfg = load_config("cpu", [f"data.dataset={dataset}", f"data.width={width}", f"data.height={height}", *overrides])
+    ds = SnippetDataset.from_config(cfg, split="train", augment=False, load_distance=True, load_pose=True)
+    return cfg, collate_snippets([ds[i] for i in evenly_spaced(len(ds), count)])
+
+
+def _true_poses(batch: dict) -> dict:
+    """Ground-truth relative poses of every pair, translations scaled to the vehicle's dx (as gt_pose trains)."""
+    from fdn import objective
+    from fdn.pose import scale_translation
+
+    n = batch["images"].shape[1]
+    c = n // 2
+    gt = objective.ground_truth_poses(batch["T_world_camera"])
+    T_sc = {}
+    for s in range(n):
+        if s != c:
+            T = gt[(s, c)].clone()
+            T[:, :3, 3] = scale_translation(T[:, :3, 3], batch["dx"][:, c, s])
+            T_sc[s] = T
+    return objective.snippet_poses(T_sc, c)
+
+
+def flow_bands(batch: dict, init_distance: float) -> dict[str, Any]:
+    """Median ground-truth flow (px) target -> each source, and |flow(init) - flow(gt)|, per band."""
+    from fdn.warp import backproject, project_points, transform_map
+
+    images, camera = batch["images"], batch["camera"]
+    b, n, _, h, w = images.shape
+    c = n // 2
+    gt = batch["distance"][:, c]  # [B,1,H,W]
+    fov = camera.pixel_rays("cpu")[1][None, None].expand(b, 1, h, w)
+    grid = torch.stack(torch.meshgrid(torch.arange(w, dtype=torch.float32), torch.arange(h, dtype=torch.float32),
+                                      indexing="xy"), -1)  # fmt: skip
+    rows = torch.arange(h, dtype=torch.float32).view(1, 1, h, 1).expand(b, 1, h, w)
+    flows, errors, masks = [], [], []
+    for s in range(n):
+        if s == c:
+            continue
+        T = batch["T_gt"][:, s, c]
+
+        def flow(distance: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            uv, valid = project_points(transform_map(T, backproject(distance, camera)), camera)
+            return (uv - grid).norm(dim=-1)[:, None], valid
+
+        f_gt, valid = flow(gt.clamp_min(0.1))
+        f_init, _ = flow(torch.full_like(gt, init_distance))
+        flows.append(f_gt), errors.append((f_init - f_gt).abs()), masks.append(valid & fov & (gt > 0))
+    flow_all, err_all, mask_all = torch.cat(flows), torch.cat(errors), torch.cat(masks)
+    gt_all, rows_all = gt.repeat(n - 1, 1, 1, 1), rows.repeat(n - 1, 1, 1, 1)
+
+    def summary(m: torch.Tensor) -> dict[str, float] | None:
+        if not bool(m.any()):
+            return None
+        return {"flow_px_median": float(flow_all[m].median()), "flow_px_p90": float(torch.quantile(flow_all[m], 0.9)),
+                "init_error_px_median": float(err_all[m].median()), "pixels": int(m.sum())}  # fmt: skip
+
+    out: dict[str, Any] = {"distance_bands": {}, "row_bands": {}}
+    for lo, hi in DISTANCE_BANDS:
+        out["distance_bands"][_band_name(lo, hi)] = summary(mask_all & (gt_all >= lo) & (gt_all < hi))
+    for lo, hi in ROW_BANDS:
+        out["row_bands"][_band_name(lo, hi)] = summary(mask_all & (rows_all >= lo * h) & (rows_all < hi * h))
+    return out
+
+
+def landscape(batch: dict, cfg: Any, coarsest: int = 3) -> dict[str, Any]:
+    """Forward photometric term per row band with the distance there = truth x k (see the module docstring).
+
+    Returns {row band: {"input": [...], "coarse_own": [...], "coarse_upsampled": [...]}}, one value per
+    k of SCALES_K: the term's per-pixel error (counted pixels; 0 elsewhere) averaged over the band's
+    field of view, at the input resolution, and for scale ``coarsest`` at its own resolution and
+    upsampled to the input.
+    """
+    from fdn import losses, objective
+    from fdn.warp import inverse_warp
+
+    images, camera = batch["images"], batch["camera"]
+    b, n, _, h, w = images.shape
+    c = n // 2
+    sources = [s for s in range(n) if s != c]
+    poses = _true_poses(batch)
+    truth = batch["distance"][:, c]
+    truth = torch.where(truth > 0, truth, torch.full_like(truth, cfg.model.max_distance))  # sky: far
+    size = (h // 2**coarsest, w // 2**coarsest)
+    coarse_images, coarse_camera = objective.images_at(images, size), objective.camera_at(camera, size)
+
+    def term(imgs: torch.Tensor, cam: Any, distance: torch.Tensor, band: torch.Tensor) -> float:
+        warped, valids = zip(*(inverse_warp(imgs[:, s], distance, poses[(s, c)], cam) for s in sources))
+        _, info = losses.reprojection_loss(imgs[:, c], list(warped), list(valids),
+                                           sources=[imgs[:, s] for s in sources], alpha=cfg.loss.alpha,
+                                           clip_percentile=cfg.loss.percentile)  # fmt: skip
+        fov = (cam.pixel_rays("cpu")[1][None, None].float() * band).expand_as(info["error"])
+        counted = torch.where(info["mask"] > 0, info["error"], torch.zeros_like(info["error"]))
+        return float((counted * fov).sum() / fov.sum().clamp_min(1.0))
+
+    out: dict[str, Any] = {"k": list(SCALES_K), "coarse_scale": coarsest, "row_bands": {}}
+    for lo, hi in ROW_BANDS:
+        band = torch.zeros(1, 1, h, w)
+        band[..., int(lo * h) : int(hi * h), :] = 1.0
+        coarse_band = F.interpolate(band, size=size, mode="area")
+        values: dict[str, list[float]] = {"input": [], "coarse_own": [], "coarse_upsampled": []}
+        for k in SCALES_K:
+            distance = truth * (1.0 + (k - 1.0) * band)
+            coarse = F.interpolate(distance, size=size, mode="area")
+            values["input"].append(term(images, camera, distance, band))
+            values["coarse_own"].append(term(coarse_images, coarse_camera, coarse, coarse_band))
+            upsampled = F.interpolate(coarse, size=(h, w), mode="bilinear", align_corners=False)
+            values["coarse_upsampled"].append(term(images, camera, upsampled, band))
+        out["row_bands"][_band_name(lo, hi)] = values
+    return out
+
+
+def gradient_shares(batch: dict, cfg: Any, scale_resolution: str, seed: int = 0) -> dict[str, Any]:
+    """Each (scale, term)'s share of DistanceNet's gradient norm at initialisation, and how often the
+    distance gradient points toward the truth (per distance band), PoseNet's poses."""
+    from fdn import objective
+    from fdn.checkpoint import build_networks
+    from fdn.nn.networks import pose_pairs, travel_direction
+    from fdn.pose import invert_transform
+
+    torch.manual_seed(seed)
+    distance_net, pose_net = build_networks(cfg)
+    if cfg.model.pose_init == "travel":
+        pose_net.set_initial_translation(-travel_direction(batch["camera"].T_vehicle_camera))
+    images, camera, dx = batch["images"], batch["camera"], batch["dx"]
+    b, n, _, h, w = images.shape
+    c = n // 2
+    sources = [s for s in range(n) if s != c]
+    out = distance_net(images.reshape(b * n, 3, h, w))
+    maps = {s: {f: d.reshape(b, n, 1, *d.shape[-2:])[:, f] for f in range(n)} for s, d in out.items()}
+    euler, trans = pose_net(*pose_pairs(images, c, sources, "temporal"))
+    T_sc = objective.network_poses(euler.reshape(b, len(sources), 3), trans.reshape(b, len(sources), 3), dx, c, sources)
+    T_sc = {s: (invert_transform(T) if s < c else T) for s, T in T_sc.items()}  # temporal order: past pairs inverted
+    options = dataclasses.replace(objective.ObjectiveOptions.from_config(cfg.loss), scale_resolution=scale_resolution)
+    result = objective.objective(images, maps, objective.snippet_poses(T_sc, c), camera, options)
+    weights = {"photometric_forward": 1.0, "photometric_backward": 1.0,
+               "distance_consistency": cfg.loss.gamma, "smoothness": cfg.loss.beta}  # fmt: skip
+    params = list(distance_net.parameters())
+    truth = batch["distance"][:, c]
+    rows: dict[str, Any] = {}
+    for s, terms in result.terms.items():
+        for name, value in terms.items():
+            weighted = weights[name] * value / 2**s / len(result.terms)
+            grads = torch.autograd.grad(weighted, params + [out[s]], retain_graph=True, allow_unused=True)
+            norm = math.sqrt(sum(float(g.square().sum()) for g in grads[:-1] if g is not None))
+            g_map = grads[-1].reshape(b, n, 1, *out[s].shape[-2:])[:, c]
+            d_map = out[s].detach().reshape(b, n, 1, *out[s].shape[-2:])[:, c]
+            t_map = F.interpolate(truth, size=d_map.shape[-2:], mode="nearest")
+            moves = (t_map > 0) & (g_map != 0)  # pixels this term pushes (the centre frame's map)
+            toward = torch.sign(-g_map) == torch.sign(t_map - d_map)
+            bands = {}
+            for lo, hi in DISTANCE_BANDS:
+                m = moves & (t_map >= lo) & (t_map < hi)
+                bands[_band_name(lo, hi)] = float(toward[m].float().mean()) if bool(m.any()) else None
+            rows[f"scale{s}/{name}"] = {"value": float(value), "grad_norm": norm, "toward_truth": bands}
+    total = sum(r["grad_norm"] for r in rows.values()) or 1.0
+    for r in rows.values():
+        r["grad_share"] = r["grad_norm"] / total
+    return rows
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.resolution", description=__doc__.splitlines()[0])
+    parser.add_argument("--sizes", default="128x64,256x128,512x256", help="network sizes WxH, comma-separated")
+    parser.add_argument("--snippets", type=int, default=12, help="training snippets per measurement")
+    parser.add_argument("--gradient-snippets", type=int, default=4, help="snippets of the gradient measurement")
+    args = parser.parse_args(argv)
+    from benchmarks.absrel import render
+
+    torch.set_num_threads(max(1, torch.get_num_threads()))
+    dataset = render("full")
+    record: dict[str, Any] = {"commit": commit(), "machine": machine(), "data": "absrel full (train split)",
+                              "snippets": args.snippets, "sizes": {}}  # fmt: skip
+    for size in args.sizes.split(","):
+        width, height = (int(v) for v in size.lower().split("x"))
+        cfg, batch = _snippets(str(dataset), width, height, args.snippets)
+        entry: dict[str, Any] = {"flow": flow_bands(batch, cfg.model.init_distance or 50.0)}
+        entry["landscape"] = landscape(batch, cfg)
+        if width * height <= 256 * 128:  # the gradient pass keeps every scale's graph: memory
+            _, small = _snippets(str(dataset), width, height, args.gradient_snippets)
+            entry["gradients"] = {mode: gradient_shares(small, cfg, mode) for mode in ("input", "own")}
+        record["sizes"][size] = entry
+        flow = entry["flow"]["row_bands"][_band_name(*ROW_BANDS[0])]
+        print(f"{size}: bottom rows' flow {flow['flow_px_median']:.1f} px (p90 {flow['flow_px_p90']:.1f}), "
+              f"a constant start misses it by {flow['init_error_px_median']:.1f} px", flush=True)
+        write_json(RESULTS / "resolution.json", record)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
