@@ -256,9 +256,10 @@ def run_set(kind: str, runs_spec: dict[str, list[str]], args: argparse.Namespace
     rows["Paper (WoodScape, 25 epochs of 39k frames)"] = PAPER_TABLE_40
     text = comparison_markdown(rows, reference=BASELINE_NAMES["prior"], extra=extra)
     record["table_40"] = text
-    write_json(RESULTS / f"{kind}{suffix}.json", record)
+    written = write_json(RESULTS / f"{kind}{suffix}.json", record)
     lines = {BASELINE_NAMES[k]: val_base[k]["metrics"]["40"]["abs_rel"] for k in BASELINE_NAMES}
-    draw_ladder(runs, lines, RESULTS / f"{kind}{suffix}.png", f"{kind}: Abs Rel at 40 m on the val subset")
+    # the picture beside the record actually written (a dirty tree's goes beside its .dirty.json)
+    draw_ladder(runs, lines, written.with_suffix(".png"), f"{kind}: Abs Rel at 40 m on the val subset")
     print(text)
     return record
 
