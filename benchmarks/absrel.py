@@ -96,6 +96,12 @@ city = [101]
 """,
 }
 
+# The same scenes at twice the size: the cpu/paper crop (1024x512 of 1280x966, scaled) is then
+# 512x256 native pixels, the paper's network input, instead of an enlarged 256x128 crop.
+DATASETS["paper_size"] = (DATASETS["full"].replace('name = "absrel"', 'name = "absrel_paper_size"')
+                          .replace('size = "320x240"', 'size = "640x480"')
+                          .replace("# benchmarks/absrel.py: fixed", "# benchmarks/absrel.py --data paper_size: at 640x480, fixed"))  # fmt: skip
+
 ABLATIONS = {
     "no_backward_sequence": ["loss.backward_sequence=false"],
     "no_super_resolution": ["model.upsample=nearest"],
@@ -412,6 +418,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--budget", type=float, default=1200.0, help="training seconds (default 20 min)")
     parser.add_argument("--preset", default="cpu", help="training preset (default: cpu)")
     parser.add_argument("--tiny", action="store_true", help="tiny render and network size: a quick pipeline check")
+    parser.add_argument("--data", choices=("full", "paper_size"), default="full",
+                        help="the benchmark's scenes at 320x240 (full, default) or 640x480 (paper_size: "
+                             "the crop is 512x256 native pixels)")
     parser.add_argument("--ablation", action="store_true", help="also train once per ablation flag")
     parser.add_argument("--ablation-only", action="store_true", help="run the ablation without the main benchmark")
     parser.add_argument("--ablation-budget", type=float, default=None, help="seconds per ablation run (default budget/3)")
@@ -443,8 +452,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="ladder / pose ablation: train only these runs (e.g. gt_distance)")
     parser.add_argument("--tag", default="", help="suffix of the ladder / pose ablation record names (e.g. _600steps)")
     args = parser.parse_args(argv)
-    kind = "tiny" if args.tiny else "full"
-    suffix = ("_tiny" if args.tiny else "") + args.tag
+    kind = "tiny" if args.tiny else args.data
+    suffix = ("_tiny" if args.tiny else "_paper_size" if kind == "paper_size" else "") + args.tag
     if args.summarise:  # merges records: nothing is rendered or trained
         return summarise_command(args.summarise, suffix)
     dataset = render(kind)
