@@ -20,8 +20,13 @@ their ground-truth distance and poses, at each network size (default 128x64, 256
   distance band, for both settings of loss.scale_resolution.
 
     python -m benchmarks.resolution [--sizes 128x64,256x128,512x256] [--snippets 12]
+    python -m benchmarks.resolution --breakdown RUN [RUN ...]   # trained runs of benchmarks/work/runs
 
 Writes benchmarks/results/resolution.json (a clean commit; see benchmarks/common.py).
+``--breakdown`` scores trained runs (benchmarks.absrel's run folders, each with its
+config.toml) on the test split at 40 m per ground-truth distance band and per eighth of
+the image rows, beside the per-pixel prior at the same size, into
+resolution_breakdown.json: where a model's error lies.
 """
 
 from __future__ import annotations
@@ -29,6 +34,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+import tomllib
 from typing import Any, Sequence
 
 import numpy as np
@@ -208,11 +214,39 @@ def gradient_shares(batch: dict, cfg: Any, scale_resolution: str, seed: int = 0)
             for lo, hi in DISTANCE_BANDS:
                 m = moves & (t_map >= lo) & (t_map < hi)
                 bands[_band_name(lo, hi)] = float(toward[m].float().mean()) if bool(m.any()) else None
-            rows[f"scale{s}/{name}"] = {"value": float(value), "grad_norm": norm, "toward_truth": bands}
+            rows[f"scale{s}/{name}"] = {"value": float(value.detach()), "grad_norm": norm, "toward_truth": bands}
     total = sum(r["grad_norm"] for r in rows.values()) or 1.0
     for r in rows.values():
         r["grad_share"] = r["grad_norm"] / total
     return rows
+
+
+def breakdown(runs: Sequence[str], row_bands: int = 8) -> dict[str, Any]:
+    """{run: {"network_size", "steps", "model": breakdown, "prior": breakdown}} on the test split (40 m)."""
+    from benchmarks.absrel import WORK, render
+    from fdn.baselines import fit_baselines
+    from fdn.checkpoint import load_checkpoint, load_distance_net
+    from fdn.config import load_config
+    from fdn.validation import HeldOutFrames
+
+    dataset = render("full")
+    out: dict[str, Any] = {}
+    for name in runs:
+        folder = WORK / "runs" / name
+        checkpoint = folder / "checkpoints" / "last.pt"
+        cfg = load_config(str(folder / "config.toml"), [f"data.dataset={dataset}"])
+        frames = HeldOutFrames(cfg, dataset, split="test")
+        net, _, _ = load_distance_net(checkpoint)
+        raw = tomllib.loads((folder / "config.toml").read_text()).get("loss", {})
+        # a run from before loss.scale_resolution existed upsampled every scale to the input
+        out[name] = {"network_size": [cfg.data.width, cfg.data.height],
+                     "scale_resolution": raw.get("scale_resolution", "input (before the option)"), "steps": int(load_checkpoint(checkpoint)["step"]),
+                     "model": frames.breakdown(net, row_bands=row_bands),
+                     "prior": frames.breakdown(fit_baselines(cfg, dataset).net("prior"), row_bands=row_bands)}  # fmt: skip
+        rows = out[name]["model"]["by_rows"]
+        print(f"{name}: Abs Rel per eighth of the rows, top to bottom: "
+              + " ".join(f"{r['abs_rel']:.3f}" for r in rows), flush=True)  # fmt: skip
+    return out
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -220,8 +254,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--sizes", default="128x64,256x128,512x256", help="network sizes WxH, comma-separated")
     parser.add_argument("--snippets", type=int, default=12, help="training snippets per measurement")
     parser.add_argument("--gradient-snippets", type=int, default=4, help="snippets of the gradient measurement")
+    parser.add_argument("--breakdown", nargs="+", metavar="RUN", default=[],
+                        help="score these trained runs (benchmarks/work/runs/RUN) per distance band and row band")
     args = parser.parse_args(argv)
     from benchmarks.absrel import render
+
+    if args.breakdown:
+        record = {"commit": commit(), "machine": machine(), "split": "test", "cap": 40.0,
+                  "runs": breakdown(args.breakdown)}  # fmt: skip
+        write_json(RESULTS / "resolution_breakdown.json", record)
+        return 0
 
     torch.set_num_threads(max(1, torch.get_num_threads()))
     dataset = render("full")

@@ -160,7 +160,7 @@ def _descend(road, start: float, mode: str, steps: int = 60) -> float:
         optimiser.zero_grad()
         loss.backward()
         optimiser.step()
-    return float(log_k.exp())
+    return float(log_k.detach().exp())
 
 
 @pytest.mark.parametrize("start", [0.6, 1.6, 2.0])

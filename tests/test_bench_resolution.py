@@ -1,0 +1,66 @@
+"""benchmarks/resolution.py on a tiny rendered sequence: the measurements it records hold
+the properties they are read for (benchmarks/results/resolution.json is made from the
+benchmark's full set; here a small albedo render stands in)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+TINY_SET = """name = "resolution_test"
+frames = 4
+size = "160x120"
+fps = 15
+shading = "albedo"
+
+[splits.train]
+city = [1]
+"""
+
+
+@pytest.fixture(scope="module")
+def tiny_set(tmp_path_factory):
+    from synth.dataset import render_dataset
+
+    root = tmp_path_factory.mktemp("resolution")
+    (root / "set.toml").write_text(TINY_SET)
+    render_dataset(root / "set.toml", root / "data", progress=False)
+    return str(root / "data")
+
+
+@pytest.mark.slow
+def test_flow_doubles_with_the_resolution_and_the_records_are_complete(tiny_set):
+    from benchmarks import resolution
+
+    flows = {}
+    for width, height in ((64, 32), (128, 64)):
+        cfg, batch = resolution._snippets(tiny_set, width, height, 2)
+        flows[width] = resolution.flow_bands(batch, cfg.model.init_distance)
+        scan = resolution.landscape(batch, cfg)
+        for band, values in scan["row_bands"].items():
+            for name in ("input", "coarse_own", "coarse_upsampled"):
+                assert len(values[name]) == len(resolution.SCALES_K)
+                assert all(math.isfinite(v) and v >= 0 for v in values[name]), (band, name)
+    # the same motion in pixels of twice the resolution: twice the flow (the crop is the same)
+    for band in flows[64]["row_bands"]:
+        low, high = flows[64]["row_bands"][band], flows[128]["row_bands"][band]
+        if low and high and low["flow_px_median"] > 1.0:
+            assert high["flow_px_median"] == pytest.approx(2 * low["flow_px_median"], rel=0.15), band
+    bottom = flows[128]["row_bands"]["0.875-1"]
+    assert bottom["flow_px_median"] > flows[128]["row_bands"]["0-0.5"]["flow_px_median"]  # the near road moves most
+
+
+@pytest.mark.slow
+def test_gradient_shares_add_up_and_say_where_they_point(tiny_set):
+    from benchmarks import resolution
+
+    cfg, batch = resolution._snippets(tiny_set, 64, 32, 2)
+    for mode in ("input", "own"):
+        rows = resolution.gradient_shares(batch, cfg, mode)
+        assert {key.split("/")[0] for key in rows} == {f"scale{s}" for s in range(cfg.loss.num_scales)}
+        assert sum(r["grad_share"] for r in rows.values()) == pytest.approx(1.0)
+        for key, r in rows.items():
+            assert r["grad_norm"] >= 0 and math.isfinite(r["value"]), key
+            for band, fraction in r["toward_truth"].items():
+                assert fraction is None or 0.0 <= fraction <= 1.0, (key, band)
