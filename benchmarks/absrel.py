@@ -120,12 +120,23 @@ def render(kind: str) -> Path:
 
 
 def render_config_text(text: str, config: Path, out: Path) -> Path:
-    """Write the dataset config ``text`` to ``config`` (when it differs) and render (or resume) it into ``out``."""
-    from synth.dataset import render_dataset
+    """Write the dataset config ``text`` to ``config`` (when it differs) and render (or resume) it into ``out``.
+
+    A set that is already complete for this config (its manifest holds the same config and
+    every frame verifies) is not touched: benchmarks started side by side on one set read it
+    without taking the folders' render locks.
+    """
+    from synth.dataset import load_config as load_dataset_config
+    from synth.dataset import render_dataset, verify_dataset
 
     config.parent.mkdir(parents=True, exist_ok=True)
     if not config.exists() or config.read_text() != text:
         atomic_write_text(config, text)
+    manifest = out / "manifest.json"
+    if manifest.is_file():
+        wanted = json.loads(json.dumps(load_dataset_config(config)))
+        if json.loads(manifest.read_text()).get("config") == wanted and verify_dataset(out, config).complete:
+            return out
     render_dataset(config, out, progress=sys.stderr.isatty())
     return out
 

@@ -37,3 +37,28 @@ def test_summarise_seeds_groups_configurations_across_records():
     base = {"prior": {"metrics": {"40": {"abs_rel": 0.31, "a1": 0.79, "rmse": 5.6}}, "scale": {"40": 1.0}}}
     table = absrel.summary_markdown(summary, base)
     assert "| full | 2 | 0.220 ± 0.028 |" in table and "| per-pixel prior (image-blind) | | 0.310 |" in table
+
+
+@pytest.mark.slow
+def test_a_complete_set_is_read_beside_a_render_lock_and_a_changed_config_renders(tmp_path):
+    """Two benchmarks started together on one finished set must both start: the second used to
+    fail on the folders' render lock. A config that changed is still rendered (or refused)."""
+    import fcntl
+    import os
+
+    text = absrel.DATASETS["tiny"].replace("frames = 8", "frames = 2")
+    config, out = tmp_path / "set.toml", tmp_path / "data"
+    assert absrel.render_config_text(text, config, out) == out
+    folder = next(p for p in (out / "train").iterdir() if p.is_dir())
+    fd = os.open(folder, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # another process rendering into it
+        before = {p: p.stat().st_mtime_ns for p in folder.rglob("*") if p.is_file()}
+        assert absrel.render_config_text(text, config, out) == out  # complete: read, not rendered
+        assert {p: p.stat().st_mtime_ns for p in folder.rglob("*") if p.is_file()} == before
+        from synth.sequence import SequenceError
+
+        with pytest.raises(SequenceError, match="being rendered by another process"):  # changed: it renders
+            absrel.render_config_text(text.replace("frames = 2", "frames = 3"), config, out)
+    finally:
+        os.close(fd)
