@@ -221,8 +221,54 @@ def gradient_shares(batch: dict, cfg: Any, scale_resolution: str, seed: int = 0)
     return rows
 
 
-def breakdown(runs: Sequence[str], row_bands: int = 8) -> dict[str, Any]:
-    """{run: {"network_size", "steps", "model": breakdown, "prior": breakdown}} on the test split (40 m)."""
+def truth_or_prediction(net: torch.nn.Module, batch: dict, cfg: Any) -> dict[str, Any]:
+    """Per distance band of the target: is the forward photometric term lower at the model's
+    prediction or with the truth put in that band (the prediction elsewhere)? True poses.
+
+    An objective biased against the truth would score the prediction lower; a lower score at
+    the truth means the network did not get there (a signal or optimisation limit). Returns
+    {band: {"pred_over_gt_median", "at_prediction", "at_truth", "counted_at_prediction",
+    "counted_at_truth"}}: the error averaged over the band's pixels with a valid warp, and the
+    fraction of the band the loss counts (ego mask and automask).
+    """
+    from fdn import losses
+    from fdn.warp import inverse_warp
+
+    images, camera = batch["images"], batch["camera"]
+    n = images.shape[1]
+    c = n // 2
+    sources = [s for s in range(n) if s != c]
+    poses = _true_poses(batch)
+    with torch.no_grad():
+        pred = net(images[:, c])[0]
+    gt = batch["distance"][:, c]
+    fov = camera.pixel_rays("cpu")[1][None, None]
+
+    def term(distance: torch.Tensor, band: torch.Tensor) -> tuple[float, float]:
+        warped, valids = zip(*(inverse_warp(images[:, s], distance, poses[(s, c)], camera) for s in sources))
+        _, info = losses.reprojection_loss(images[:, c], list(warped), list(valids),
+                                           sources=[images[:, s] for s in sources], alpha=cfg.loss.alpha,
+                                           clip_percentile=cfg.loss.percentile)  # fmt: skip
+        warpable = band & losses.is_valid_error(info["error"])
+        return float(info["error"][warpable].mean()), float((info["mask"] > 0)[band].float().mean())
+
+    out: dict[str, Any] = {}
+    for lo, hi in ((0.0, 5.0), (5.0, 10.0), (10.0, 20.0), (20.0, 40.0)):
+        band = fov & (gt > 0) & (gt >= lo) & (gt < hi)
+        if not bool(band.any()):
+            continue
+        at_pred, counted_pred = term(pred, band)
+        at_truth, counted_truth = term(torch.where(band, gt, pred), band)
+        out[_band_name(lo, hi)] = {"pred_over_gt_median": float((pred[band] / gt[band]).median()),
+                                   "at_prediction": at_pred, "at_truth": at_truth,
+                                   "counted_at_prediction": counted_pred, "counted_at_truth": counted_truth}  # fmt: skip
+    return out
+
+
+def breakdown(runs: Sequence[str], row_bands: int = 8, snippets: int = 24) -> dict[str, Any]:
+    """{run: {"network_size", "steps", "model": breakdown, "prior": breakdown, "truth_or_prediction"}}:
+    the breakdowns on the test split (40 m), :func:`truth_or_prediction` on ``snippets``
+    training snippets."""
     from benchmarks.absrel import WORK, render
     from fdn.baselines import fit_baselines
     from fdn.checkpoint import load_checkpoint, load_distance_net
@@ -243,6 +289,8 @@ def breakdown(runs: Sequence[str], row_bands: int = 8) -> dict[str, Any]:
                      "scale_resolution": raw.get("scale_resolution", "input (before the option)"), "steps": int(load_checkpoint(checkpoint)["step"]),
                      "model": frames.breakdown(net, row_bands=row_bands),
                      "prior": frames.breakdown(fit_baselines(cfg, dataset).net("prior"), row_bands=row_bands)}  # fmt: skip
+        _, batch = _snippets(str(dataset), cfg.data.width, cfg.data.height, snippets)
+        out[name]["truth_or_prediction"] = truth_or_prediction(net, batch, cfg)
         rows = out[name]["model"]["by_rows"]
         print(f"{name}: Abs Rel per eighth of the rows, top to bottom: "
               + " ".join(f"{r['abs_rel']:.3f}" for r in rows), flush=True)  # fmt: skip

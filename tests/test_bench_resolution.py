@@ -64,3 +64,28 @@ def test_gradient_shares_add_up_and_say_where_they_point(tiny_set):
             assert r["grad_norm"] >= 0 and math.isfinite(r["value"]), key
             for band, fraction in r["toward_truth"].items():
                 assert fraction is None or 0.0 <= fraction <= 1.0, (key, band)
+
+
+@pytest.mark.slow
+def test_the_truth_scores_better_than_a_wrong_prediction(tiny_set):
+    """truth_or_prediction on a 'network' that predicts the truth x 0.5: in every band the
+    photometric term is lower with the truth put in than at that prediction."""
+    import torch
+
+    from benchmarks import resolution
+
+    cfg, batch = resolution._snippets(tiny_set, 128, 64, 2)
+    c = batch["images"].shape[1] // 2
+    half = torch.where(batch["distance"][:, c] > 0, 0.5 * batch["distance"][:, c], torch.full_like(batch["distance"][:, c], 50.0))
+
+    class Half(torch.nn.Module):
+        def forward(self, image):
+            assert image.shape[0] == half.shape[0]
+            return {0: half}
+
+    got = resolution.truth_or_prediction(Half(), batch, cfg)
+    assert got
+    for band, r in got.items():
+        assert r["pred_over_gt_median"] == pytest.approx(0.5, abs=1e-3)
+        assert r["at_truth"] < r["at_prediction"], band
+        assert 0.0 <= r["counted_at_truth"] <= 1.0
