@@ -29,7 +29,7 @@ ground-truth poses (``gt_pose``) and the full method (``self``); ``--pose-ablati
 trains the method with PoseNet's temporal input order and its initial translation
 along the travel switched off, each alone and both. Each run logs a learning curve
 on the val split (``train.val_every``); the record (ladder.json, pose_ablation.json)
-holds the test metrics, the curves, the image-blind baselines (fdn.baselines) on
+holds the test metrics, the curves, the image-blind baselines (fdn.evaluation.baselines) on
 the test split and on the curve's val subset, and a table; ladder.png /
 pose_ablation.png draw Abs Rel against steps and seconds with the baselines.
 
@@ -156,9 +156,9 @@ def train_and_evaluate(name: str, preset: str, dataset: Path, budget_s: float, o
     The run's learning curve (train.val_every, on the val split) comes back as "curve".
     """
     from fdn.config import load_config
-    from fdn.curve import load_curve
-    from fdn.evaluate import evaluate
-    from fdn.train import Trainer
+    from fdn.evaluation.curve import load_curve
+    from fdn.evaluation.evaluate import evaluate
+    from fdn.training.train import Trainer
 
     run_dir = WORK / "runs" / name
     if run_dir.exists():  # a benchmark run always starts from scratch
@@ -216,9 +216,9 @@ POSE_ABLATION = {
 
 
 def baseline_rows(preset: str, dataset: Path, overrides: list[str], split: str, max_frames: int = 0) -> dict[str, Any]:
-    """The image-blind baselines (fitted on the train split) scored on ``split`` (fdn.baselines)."""
-    from fdn.baselines import evaluate_baselines
+    """The image-blind baselines (fitted on the train split) scored on ``split`` (fdn.evaluation.baselines)."""
     from fdn.config import load_config
+    from fdn.evaluation.baselines import evaluate_baselines
 
     cfg = load_config(preset, [f"data.dataset={dataset}", *overrides])
     return evaluate_baselines(cfg, dataset, split, max_frames=max_frames)
@@ -227,7 +227,7 @@ def baseline_rows(preset: str, dataset: Path, overrides: list[str], split: str, 
 def draw_ladder(runs: dict[str, dict[str, Any]], lines: dict[str, float], out: Path, title: str) -> None:
     """Abs Rel (40 m, val subset) vs step and vs training seconds, baselines as horizontal lines."""
     from fdn import viz
-    from fdn.curve import series
+    from fdn.evaluation.curve import series
 
     by_step = {k: series(v["curve"], "metrics.40.abs_rel") for k, v in runs.items() if v.get("curve")}
     by_time = {k: series(v["curve"], "metrics.40.abs_rel", x="elapsed_s") for k, v in runs.items() if v.get("curve")}
@@ -262,8 +262,8 @@ def run_set(kind: str, runs_spec: dict[str, list[str]], args: argparse.Namespace
         write_json(RESULTS / f"{kind}{suffix}.json", record)  # after every run: a partial record survives a kill
         print(f"{kind}: {name}: Abs Rel {runs[name]['metrics']['40']['abs_rel']:.3f} at 40 m, "
               f"scale {runs[name]['scale_ratio']:.3f}, {runs[name]['steps']} steps", flush=True)
-    from fdn.baselines import BASELINE_NAMES
-    from fdn.metrics import comparison_markdown
+    from fdn.evaluation.baselines import BASELINE_NAMES
+    from fdn.evaluation.metrics import comparison_markdown
 
     rows: dict[str, Any] = {name: r["metrics"]["40"] for name, r in runs.items()}
     extra = {name: {"steps": str(r["steps"]), "median(gt/pred)": f"{r['scale_ratio']:.3f}"} for name, r in runs.items()}
@@ -357,13 +357,13 @@ def breakdown_command(suffix: str, dataset: Path) -> int:
     """Where the recorded model's error is, beside the prior's: absrel<suffix>_breakdown.json.
 
     Abs Rel and d<1.25 pooled per ground-truth distance band and per image band (top,
-    middle, bottom third) on the test split at 40 m (fdn.metrics.error_breakdown), for
+    middle, bottom third) on the test split at 40 m (fdn.evaluation.metrics.error_breakdown), for
     the recorded run's checkpoint and for the image-blind per-pixel prior.
     """
-    from fdn.baselines import fit_baselines
     from fdn.checkpoint import load_distance_net
     from fdn.config import load_config
-    from fdn.validation import HeldOutFrames
+    from fdn.evaluation.baselines import fit_baselines
+    from fdn.evaluation.validation import HeldOutFrames
 
     record = json.loads((RESULTS / f"absrel{suffix}.json").read_text())
     run = record["runs"]["self"]

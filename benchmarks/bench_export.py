@@ -25,8 +25,8 @@ import numpy as np
 import torch
 
 from benchmarks.common import RESULTS, commit, machine, time_repeats, write_json
-from fdn.export import export_distance_net, parse_size
 from fdn.nn import DeformConv2d, DistanceNet
+from fdn.onnx_export import export_distance_net, parse_size
 
 OUT = RESULTS / "export.json"
 

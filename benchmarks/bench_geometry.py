@@ -20,11 +20,11 @@ import numpy as np
 import torch
 
 from benchmarks.common import RESULTS, commit, machine, time_repeats, write_json
-from fdn.camera import FisheyeCamera
+from fdn.geometry.camera import FisheyeCamera
+from fdn.geometry.pose import pose_to_transform
+from fdn.geometry.warp import inverse_warp
 from fdn.nn import _ext
 from fdn.paths import default_calibration
-from fdn.pose import pose_to_transform
-from fdn.warp import inverse_warp
 
 OUT = RESULTS / "geometry.json"
 

@@ -230,7 +230,7 @@ def main(argv: list[str] | None = None) -> int:
 
     import drjit as dr
 
-    from fdn.camera import FisheyeCamera
+    from fdn.geometry.camera import FisheyeCamera
     from synth.render import DEFAULT_SPP, Renderer, select_variant
     from synth.scene import build_world
     from synth.sequence import default_calibration_path

@@ -1,5 +1,5 @@
 """Training and inference speed on this machine: training samples/s (one optimiser
-step of fdn.train.Trainer on a batch of snippets of 3 frames, the full objective) at
+step of fdn.training.train.Trainer on a batch of snippets of 3 frames, the full objective) at
 256x128 (and 512x256 with --paper-size), and DistanceNet inference frames/s at 512x256;
 medians, with the roofline of each.
 
@@ -92,8 +92,8 @@ def bench_train_step(width: int, height: int, batch: int, deformable: bool, repe
 def bench_inference(width: int, height: int, deformable: bool, repeats: int, fast: bool = True,
                     peak: float | None = None, device: str = "cpu") -> dict[str, Any]:  # fmt: skip
     """Median DistanceNet forward (the paper preset's network) on one image."""
+    from fdn.checkpoint import build_networks
     from fdn.config import load_config
-    from fdn.train import build_networks
 
     cfg = load_config("paper", [f"data.width={width}", f"data.height={height}",
                                 f"model.deformable={str(deformable).lower()}"])  # fmt: skip

@@ -58,8 +58,8 @@ def _band_name(lo: float, hi: float) -> str:
 def _snippets(dataset: str, width: int, height: int, count: int, overrides: Sequence[str] = ()) -> tuple[Any, dict]:
     """(config, a collated batch of ``count`` evenly spaced training snippets with ground truth)."""
     from fdn.config import load_config
-    from fdn.data import SnippetDataset, collate_snippets
-    from fdn.validation import evenly_spaced
+    from fdn.data.snippets import SnippetDataset, collate_snippets
+    from fdn.evaluation.validation import evenly_spaced
 
     cfg = load_config("cpu", [f"data.dataset={dataset}", f"data.width={width}", f"data.height={height}", *overrides])
     ds = SnippetDataset.from_config(cfg, split="train", augment=False, load_distance=True, load_pose=True)
@@ -68,8 +68,8 @@ def _snippets(dataset: str, width: int, height: int, count: int, overrides: Sequ
 
 def _true_poses(batch: dict) -> dict:
     """Ground-truth relative poses of every pair, translations scaled to the vehicle's dx (as gt_pose trains)."""
-    from fdn import objective
-    from fdn.pose import scale_translation
+    from fdn.geometry.pose import scale_translation
+    from fdn.objective import objective
 
     n = batch["images"].shape[1]
     c = n // 2
@@ -85,7 +85,7 @@ def _true_poses(batch: dict) -> dict:
 
 def flow_bands(batch: dict, init_distance: float) -> dict[str, Any]:
     """Median ground-truth flow (px) target -> each source, and |flow(init) - flow(gt)|, per band."""
-    from fdn.warp import backproject, project_points, transform_map
+    from fdn.geometry.warp import backproject, project_points, transform_map
 
     images, camera = batch["images"], batch["camera"]
     b, n, _, h, w = images.shape
@@ -133,8 +133,8 @@ def landscape(batch: dict, cfg: Any, coarsest: int = 3) -> dict[str, Any]:
     field of view, at the input resolution, and for scale ``coarsest`` at its own resolution and
     upsampled to the input.
     """
-    from fdn import losses, objective
-    from fdn.warp import inverse_warp
+    from fdn.geometry.warp import inverse_warp
+    from fdn.objective import losses, objective
 
     images, camera = batch["images"], batch["camera"]
     b, n, _, h, w = images.shape
@@ -175,10 +175,10 @@ def landscape(batch: dict, cfg: Any, coarsest: int = 3) -> dict[str, Any]:
 def gradient_shares(batch: dict, cfg: Any, scale_resolution: str, seed: int = 0) -> dict[str, Any]:
     """Each (scale, term)'s share of DistanceNet's gradient norm at initialisation, and how often the
     distance gradient points toward the truth (per distance band), PoseNet's poses."""
-    from fdn import objective
     from fdn.checkpoint import build_networks
+    from fdn.geometry.pose import invert_transform
     from fdn.nn.networks import pose_pairs, travel_direction
-    from fdn.pose import invert_transform
+    from fdn.objective import objective
 
     torch.manual_seed(seed)
     distance_net, pose_net = build_networks(cfg)
@@ -231,8 +231,8 @@ def truth_or_prediction(net: torch.nn.Module, batch: dict, cfg: Any) -> dict[str
     "counted_at_truth"}}: the error averaged over the band's pixels with a valid warp, and the
     fraction of the band the loss counts (ego mask and automask).
     """
-    from fdn import losses
-    from fdn.warp import inverse_warp
+    from fdn.geometry.warp import inverse_warp
+    from fdn.objective import losses
 
     images, camera = batch["images"], batch["camera"]
     n = images.shape[1]
@@ -270,10 +270,10 @@ def breakdown(runs: Sequence[str], row_bands: int = 8, snippets: int = 24) -> di
     the breakdowns on the test split (40 m), :func:`truth_or_prediction` on ``snippets``
     training snippets."""
     from benchmarks.absrel import WORK, render
-    from fdn.baselines import fit_baselines
     from fdn.checkpoint import load_checkpoint, load_distance_net
     from fdn.config import load_config
-    from fdn.validation import HeldOutFrames
+    from fdn.evaluation.baselines import fit_baselines
+    from fdn.evaluation.validation import HeldOutFrames
 
     dataset = render("full")
     out: dict[str, Any] = {}

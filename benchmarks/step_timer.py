@@ -6,7 +6,9 @@ to an exported tree of an older commit, so that today's code and the old code ar
 timed in the same run on the same inputs. It therefore imports nothing from
 ``benchmarks`` and uses only fdn APIs that have been stable since the first
 training code (load_config, Trainer(config, out_dir, dataset), Trainer.train_step,
-fdn.data.network_camera / scaled_crop, DistanceNet, DeformConv2d.offset_conv).
+network_camera / scaled_crop, load_calibration, DistanceNet, DeformConv2d.offset_conv).
+Those that moved into fdn's subpackages (issue 18: fdn.train -> fdn.training.train, ...)
+are looked up at today's path first, then at the old one (:func:`_moved`).
 
 The batch is synthetic (random images, 0.5 m per frame, the real WoodScape front
 camera cropped and resized exactly as in training), so only compute is measured.
@@ -24,6 +26,7 @@ Script use (prints one JSON object {"times": [...], "cpu_times": [...]} on stdou
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import sys
 import time
@@ -49,11 +52,27 @@ class FixedDataset(torch.utils.data.Dataset):
         raise IndexError(i)
 
 
+def _moved(name: str, module: str, old_module: str) -> Any:
+    """``module.name``, or ``old_module.name`` in a tree from before the subpackages (issue 18).
+
+    Only the absence of ``module`` itself falls back: an import error inside it is raised.
+    """
+    try:
+        return getattr(importlib.import_module(module), name)
+    except ModuleNotFoundError as err:
+        parts = module.split(".")
+        if err.name not in {".".join(parts[:i]) for i in range(2, len(parts) + 1)}:
+            raise
+        return getattr(importlib.import_module(old_module), name)
+
+
 def synthetic_batch(config: Any, batch: int) -> dict[str, Any]:
     """A batch of ``batch`` 3-frame snippets at the config's size: random images, 0.5 m per frame."""
-    from fdn.data import network_camera, scaled_crop
-    from fdn.io_woodscape import load_calibration
     from fdn.paths import default_calibration
+
+    network_camera = _moved("network_camera", "fdn.data.snippets", "fdn.data")
+    scaled_crop = _moved("scaled_crop", "fdn.data.snippets", "fdn.data")
+    load_calibration = _moved("load_calibration", "fdn.sources.woodscape", "fdn.io_woodscape")
 
     width, height = config.data.width, config.data.height
     cam = load_calibration(default_calibration())
@@ -90,8 +109,7 @@ def make_trainer(width: int, height: int, batch: int, deformable: bool, override
                  device: str = "cpu") -> tuple[Any, dict[str, Any]]:  # fmt: skip
     """(Trainer of the paper preset at width x height on ``device``, a synthetic batch on the CPU:
     the trainer moves it, as it moves a loader's)."""
-    from fdn.train import Trainer
-
+    Trainer = _moved("Trainer", "fdn.training.train", "fdn.train")
     cfg = _config(width, height, [f"train.batch_size={batch}", f"model.deformable={str(deformable).lower()}",
                                   f"train.device={device}", *overrides])  # fmt: skip
     trainer = Trainer(cfg, out_dir=None, dataset=FixedDataset())  # type: ignore[arg-type]

@@ -16,10 +16,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from fdn.camera import FisheyeCamera
 from fdn.errors import UserError
-from fdn.io_woodscape import load_calibration
+from fdn.geometry.camera import FisheyeCamera
 from fdn.paths import default_calibration, default_image
+from fdn.sources.woodscape import load_calibration
 from fdn.viz import draw_theta_isolines, save_png
 
 __all__ = ["check_output_path", "describe", "draw_theta_isolines", "main"]

@@ -57,7 +57,7 @@ __all__ = [
 
 PRESETS_DIR = Path(__file__).resolve().parent / "configs"
 
-#: loss.scale_resolution: where each scale's terms are computed (fdn.objective's module docstring).
+#: loss.scale_resolution: where each scale's terms are computed (fdn.objective.objective's module docstring).
 SCALE_RESOLUTIONS = ("own", "input")
 
 
@@ -88,9 +88,9 @@ class DataConfig:
     """Training snippets (paper Sec. "Datasets" and "Implementation Details")."""
 
     # Layout of the sequence folders: "auto" (detected per folder), "woodscape"
-    # (WoodScape schema, fdn.io_woodscape) or "kitti" (raw KITTI drives, fdn.io_kitti).
+    # (WoodScape schema, fdn.sources.woodscape) or "kitti" (raw KITTI drives, fdn.sources.kitti).
     format: str = "auto"
-    root: str = ""  # data.format = woodscape-release: the release folder (fdn/io_woodscape_release.py)
+    root: str = ""  # data.format = woodscape-release: the release folder (fdn/sources/woodscape_release.py)
     cameras: list[str] = field(default_factory=list)  # woodscape-release: only these cameras (FV, MVL, MVR, RV); [] = all
     dataset: str = ""  # dataset folder with manifest.json (relative paths resolve against the config file)
     sequences: list[str] = field(default_factory=list)  # explicit sequence folders (instead of a manifest)
@@ -212,8 +212,8 @@ RULES: dict[tuple[str, str], Field] = {
     ("model", "min_distance"): Float(0.0, lo_open=True),
     ("model", "max_distance"): Float(0.0, lo_open=True),
     ("model", "init_distance"): Float(0.0),
-    ("data", "format"): Choice("auto", "woodscape", "kitti", "woodscape-release"),  # fdn.data.open_sequence, fdn.data_release
-    ("data", "cameras"): List(Choice("FV", "MVL", "MVR", "RV")),  # fdn.io_woodscape_release.CAMERAS
+    ("data", "format"): Choice("auto", "woodscape", "kitti", "woodscape-release"),  # fdn.data.snippets.open_sequence, fdn.data.release
+    ("data", "cameras"): List(Choice("FV", "MVL", "MVR", "RV")),  # fdn.sources.woodscape_release.CAMERAS
     ("data", "snippet_length"): Int(2),
     ("data", "frame_stride"): Int(1),
     ("data", "crop"): List(Int(0), lengths=(0, 4)),
@@ -252,7 +252,7 @@ RULES: dict[tuple[str, str], Field] = {
     ("train", "precision"): Choice("auto", "float32", "bfloat16", "float16"),  # fdn.nn.precision.PRECISIONS
     ("model", "pose_order"): Choice("temporal", "target_first"),  # fdn.nn.networks.PoseNet.snippet
     ("model", "pose_init"): Choice("travel", "random"),
-    ("train", "supervision"): Choice("self", "gt_pose", "gt_distance"),  # fdn.train: the oracle ladder
+    ("train", "supervision"): Choice("self", "gt_pose", "gt_distance"),  # fdn.training.train: the oracle ladder
     ("train", "val_every"): Int(0),
     ("train", "val_every_s"): Float(0.0),
     ("train", "val_frames"): Int(0),

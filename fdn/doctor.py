@@ -37,12 +37,12 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from fdn.camera import CalibrationError, FisheyeCamera
 from fdn.camera_info import describe
 from fdn.errors import UserError
-from fdn.io_kitti import CALIB_FILE, OXTS_FIELDS, KittiDrive, is_kitti_drive, read_calib_cam_to_cam, read_oxts, read_timestamps
-from fdn.io_woodscape import MIN_FRAME_INTERVAL_US, SequenceFolder, image_size, load_calibration, read_json
-from fdn.io_woodscape_release import (
+from fdn.geometry.camera import CalibrationError, FisheyeCamera
+from fdn.sources.kitti import CALIB_FILE, OXTS_FIELDS, KittiDrive, is_kitti_drive, read_calib_cam_to_cam, read_oxts, read_timestamps
+from fdn.sources.woodscape import MIN_FRAME_INTERVAL_US, SequenceFolder, image_size, load_calibration, read_json
+from fdn.sources.woodscape_release import (
     RELEASE_LAYOUT,
     ReleaseSample,
     is_woodscape_release,

@@ -20,11 +20,11 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("fdn_cli.demo", "the main job: render a small synthetic set, train, evaluate, report"),
     "camera": ("fdn.camera_info", "inspect a WoodScape calibration: field of view, isolines picture"),
     "synth": ("synth.cli", "render synthetic fisheye sequences and datasets (Mitsuba 3)"),
-    "train": ("fdn.train", "train FisheyeDistanceNet (self-supervised, scale-aware)"),
-    "eval": ("fdn.evaluate", "evaluate a checkpoint against ground-truth distance"),
-    "predict": ("fdn.predict", "run a checkpoint on images, folders or videos"),
+    "train": ("fdn.training.train", "train FisheyeDistanceNet (self-supervised, scale-aware)"),
+    "eval": ("fdn.evaluation.evaluate", "evaluate a checkpoint against ground-truth distance"),
+    "predict": ("fdn.inference", "run a checkpoint on images, folders or videos"),
     "doctor": ("fdn.doctor", "preflight a data folder: layout, calibrations, vehicle data, image sizes"),
-    "export": ("fdn.export", "export a checkpoint's distance network to ONNX (with a JSON sidecar)"),
+    "export": ("fdn.onnx_export", "export a checkpoint's distance network to ONNX (with a JSON sidecar)"),
 }
 
 

@@ -6,7 +6,7 @@
 3. train     FisheyeDistanceNet, self-supervised and scale-aware, for a few minutes;
 4. evaluate  against the rendered ground truth (caps 80/40/30 m, no median scaling);
 5. report    report.md with the metrics table beside the paper's and the image-blind
-             baselines (fdn.baselines), the published benchmark model (fdn.checkpoint.PUBLISHED)
+             baselines (fdn.evaluation.baselines), the published benchmark model (fdn.checkpoint.PUBLISHED)
              evaluated on the same frames, which rows beat the per-pixel prior, the
              learning curve (ground-truth validation while training) and the pictures.
 
@@ -25,16 +25,16 @@ import cv2
 
 import synth
 from fdn.atomic import atomic_write_text, write_json
-from fdn.camera import FisheyeCamera
-from fdn.baselines import BASELINE_NAMES
 from fdn.camera_info import describe
 from fdn.checkpoint import PUBLISHED, load_checkpoint
 from fdn.config import load_config
 from fdn.errors import UserError
-from fdn.evaluate import PAPER_WOODSCAPE, evaluate, metrics_markdown
-from fdn.metrics import comparison_markdown
+from fdn.evaluation.baselines import BASELINE_NAMES
+from fdn.evaluation.evaluate import PAPER_WOODSCAPE, evaluate, metrics_markdown
+from fdn.evaluation.metrics import comparison_markdown
+from fdn.geometry.camera import FisheyeCamera
 from fdn.paths import default_calibration, default_image
-from fdn.train import Trainer
+from fdn.training.train import Trainer
 from fdn.viz import draw_theta_isolines, save_png
 from synth.dataset import render_dataset
 

@@ -5,7 +5,7 @@ in the destination folder and renames it over the target with ``os.replace``
 (atomic on POSIX within one file system), so a reader or a resumed render
 never sees a half-written file. The generic writers live in :mod:`fdn.atomic`
 and are re-exported here under their synth names; only the PLY mesh writer is
-synth's own. The readers live in :mod:`fdn.io_woodscape` (fdn must never
+synth's own. The readers live in :mod:`fdn.sources.woodscape` (fdn must never
 import synth).
 """
 

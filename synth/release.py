@@ -5,7 +5,7 @@
 dataset config (synth/configs/*.toml) once per camera with
 :func:`synth.sequence.render_sequence`, then writes every consecutive pair of
 frames (i-1, i) of every camera as one release sample, exactly as the public
-release lays it out (fdn/io_woodscape_release.py has the layout)::
+release lays it out (fdn/sources/woodscape_release.py has the layout)::
 
     DIR/rgb_images/{frame}_{cam}.png, DIR/previous_images/{frame}_{cam}_prev.png
     DIR/vehicle_data/rgb_images/{frame}_{cam}.json, DIR/vehicle_data/previous_images/{frame}_{cam}.json
@@ -41,10 +41,10 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from fdn.atomic import atomic_write_bytes
-from fdn.camera import FisheyeCamera
-from fdn.io_woodscape_release import CAMERAS, ReleaseSample, sample_paths, write_split_file
+from fdn.geometry.camera import FisheyeCamera
 from fdn.paths import default_calibration
 from fdn.schema import ConfigError
+from fdn.sources.woodscape_release import CAMERAS, ReleaseSample, sample_paths, write_split_file
 from synth import scene as scene_module
 from synth.dataset import load_config
 from synth.io import write_json, write_npy

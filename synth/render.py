@@ -1,7 +1,7 @@
 """Mitsuba 3 renderer for the synthetic fisheye ground truth.
 
 The fisheye is NOT a Mitsuba sensor: every ray comes from
-:meth:`fdn.camera.FisheyeCamera.pixel_rays` (the same camera model the network
+:meth:`fdn.geometry.camera.FisheyeCamera.pixel_rays` (the same camera model the network
 trains with, WoodScape radial_poly, Eq. (3)), rotated into the world with
 ``T_world_camera = T_world_vehicle(t) @ T_vehicle_camera``, origin at the camera
 centre. From those rays:
@@ -234,12 +234,12 @@ def _seed32(*parts: int) -> int:
 
 
 class Renderer:
-    """Renders frames of a World through a fdn.camera model.
+    """Renders frames of a World through a fdn.geometry.camera model.
 
     Args:
         world: synth.world.World (static surfaces, moving objects, textures,
             ego trajectory, sun direction).
-        camera: fdn.camera.FisheyeCamera (or any CameraModel with pixel_rays,
+        camera: fdn.geometry.camera.FisheyeCamera (or any CameraModel with pixel_rays,
             rays and T_vehicle_camera) at the rendered size.
         shading: "path" (default) or "albedo".
         spp: samples per pixel of path shading (default DEFAULT_SPP).

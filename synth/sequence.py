@@ -29,7 +29,7 @@ world), a smaller one leaves the extra frames in place.
 Frame i is rendered at t_i = timestamp_i / 1e6 s with timestamp_i =
 round((start_time + i / fps) * 1e6) us, so the pose, the vehicle data and the
 picture refer to exactly the recorded timestamp. fps lies in [0.1, 1000] (the
-frame intervals fdn.io_woodscape accepts), start_time in [0, 600) s and
+frame intervals fdn.sources.woodscape accepts), start_time in [0, 600) s and
 start_time + frames / fps <= 600 s (the longest world synth.scene builds).
 """
 
@@ -48,11 +48,11 @@ from typing import Any
 import numpy as np
 
 from fdn.atomic import file_sha256, remove_stale_temps
-from fdn.camera import CalibrationError
 from fdn.errors import UserError
-from fdn.io_woodscape import MAX_FRAME_INTERVAL_US, MIN_FRAME_INTERVAL_US, load_calibration
+from fdn.geometry.camera import CalibrationError
 from fdn.paths import default_calibration
 from fdn.schema import ConfigError
+from fdn.sources.woodscape import MAX_FRAME_INTERVAL_US, MIN_FRAME_INTERVAL_US, load_calibration
 from synth import scene
 from synth.io import write_json, write_npy, write_ply, write_png
 from synth.render import DEFAULT_ALBEDO_SAMPLES, DEFAULT_SPP, Renderer, select_variant, subpixel_offsets
@@ -73,7 +73,7 @@ SEQUENCE_FORMAT_VERSION = 1
 _MARKERS = ".complete"
 _SCENE_MARKER = "scene.json"
 _SUBDIRS = ("rgb", "distance", "dynamic", "vehicle_data", _MARKERS)
-#: Frame rates whose intervals the readers accept (fdn.io_woodscape: 1 ms to 10 s).
+#: Frame rates whose intervals the readers accept (fdn.sources.woodscape: 1 ms to 10 s).
 MIN_FPS = 1e6 / MAX_FRAME_INTERVAL_US
 MAX_FPS = 1e6 / MIN_FRAME_INTERVAL_US
 #: synth.scene.build_world covers at most 600 s of trajectory.

@@ -3,7 +3,7 @@ fdn/resources and an independent float64 numpy implementation of the WoodScape
 radial_poly model.
 
 The reference model here is written from docs/CONVENTIONS.md alone (it never
-calls fdn.camera), so geometry tests can assert against it instead of against the
+calls fdn.geometry.camera), so geometry tests can assert against it instead of against the
 code's own output.
 
 The reference files are read from the repository itself (fdn/resources, see its
@@ -55,8 +55,8 @@ def front_calibration(front_json_path: Path) -> dict[str, Any]:
 
 @pytest.fixture(scope="session")
 def front_camera(front_json_path: Path):
-    """fdn.camera.FisheyeCamera loaded from front.json."""
-    from fdn.camera import FisheyeCamera
+    """fdn.geometry.camera.FisheyeCamera loaded from front.json."""
+    from fdn.geometry.camera import FisheyeCamera
 
     return FisheyeCamera.from_woodscape(front_json_path)
 

@@ -1,4 +1,4 @@
-"""fdn.baselines: the image-blind predictors against hand-computed medians and an
+"""fdn.evaluation.baselines: the image-blind predictors against hand-computed medians and an
 independent crop / nearest-resample of the ground truth."""
 
 from __future__ import annotations
@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import torch
 
-from fdn.baselines import BaselineNet, fit_baselines, median_maps
-from fdn.camera import FisheyeCamera
 from fdn.config import load_config
+from fdn.evaluation.baselines import BaselineNet, fit_baselines, median_maps
+from fdn.geometry.camera import FisheyeCamera
 from test_data import write_sequence
 
 

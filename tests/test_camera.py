@@ -1,6 +1,6 @@
-"""Independent geometry suite for fdn.camera (FisheyeCamera, PinholeCamera).
+"""Independent geometry suite for fdn.geometry.camera (FisheyeCamera, PinholeCamera).
 
-Every check compares against a reference that does not use fdn.camera: the
+Every check compares against a reference that does not use fdn.geometry.camera: the
 documented WoodScape formula in float64 numpy (conftest.RadialPolyReference),
 OpenCV's fisheye / pinhole projection where the models coincide, numpy.roots,
 scipy rotations, closed-form resize/crop transforms and finite differences.
@@ -21,7 +21,7 @@ from hypothesis import HealthCheck, assume, event, given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from fdn.camera import CalibrationError, FisheyeCamera, PinholeCamera
+from fdn.geometry.camera import CalibrationError, FisheyeCamera, PinholeCamera
 
 PROPERTY = settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
@@ -751,7 +751,7 @@ def test_pinhole_rays_unproject_round_trip(pinhole):
 
 
 def test_depth_distance_conversion(pinhole):
-    from fdn.camera import depth_to_distance, distance_to_depth
+    from fdn.geometry.camera import depth_to_distance, distance_to_depth
 
     rng = np.random.default_rng(14)
     depth = rng.uniform(1.0, 80.0, (2, 1, 375, 1242))

@@ -12,11 +12,11 @@ import pytest
 import torch
 
 import fdn_cli
-from fdn.camera import FisheyeCamera
 from fdn.checkpoint import check_output_dir, load_checkpoint, rng_state, set_rng_state
 from fdn.config import load_config
 from fdn.errors import UserError
-from fdn.train import Trainer
+from fdn.geometry.camera import FisheyeCamera
+from fdn.training.train import Trainer
 from test_data import write_sequence
 
 

@@ -1,4 +1,4 @@
-"""fdn.curve: the learning-curve writer (atomic JSON, resume, series)."""
+"""fdn.evaluation.curve: the learning-curve writer (atomic JSON, resume, series)."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import math
 
 import pytest
 
-from fdn.curve import LearningCurve, load_curve, series
 from fdn.errors import UserError
+from fdn.evaluation.curve import LearningCurve, load_curve, series
 
 
 def test_points_are_written_after_every_add(tmp_path):

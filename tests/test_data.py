@@ -1,4 +1,4 @@
-"""fdn.data: snippets, static filtering, displacement, exact crop/resize, colour jitter, collate.
+"""fdn.data.snippets: snippets, static filtering, displacement, exact crop/resize, colour jitter, collate.
 
 The sequence folders here are written directly in the WoodScape schema with
 numpy (known ramps, speeds and timestamps), so every expectation is computed
@@ -16,9 +16,8 @@ import numpy as np
 import pytest
 import torch
 
-from fdn.camera import FisheyeCamera
 from fdn.config import load_config
-from fdn.data import (
+from fdn.data.snippets import (
     evenly_thinned,
     DataError,
     SnippetDataset,
@@ -28,8 +27,9 @@ from fdn.data import (
     sample_jitter_params,
     scaled_crop,
 )
-from fdn.objective import ground_truth_poses, snippet_poses
-from fdn.train import Trainer
+from fdn.geometry.camera import FisheyeCamera
+from fdn.objective.objective import ground_truth_poses, snippet_poses
+from fdn.training.train import Trainer
 
 W, H = 160, 120  # recorded size of the fake sequences
 

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from fdn.baselines import BASELINE_NAMES
-from fdn.metrics import METRIC_NAMES
+from fdn.evaluation.baselines import BASELINE_NAMES
+from fdn.evaluation.metrics import METRIC_NAMES
 from fdn_cli import demo
 
 

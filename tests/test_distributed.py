@@ -1,4 +1,4 @@
-"""Data-parallel training (fdn.distributed): 2 CPU processes with gloo on a tiny rendered sequence.
+"""Data-parallel training (fdn.training.distributed): 2 CPU processes with gloo on a tiny rendered sequence.
 
 Checked: the weights are bit-identical on both ranks after every step; the
 ranks' snippets are disjoint and together are the (seed, epoch) permutation; a
@@ -21,7 +21,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from fdn.distributed import rank_batches
+from fdn.training.distributed import rank_batches
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -56,8 +56,8 @@ def _worker(rank: int, world: int, port: int, seq: str, out: str) -> None:
     import torch.distributed as dist
 
     from fdn.config import load_config
-    from fdn.distributed import DistributedTrainer, from_env
-    from fdn.train import NonFiniteLossError, TrainingInterrupted
+    from fdn.training.distributed import DistributedTrainer, from_env
+    from fdn.training.train import NonFiniteLossError, TrainingInterrupted
 
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world),
                       LOCAL_RANK=str(rank))  # fmt: skip

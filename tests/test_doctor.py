@@ -140,7 +140,7 @@ def test_sequence_time_going_backwards_and_speed_units(rendered, tmp_path) -> No
     _edit(ds / "train" / "city_0001_MVL" / "vehicle_data" / "000001.json", ego_speed=1.5)
     rep = diagnose(ds)
     from fdn.config import DataConfig
-    from fdn.data import SnippetDataset
+    from fdn.data.snippets import SnippetDataset
 
     snippets = SnippetDataset([ds / "train" / "city_0001_FV", ds / "train" / "city_0001_MVL"],
                               DataConfig(crop=[], width=32, height=32, snippet_length=3))  # fmt: skip

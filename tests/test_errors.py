@@ -28,8 +28,8 @@ import numpy as np
 import pytest
 
 from fdn.atomic import NonFiniteJSONError, atomic_write_bytes, current_umask, torch_save, write_json, write_npy, write_png
-from fdn.camera import CalibrationError, FisheyeCamera
-from fdn.io_woodscape import FormatError, SequenceFolder, check_vehicle_series
+from fdn.geometry.camera import CalibrationError, FisheyeCamera
+from fdn.sources.woodscape import FormatError, SequenceFolder, check_vehicle_series
 from synth.sequence import SequenceError, frame_complete, render_sequence
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -106,7 +106,7 @@ def test_image_size_against_the_calibration(seq, front_json_path, tmp_path, caps
         SequenceFolder(seq).rgb(1)  # the per-frame reader checks too
     # the training and evaluation datasets validate before any work
     from fdn.config import load_config
-    from fdn.data import FrameDataset
+    from fdn.data.snippets import FrameDataset
 
     cfg = load_config("smoke")
     with pytest.raises(FormatError, match=r"rgb/000000\.png"):

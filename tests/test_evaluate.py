@@ -1,4 +1,4 @@
-"""fdn.evaluate: metrics.json equals fdn.metrics on the same arrays (prediction re-read from
+"""fdn.evaluation.evaluate: metrics.json equals fdn.evaluation.metrics on the same arrays (prediction re-read from
 disk, ground truth read and cropped here by hand), the prediction equals an independent
 crop -> resize -> network -> upsample, and the report files are written."""
 
@@ -12,11 +12,11 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from fdn.camera import FisheyeCamera
 from fdn.checkpoint import build_networks, save_model_checkpoint
 from fdn.config import load_config
-from fdn.evaluate import main
-from fdn.metrics import METRIC_NAMES, distance_metrics
+from fdn.evaluation.evaluate import main
+from fdn.evaluation.metrics import METRIC_NAMES, distance_metrics
+from fdn.geometry.camera import FisheyeCamera
 from test_data import write_sequence
 
 W, H = 160, 120

@@ -1,11 +1,11 @@
-"""fdn.io_kitti + the KITTI data path: a tiny raw-KITTI drive written here from scratch.
+"""fdn.sources.kitti + the KITTI data path: a tiny raw-KITTI drive written here from scratch.
 
 The drive is an analytic scene (a textured ground plane and a textured wall, seen
 by a pinhole camera driving forward at known speeds), so every expectation below
 comes from closed forms written in this file: the camera from the numbers written
 to calib_cam_to_cam.txt, speed = 3.6 vf, timestamps parsed by numpy's datetime64,
 distance = depth |(x, y, 1)|, dx = 0.5 (v_i + v_j) |t_j - t_i|, the Eigen crop
-from monodepth2's constants and the metrics through fdn.metrics on arrays read
+from monodepth2's constants and the metrics through fdn.evaluation.metrics on arrays read
 back from disk by hand.
 """
 
@@ -21,11 +21,11 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from fdn.camera import CalibrationError, PinholeCamera
 from fdn.config import ConfigError, load_config
-from fdn.io_kitti import DEPTH_DIR, OXTS_FIELDS, KittiDrive, is_kitti_drive, parse_timestamp_us, read_oxts
-from fdn.io_woodscape import FormatError
-from fdn.metrics import METRIC_NAMES, distance_metrics
+from fdn.evaluation.metrics import METRIC_NAMES, distance_metrics
+from fdn.geometry.camera import CalibrationError, PinholeCamera
+from fdn.sources.kitti import DEPTH_DIR, OXTS_FIELDS, KittiDrive, is_kitti_drive, parse_timestamp_us, read_oxts
+from fdn.sources.woodscape import FormatError
 
 W, H = 256, 128  # recorded (rectified) size
 FX, FY, CX, CY = 118.0, 121.0, 127.3, 60.2  # off-centre principal point: catches half-pixel slips
@@ -212,7 +212,7 @@ def _set_oxts(drive: Path, k: int, **fields: float) -> None:
 
 
 def test_validate_before_work(tmp_path):
-    """KittiDrive.validate: image sizes against S_rect_02, timestamps, speeds (what fdn.data runs first)."""
+    """KittiDrive.validate: image sizes against S_rect_02, timestamps, speeds (what fdn.data.snippets runs first)."""
     drive = write_drive(tmp_path / "a")
     KittiDrive(drive).validate()
     # a standing car's velocity noise reads as 0 km/h; backwards driving is an error naming the file and 'vf'
@@ -245,7 +245,7 @@ def test_validate_before_work(tmp_path):
         with pytest.raises(FormatError, match=rf"{stamps}: {match}"):
             KittiDrive(drive).validate()
     # the data path validates before any work
-    from fdn.data import SnippetDataset
+    from fdn.data.snippets import SnippetDataset
 
     with pytest.raises(FormatError, match=rf"{stamps}"):
         SnippetDataset.from_config(_kitti_cfg(drive), augment=False)
@@ -261,7 +261,7 @@ def _kitti_cfg(drive: Path, *overrides: str):
 
 
 def test_preset_and_snippets(drive):
-    from fdn.data import SnippetDataset
+    from fdn.data.snippets import SnippetDataset
 
     cfg = load_config("kitti")
     assert cfg.model.output == "depth" and not cfg.model.deformable and cfg.data.format == "kitti"
@@ -285,7 +285,7 @@ def test_preset_and_snippets(drive):
     # a second drive of the same day shares the calibration: one camera object, one batch camera
     import shutil
 
-    from fdn.data import collate_snippets
+    from fdn.data.snippets import collate_snippets
 
     twin = drive.parent / DRIVE.replace("0001", "0002")
     if not twin.exists():
@@ -312,8 +312,8 @@ def test_preset_and_snippets(drive):
 def test_depth_network_is_warped_as_distance(drive):
     """The analytic scene, its true depth and the true motion: the trainer's warp of the
     source reproduces the target only because depth becomes distance before warping."""
-    from fdn.train import _depth_to_distance
-    from fdn.warp import inverse_warp
+    from fdn.geometry.warp import inverse_warp
+    from fdn.training.train import _depth_to_distance
 
     cam = KittiDrive(drive).camera
     s = _positions()
@@ -336,7 +336,7 @@ def test_depth_network_is_warped_as_distance(drive):
 
 
 def test_two_training_steps_are_finite(drive, tmp_path):
-    from fdn.train import Trainer
+    from fdn.training.train import Trainer
 
     cfg = _kitti_cfg(drive, "train.max_steps=2", "train.epochs=100", "train.log_every=1",
                      "train.image_log_every=0", "data.max_snippets=2")  # fmt: skip
@@ -347,8 +347,8 @@ def test_two_training_steps_are_finite(drive, tmp_path):
 
 
 def test_evaluation_compares_depth_with_median_scaling_and_eigen_crop(drive, tmp_path):
-    from fdn.evaluate import main
-    from fdn.train import build_networks, save_model_checkpoint
+    from fdn.evaluation.evaluate import main
+    from fdn.training.train import build_networks, save_model_checkpoint
 
     cfg = _kitti_cfg(drive)
     torch.manual_seed(3)
@@ -387,17 +387,17 @@ def test_evaluation_compares_depth_with_median_scaling_and_eigen_crop(drive, tmp
     for key in METRIC_NAMES:
         assert result["metrics"]["80"][key] == pytest.approx(np.mean([m[key] for m in per_image]), rel=1e-5)
     md = (out / "metrics.md").read_text()
-    # proj_depth of raw drives is not the paper's split: no paper row beside it (fdn/kitti_eigen.py has that)
+    # proj_depth of raw drives is not the paper's split: no paper row beside it (fdn/evaluation/kitti_eigen.py has that)
     assert "Paper (KITTI" not in md and "0.117" not in md and "not comparable" in md
     assert "Eigen crop" in md and "median scaling" in md
 
 
 def test_trainer_warps_a_depth_network_with_distance(drive, tmp_path, monkeypatch):
-    """A depth network predicting z = 5 m everywhere: fdn.train hands the warp 5 |(x, y, 1)|, at every
+    """A depth network predicting z = 5 m everywhere: fdn.training.train hands the warp 5 |(x, y, 1)|, at every
     scale with the rays of that scale's resolution (loss.scale_resolution = "own")."""
-    import fdn.objective as objective
-    import fdn.train as train
-    from fdn.data import collate_snippets
+    import fdn.objective.objective as objective
+    import fdn.training.train as train
+    from fdn.data.snippets import collate_snippets
 
     cfg = _kitti_cfg(drive, "data.max_snippets=1", "data.color_augmentation=false")
     trainer = train.Trainer(cfg, tmp_path / "run")
@@ -409,7 +409,7 @@ def test_trainer_warps_a_depth_network_with_distance(drive, tmp_path, monkeypatc
 
     trainer.distance_net = Constant()
     seen: list[torch.Tensor] = []
-    real = objective.inverse_warp  # the trainer's objective lives in fdn.objective
+    real = objective.inverse_warp  # the trainer's objective lives in fdn.objective.objective
 
     def spy(source, distance, T, camera):
         seen.append(distance.detach())

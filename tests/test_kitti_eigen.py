@@ -1,4 +1,4 @@
-"""KITTI as released (fdn/kitti_eigen.py): tiny folders in the exact raw / depth-benchmark
+"""KITTI as released (fdn/evaluation/kitti_eigen.py): tiny folders in the exact raw / depth-benchmark
 layouts, a synthetic Velodyne scan whose points are built backwards from the pixels and
 depths they must land on (so the expected ground-truth map is known without projecting),
 and the monodepth2 evaluation protocol recomputed by hand."""
@@ -13,8 +13,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from fdn.errors import UserError
-from fdn.io_woodscape import FormatError, MissingDataError
-from fdn.kitti_eigen import KittiEigenSplit, evaluate_split, read_test_files, report_markdown, velodyne_depth_map
+from fdn.evaluation.kitti_eigen import KittiEigenSplit, evaluate_split, read_test_files, report_markdown, velodyne_depth_map
+from fdn.sources.woodscape import FormatError, MissingDataError
 
 W, H = 64, 40
 DATE = "2011_09_26"
@@ -195,10 +195,10 @@ def test_bad_split_files_and_missing_files_name_them(kitti, tmp_path) -> None:
 
 
 def test_checkpoint_evaluation_end_to_end(kitti, tmp_path) -> None:
-    from fdn.config import load_config
-    from fdn.evaluate import main
-    from fdn.kitti_eigen import evaluate_checkpoint
     from fdn.checkpoint import build_networks, save_model_checkpoint
+    from fdn.config import load_config
+    from fdn.evaluation.evaluate import main
+    from fdn.evaluation.kitti_eigen import evaluate_checkpoint
 
     cfg = load_config("kitti", ["data.width=64", "data.height=32", "train.device=cpu"])
     net, _ = build_networks(cfg)

@@ -12,11 +12,11 @@ import pytest
 import torch
 
 from fdn.config import load_config
-from fdn.curve import load_curve
-from fdn.data import collate_snippets
+from fdn.data.snippets import collate_snippets
+from fdn.evaluation.curve import load_curve
+from fdn.geometry.pose import invert_transform, pose_to_transform
 from fdn.nn.networks import travel_direction
-from fdn.pose import invert_transform, pose_to_transform
-from fdn.train import Trainer
+from fdn.training.train import Trainer
 
 
 @pytest.fixture(scope="module")

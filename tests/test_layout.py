@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 from PIL import Image
 
-from fdn.camera import FisheyeCamera
+from fdn.geometry.camera import FisheyeCamera
 from fdn.paths import default_calibration, default_image
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -3,14 +3,14 @@ network sizes, must beat their image-blind prior on a held-out scene, and the la
 must learn no worse than the smaller one at equal steps (benchmarks/gate.py holds the
 weights gate).
 
-The prior (fdn.baselines: for every pixel, the median ground-truth distance of the
+The prior (fdn.evaluation.baselines: for every pixel, the median ground-truth distance of the
 training frames) never looks at the image; on a fixed rig in similar streets it is
 strong. A network that does not beat it after training has not learnt to read distance
 from the image: a broken loss, warp, pose, scale or data path shows up here as a failure,
 not as a silently worse number. The loss never reads the ground truth.
 
 The two sizes catch what breaks with resolution: until the objective computed each
-scale at its own resolution (fdn.objective, loss.scale_resolution), 256x128 left the
+scale at its own resolution (fdn.objective.objective, loss.scale_resolution), 256x128 left the
 nearest road far while 128x64 learnt it (README, "The resolution failure"). Measured on
 the 2-core AMD EPYC, 120 steps each, Abs Rel at 40 m on the held-out scene against the
 prior: 128x64 0.511 / 0.605, 256x128 0.566 / 0.618; with every scale upsampled to the
@@ -33,11 +33,11 @@ from pathlib import Path
 import pytest
 from filelock import FileLock
 
-from fdn.baselines import fit_baselines
 from fdn.checkpoint import load_distance_net
 from fdn.config import load_config
-from fdn.train import Trainer
-from fdn.validation import HeldOutFrames
+from fdn.evaluation.baselines import fit_baselines
+from fdn.evaluation.validation import HeldOutFrames
+from fdn.training.train import Trainer
 
 #: Three training scenes and a held-out one (another seed), at the benchmark's rendering settings.
 SMALL_SET = """name = "learning_gate"

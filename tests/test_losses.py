@@ -1,4 +1,4 @@
-"""Tests of fdn.losses against independent references (scipy, numpy, closed forms)."""
+"""Tests of fdn.objective.losses against independent references (scipy, numpy, closed forms)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import pytest
 import torch
 from scipy import ndimage
 
-from fdn import losses as L
+from fdn.objective import losses as L
 
 
 def _rand(*shape: int, seed: int = 0, dtype=torch.float64) -> torch.Tensor:

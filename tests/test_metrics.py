@@ -1,4 +1,4 @@
-"""Tests of fdn.metrics against independent numpy formulas and hand-computed values."""
+"""Tests of fdn.evaluation.metrics against independent numpy formulas and hand-computed values."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from fdn import metrics as M
+from fdn.evaluation import metrics as M
 
 
 def _reference(pred: np.ndarray, gt: np.ndarray) -> dict[str, float]:
@@ -201,7 +201,7 @@ def test_comparison_table_marks_rows_against_the_prior():
 
 
 def test_error_breakdown_pools_pixels_per_distance_band_and_image_band():
-    from fdn.metrics import error_breakdown
+    from fdn.evaluation.metrics import error_breakdown
 
     gt = np.array([[2.0, 8.0], [15.0, 30.0], [0.0, 50.0]])  # 0: no surface; 50 > cap 40
     pred = np.array([[3.0, 8.0], [13.0, 60.0], [5.0, 5.0]])  # 60 is clamped to the cap

@@ -1,15 +1,15 @@
-"""The multi-scale objective (fdn.objective, loss.scale_resolution) on an analytic road.
+"""The multi-scale objective (fdn.objective.objective, loss.scale_resolution) on an analytic road.
 
 A fisheye camera 0.8 m above a textured ground plane drives forward 0.5 m per frame (the
 benchmark's 27 km/h at 15 fps). Everything is computed here in closed form from the
-documented radial_poly model (conftest.RadialPolyReference, never fdn.camera): the rays of
+documented radial_poly model (conftest.RadialPolyReference, never fdn.geometry.camera): the rays of
 every pixel, the distance to the plane, and the three frames (the texture, a sum of
 sinusoids with wavelengths from 3 cm to 3 m, integrated over 3x3 sub-pixel rays). Close to
 the camera the road's ground-truth flow is 24 pixels (median) at 256x192: far outside the
 one-pixel reach of the bilinear sampler's gradient, and 3 pixels at 1/8 of the resolution.
 
 1. Exact pyramid: at its own resolution a scale's images (area-averaged) and camera
-   (fdn.camera resized, CONVENTIONS.md) agree: at the true distance and poses the error is
+   (fdn.geometry.camera resized, CONVENTIONS.md) agree: at the true distance and poses the error is
    lowest with that camera, and higher with its principal point moved by a fraction of a
    pixel (a naive resize that drops the half-pixel term moves it by (1 - 2^-s) / 2).
 2. The reach of the coarse scale (the paper's reason for 4 scales): with the distance
@@ -28,8 +28,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from fdn import objective
-from fdn.camera import FisheyeCamera
+from fdn.geometry.camera import FisheyeCamera
+from fdn.objective import objective
 
 W, H = 256, 192
 CAMERA_HEIGHT = 0.8  # metres above the road (camera y points down)
@@ -102,7 +102,7 @@ def _loss(road, k: torch.Tensor | float, scale: int, mode: str, camera=None) -> 
 
 def test_the_road_moves_far_beyond_the_bilinear_reach(road):
     """The premise: near the camera the ground-truth flow is many pixels, at 1/8 resolution about one."""
-    from fdn.warp import backproject, project_points, transform_map
+    from fdn.geometry.warp import backproject, project_points, transform_map
 
     cam, _, truth, poses, keep = road
     uv, _ = project_points(transform_map(poses[(0, 1)], backproject(truth[1], cam)), cam)

@@ -1,8 +1,8 @@
 """Oracles for the whole differentiable path, before any network.
 
 On rendered sequences (albedo and path-traced shading) with their ground-truth
-distance and poses, going through fdn.data (exact camera) and the training
-objective itself (fdn.objective, the code Trainer.compute_losses calls, fed
+distance and poses, going through fdn.data.snippets (exact camera) and the training
+objective itself (fdn.objective.objective, the code Trainer.compute_losses calls, fed
 ground truth instead of the networks' outputs):
 
 1. every term of Eq. (13) is lowest at the true distance and the true poses:
@@ -29,11 +29,11 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from fdn import losses, objective
 from fdn.config import load_config
-from fdn.data import SnippetDataset
-from fdn.metrics import distance_metrics
-from fdn.pose import euler_to_matrix, make_transform
+from fdn.data.snippets import SnippetDataset
+from fdn.evaluation.metrics import distance_metrics
+from fdn.geometry.pose import euler_to_matrix, make_transform
+from fdn.objective import losses, objective
 
 SIZE = (128, 96)
 STRIDE = 3  # frames between target and sources: 0.75 m baseline at 27 km/h and 30 fps
@@ -79,10 +79,10 @@ def _smooth_support(distance: torch.Tensor, rel: float = 0.1) -> torch.Tensor:
 
 
 def _terms(s, dynamic: torch.Tensor, scale: float, T_source_centre: dict[int, torch.Tensor], options):
-    """Eq. (13) through fdn.objective with ground truth in place of the networks' outputs.
+    """Eq. (13) through fdn.objective.objective with ground truth in place of the networks' outputs.
 
     distance: the true maps of every frame times ``scale`` (0 = sky stays invalid in the
-    warp); poses: every pair composed from the centre's by fdn.objective.snippet_poses, the
+    warp); poses: every pair composed from the centre's by fdn.objective.objective.snippet_poses, the
     composition the trainer uses on PoseNet's output. Moving objects break the
     static-scene assumption of the warp, so ``keep`` removes them from the targets.
     """
@@ -180,14 +180,14 @@ def _gaussian_blur(image: torch.Tensor, sigma: float) -> torch.Tensor:
 
 
 def _optimise_free_map(s, keep: torch.Tensor, poses: list[torch.Tensor], start: float) -> torch.Tensor:
-    """Free log-distance map [1,1,H,W] optimised with Adam through fdn.warp + fdn.losses.
+    """Free log-distance map [1,1,H,W] optimised with Adam through fdn.geometry.warp + fdn.objective.losses.
 
     Coarse to fine: the map is log(start) + up(P8) + up(P4), P8 / P4 free grids at 1/8 and
     1/4 of the resolution, bilinearly upsampled (a per-pixel map is under-determined on
     flat paint: measured, it drifts even when started at the truth). Stages blur the
     images (sigma 4, 2, 1 px) so that the constant start is inside the basin of the
     photometric loss (its gradient only sees about a pixel around the current match);
-    stage 1 moves P8 only. Loss: fdn.objective.photometric_forward (per-pixel minimum over
+    stage 1 moves P8 only. Loss: fdn.objective.objective.photometric_forward (per-pixel minimum over
     the sources, Eq. 8) over ``keep`` + 0.05 smoothness (Eq. 11).
     """
     camera = s["camera"]

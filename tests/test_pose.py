@@ -1,4 +1,4 @@
-"""fdn.pose against scipy rotations and closed forms (float32 and float64)."""
+"""fdn.geometry.pose against scipy rotations and closed forms (float32 and float64)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from fdn.pose import (
+from fdn.geometry.pose import (
     euler_to_matrix,
     invert_transform,
     make_transform,

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from fdn.camera import FisheyeCamera
+from fdn.geometry.camera import FisheyeCamera
 from fdn.nn.networks import PoseNet, travel_direction
 
 

@@ -1,4 +1,4 @@
-"""fdn.predict on the real WoodScape image + calibration (1280x966), folders and videos,
+"""fdn.inference on the real WoodScape image + calibration (1280x966), folders and videos,
 with a randomly initialised tiny network; the maps are checked against an independent
 crop -> resize -> network -> upsample computed here with OpenCV and torch."""
 
@@ -12,11 +12,11 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from fdn.camera import FisheyeCamera
 from fdn.checkpoint import build_networks, save_model_checkpoint
 from fdn.config import load_config
 from fdn.errors import UserError
-from fdn.predict import main
+from fdn.geometry.camera import FisheyeCamera
+from fdn.inference import main
 
 
 @pytest.fixture(scope="module")

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from fdn.camera import FisheyeCamera
+from fdn.geometry.camera import FisheyeCamera
 from synth.render import AnalyticSphere, Renderer, SensorEffects, denoise_demodulated, srgb_decode, srgb_encode
 from synth.sequence import default_calibration_path
 from synth.trajectory import Centreline, EgoTrajectory, PathFollower, SpeedProfile

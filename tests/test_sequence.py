@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 import torch
 
-from fdn.camera import FisheyeCamera
-from fdn.io_woodscape import FormatError, MissingDataError, SequenceFolder, load_calibration
+from fdn.geometry.camera import FisheyeCamera
+from fdn.sources.woodscape import FormatError, MissingDataError, SequenceFolder, load_calibration
 from synth.sequence import SequenceError, default_calibration_path, render_sequence, sequence_poses
 from synth.trajectory import Centreline, EgoTrajectory, PathFollower, SpeedProfile
 from synth.world import MovingObject, Surface, World
@@ -169,7 +169,7 @@ def city_albedo(tmp_path_factory) -> Path:
 
 def _warp_errors(folder: Path, target: int, source: int) -> dict[str, float]:
     """Median |I_s warped into t - I_t| on unoccluded static pixels: true pose, 15 % scale, 1 deg rotation."""
-    from fdn.warp import inverse_warp, warp_distance
+    from fdn.geometry.warp import inverse_warp, warp_distance
 
     seq = SequenceFolder(folder)
     cam = seq.camera

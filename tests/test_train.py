@@ -1,4 +1,4 @@
-"""fdn.config and fdn.train: configuration errors, the training loop on a tiny rendered
+"""fdn.config and fdn.training.train: configuration errors, the training loop on a tiny rendered
 sequence (the loss goes down), exact resume, finite losses at zero speed, a clear stop on NaN."""
 
 from __future__ import annotations
@@ -14,8 +14,8 @@ import torch
 
 from fdn.checkpoint import load_checkpoint
 from fdn.config import ConfigError, available_presets, config_from_dict, config_to_dict, load_config, save_config
-from fdn.data import SnippetDataset, collate_snippets
-from fdn.train import NonFiniteLossError, Trainer, TrainingInterrupted, main
+from fdn.data.snippets import SnippetDataset, collate_snippets
+from fdn.training.train import NonFiniteLossError, Trainer, TrainingInterrupted, main
 
 
 # ----------------------------------------------------------------------------- configuration

@@ -1,4 +1,4 @@
-"""fdn.validation: pose errors against scipy, and the held-out frames give fdn eval's numbers."""
+"""fdn.evaluation.validation: pose errors against scipy, and the held-out frames give fdn eval's numbers."""
 
 from __future__ import annotations
 
@@ -10,15 +10,15 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from fdn.baselines import BaselineNet
-from fdn.camera import FisheyeCamera
 from fdn.config import load_config
 from fdn.errors import UserError
-from fdn.evaluate import evaluate, metrics_markdown
-from fdn.metrics import distance_metrics
-from fdn.train import build_networks, save_model_checkpoint
-from fdn.validation import (HeldOutFrames, HeldOutSnippets, evenly_spaced, pose_errors, rotation_error_deg,
-                            translation_angle_deg)  # fmt: skip
+from fdn.evaluation.baselines import BaselineNet
+from fdn.evaluation.evaluate import evaluate, metrics_markdown
+from fdn.evaluation.metrics import distance_metrics
+from fdn.evaluation.validation import (HeldOutFrames, HeldOutSnippets, evenly_spaced, pose_errors, rotation_error_deg,
+                                       translation_angle_deg)  # fmt: skip
+from fdn.geometry.camera import FisheyeCamera
+from fdn.training.train import build_networks, save_model_checkpoint
 from test_data import write_sequence
 
 W, H = 160, 120
@@ -113,8 +113,8 @@ def test_small_rotations_survive_float32():
 
 
 def test_fdn_eval_reports_the_baselines_and_the_curve(dataset, tmp_path):
-    from fdn.baselines import evaluate_baselines
-    from fdn.curve import LearningCurve
+    from fdn.evaluation.baselines import evaluate_baselines
+    from fdn.evaluation.curve import LearningCurve
 
     cfg = load_config("smoke", ["model.deformable=false", f"data.dataset={dataset}"])
     torch.manual_seed(2)

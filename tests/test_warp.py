@@ -1,7 +1,7 @@
-"""fdn.warp against an analytic scene: a textured plane seen from two known poses.
+"""fdn.geometry.warp against an analytic scene: a textured plane seen from two known poses.
 
 All ground truth is computed here from the documented radial_poly model
-(conftest.RadialPolyReference: its own root finding, never fdn.camera): the
+(conftest.RadialPolyReference: its own root finding, never fdn.geometry.camera): the
 target's per-pixel rays and distances (ray-plane intersection), both images (an
 analytic texture evaluated at the intersections), the source pixel each target
 pixel lands on, and the visibility (ego) mask.
@@ -17,8 +17,8 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from fdn.camera import FisheyeCamera
-from fdn.warp import backproject, inverse_warp, project_points, warp_distance
+from fdn.geometry.camera import FisheyeCamera
+from fdn.geometry.warp import backproject, inverse_warp, project_points, warp_distance
 
 W, H = 320, 240
 EVAL_CAP = 10.0  # metres: keep the evaluation away from the plane's horizon (texture aliasing)
@@ -58,7 +58,7 @@ class PlaneScene:
         self.e1 /= np.linalg.norm(self.e1)
         self.e2 = np.cross(self.n, self.e1)
         self.R, self.t = R_st, t_st  # X_source = R X_target + t
-        self.rays = ref.rays(ref.pixel_grid())  # [H, W, 3] independent of fdn.camera
+        self.rays = ref.rays(ref.pixel_grid())  # [H, W, 3] independent of fdn.geometry.camera
         assert np.isfinite(self.rays).all()
 
     def texture(self, X_target: np.ndarray) -> np.ndarray:

@@ -1,5 +1,5 @@
 """The WoodScape release as published: the synthetic writer (synth/release.py), the reader
-(fdn/io_woodscape_release.py) and the N = 2 training pairs (fdn/data_release.py), end to end
+(fdn/sources/woodscape_release.py) and the N = 2 training pairs (fdn/data/release.py), end to end
 on rendered data with exact ground truth.
 
 References are independent of the reader: the raw JSON files parsed here, the rendered
@@ -20,11 +20,11 @@ import pytest
 import torch
 
 from fdn.config import ConfigError, DataConfig, load_config
-from fdn.data import collate_snippets
-from fdn.data_release import ReleasePairDataset
-from fdn.io_woodscape import FormatError, MissingDataError, SequenceFolder
-from fdn.io_woodscape_release import CAMERAS, WoodScapeRelease, read_split_file
-from fdn.warp import inverse_warp
+from fdn.data.release import ReleasePairDataset
+from fdn.data.snippets import collate_snippets
+from fdn.geometry.warp import inverse_warp
+from fdn.sources.woodscape import FormatError, MissingDataError, SequenceFolder
+from fdn.sources.woodscape_release import CAMERAS, WoodScapeRelease, read_split_file
 
 SIZE = (128, 96)  # rendered = network size (multiples of 32): no resampling between GT and images
 
@@ -161,7 +161,7 @@ def test_pairs_warp_with_their_own_calibration_and_ground_truth(release: Path) -
 
 @pytest.mark.slow
 def test_batches_mix_cameras_and_train_on_pairs(release: Path, tmp_path: Path) -> None:
-    from fdn.train import Trainer
+    from fdn.training.train import Trainer
 
     cfg = load_config("woodscape", [f"data.root={release}", "data.split=train", "data.width=64", "data.height=32",
                                     "data.crop=[]", "model.deformable=false", "train.batch_size=2",
@@ -304,9 +304,9 @@ def test_stand_in_rig_looks_where_its_names_say(front_camera) -> None:
 
 @pytest.mark.slow
 def test_eval_on_a_rendered_release(release: Path, tmp_path: Path, monkeypatch) -> None:
-    import fdn.eval_release as er
+    import fdn.evaluation.release as er
     from fdn.checkpoint import build_networks, save_model_checkpoint
-    from fdn.evaluate import main as eval_main
+    from fdn.evaluation.evaluate import main as eval_main
 
     cfg = load_config("woodscape", ["data.crop=[]", "data.width=128", "data.height=96", "model.deformable=false"])
     save_model_checkpoint(tmp_path / "ckpt.pt", cfg, build_networks(cfg)[0])

@@ -5,7 +5,7 @@ installed torch into fdn/nn/_build/ (scripts/setup.sh runs it, so `make setup`
 builds it); `load()` loads a build that matches the current sources and torch
 version and registers ``torch.ops.fdn.deform_im2col`` (+ backward), the
 deformable convolution's gather, and ``torch.ops.fdn.fisheye_pixel_rays``,
-fdn.camera's per-pixel ray table.
+fdn.geometry.camera's per-pixel ray table.
 Anything missing (no compiler, a stale or absent build, a non-CPU torch
 without the headers) leaves the pure-torch path in place: `load()` returns
 False and `why_unavailable()` says why, once, in one line.

@@ -197,7 +197,7 @@ def pose_pairs(images: Tensor, centre: int, sources: Sequence[int],
 def travel_direction(T_vehicle_camera: Any) -> np.ndarray:
     """Unit direction of travel (vehicle +x, ISO 8855 forward) in the camera frame: float64 [3].
 
-    T_vehicle_camera: [4, 4] camera -> vehicle (fdn.camera.FisheyeCamera.T_vehicle_camera).
+    T_vehicle_camera: [4, 4] camera -> vehicle (fdn.geometry.camera.FisheyeCamera.T_vehicle_camera).
     A front camera gets about (0, 0, 1) (its z axis), a rear camera about (0, 0, -1),
     a side camera about (+-1, 0, 0). Driving forward by d metres, the transform from the
     earlier camera to the later one, T_later_earlier, has translation -d * direction.
@@ -213,12 +213,12 @@ class PoseNet(nn.Module):
     """Pose network on an image pair.
 
     forward(first [B, 3, H, W], second [B, 3, H, W], both in [0, 1])
-        -> (euler [B, 3] radians (rx, ry, rz; fdn.pose convention R = Rz Ry Rx),
+        -> (euler [B, 3] radians (rx, ry, rz; fdn.geometry.pose convention R = Rz Ry Rx),
             translation [B, 3])
     describing T_second_first: it maps points of the first image's camera into
     the second's. Called as (target, source) it is T_source_target (the paper's
     T_{t->t'}); called in temporal order (earlier, later) it is T_later_earlier.
-    The translation is up to scale; fdn.pose.scale_translation gives it metric
+    The translation is up to scale; fdn.geometry.pose.scale_translation gives it metric
     length. `set_initial_translation(v)` makes the untrained output point along v.
     """
 

@@ -16,8 +16,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from fdn.camera import CameraModel
-from fdn.camera_batch import Cameras, per_sample, pixel_valid
+from fdn.geometry.camera import CameraModel
+from fdn.geometry.camera_batch import Cameras, per_sample, pixel_valid
 
 __all__ = ["backproject", "project_points", "uv_to_grid", "inverse_warp", "warp_distance", "transform_map"]
 

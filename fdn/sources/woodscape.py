@@ -15,7 +15,7 @@ FileNotFoundError). Malformed files raise :class:`FormatError`; both name the
 file and the field. fdn never imports synth: this module is the only reader.
 
 :meth:`SequenceFolder.validate` checks a whole folder before training or
-evaluation starts (fdn.data calls it): every image's size against the
+evaluation starts (fdn.data.snippets calls it): every image's size against the
 calibration (headers only, nothing decoded), every ground-truth file's shape,
 and the vehicle data as a series (:func:`check_vehicle_series`): timestamps in
 microseconds, strictly increasing, 1 ms to 10 s apart; speeds finite and >= 0.
@@ -32,8 +32,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from fdn.camera import CalibrationError, FisheyeCamera
 from fdn.errors import UserError
+from fdn.geometry.camera import CalibrationError, FisheyeCamera
 
 __all__ = [
     "FormatError",
@@ -207,7 +207,7 @@ class SequenceFolder:
         self.path = Path(path)
         if not self.path.is_dir():
             raise MissingDataError(f"{self.path}: sequence folder not found")
-        from fdn.io_woodscape_release import reject_release  # here: that module imports this one
+        from fdn.sources.woodscape_release import reject_release  # here: that module imports this one
 
         reject_release(self.path, "a sequence folder (calibration.json, rgb/, vehicle_data/)")
         rgb_dir = next((self.path / d for d in _RGB_DIRS if (self.path / d).is_dir()), None)

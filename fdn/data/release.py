@@ -1,8 +1,8 @@
-"""Training pairs from the WoodScape release as published (fdn.io_woodscape_release).
+"""Training pairs from the WoodScape release as published (fdn.sources.woodscape_release).
 
 The release has no sequences, only (previous, current) pairs of one camera, so a
 training sample is a snippet of N = 2 frames: index 0 the previous image t-1,
-index 1 the current image t. fdn.train's objective with N = 2 takes the centre
+index 1 the current image t. fdn.training.train's objective with N = 2 takes the centre
 c = N // 2 = 1, the current image, as the target, and runs every term a pair
 allows (paper Eq. 13):
 
@@ -19,8 +19,8 @@ percentile); two more CSDCL pairs; and a second, independently scaled pose.
 
 Each sample carries its own calibration (one file per image), cropped and resized
 exactly like its images; a batch mixes cameras, and
-:func:`fdn.data.collate_snippets` then passes a list of B cameras to fdn.warp.
-The sample dict is :class:`fdn.data.SnippetDataset`'s (images [2, 3, h, w], dx
+:func:`fdn.data.snippets.collate_snippets` then passes a list of B cameras to fdn.geometry.warp.
+The sample dict is :class:`fdn.data.snippets.SnippetDataset`'s (images [2, 3, h, w], dx
 [2, 2], camera, ...) plus ``camera_name`` ("FV", "MVL", "MVR", "RV") and
 ``sample`` ("00019_FV").
 """
@@ -35,7 +35,7 @@ import torch
 from torch.utils.data import Dataset
 
 from fdn.config import Config, ConfigError, DataConfig
-from fdn.data import (
+from fdn.data.snippets import (
     DataError,
     color_jitter,
     displacement_matrix,
@@ -46,7 +46,7 @@ from fdn.data import (
     sample_jitter_params,
     scaled_crop,
 )
-from fdn.io_woodscape_release import ReleaseSample, WoodScapeRelease
+from fdn.sources.woodscape_release import ReleaseSample, WoodScapeRelease
 
 __all__ = ["RELEASE_FORMAT", "ReleasePairDataset"]
 

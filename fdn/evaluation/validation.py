@@ -1,10 +1,10 @@
 """Ground-truth validation while training: a fixed held-out subset, evaluated every K steps.
 
 The loss never reads ground truth; this module does, for the learning curve only
-(``fdn.curve``). Two held-out sets, loaded once:
+(``fdn.evaluation.curve``). Two held-out sets, loaded once:
 
 * :class:`HeldOutFrames`: evenly spaced frames of a split, preprocessed exactly as
-  ``fdn.evaluate`` does (crop, resize; the prediction at full network resolution
+  ``fdn.evaluation.evaluate`` does (crop, resize; the prediction at full network resolution
   upsampled bilinearly to the cropped ground truth, pixels with ground truth inside
   the camera's field of view, Eigen metrics with predictions clamped to [1e-3, cap],
   no median scaling). ``evaluate(net)`` gives the same numbers ``fdn eval`` gives on
@@ -31,9 +31,9 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from fdn.config import Config
-from fdn.data import FrameDataset, SnippetDataset, collate_snippets, sequences_for_split
+from fdn.data.snippets import FrameDataset, SnippetDataset, collate_snippets, sequences_for_split
 from fdn.errors import UserError
-from fdn.metrics import MetricAccumulator, error_breakdown
+from fdn.evaluation.metrics import MetricAccumulator, error_breakdown
 
 __all__ = [
     "HeldOutFrames",
@@ -121,7 +121,7 @@ class HeldOutFrames:
             gt = seq.distance_full(frame)
             if gt is None:
                 continue
-            if si not in fov:  # field of view of the cropped recording's camera (as fdn.evaluate)
+            if si not in fov:  # field of view of the cropped recording's camera (as fdn.evaluation.evaluate)
                 c, cam = seq.crop, seq.folder.camera
                 if (c.x0, c.y0, c.width, c.height) != (0, 0, cam.width, cam.height):
                     cam = cam.cropped(c.x0, c.y0, c.width, c.height)
@@ -141,7 +141,7 @@ class HeldOutFrames:
     @torch.no_grad()
     def predict(self, net: torch.nn.Module, batch_size: int = 8) -> list[np.ndarray]:
         """Distance [h, w] at network resolution for every frame (float32 numpy; depth nets converted)."""
-        from fdn.camera import depth_to_distance
+        from fdn.geometry.camera import depth_to_distance
 
         was_training = net.training
         net.eval()
@@ -162,7 +162,7 @@ class HeldOutFrames:
             net.train(was_training)
 
     def predict_upsampled(self, net: torch.nn.Module, batch_size: int = 8) -> list[np.ndarray]:
-        """:meth:`predict` upsampled bilinearly to each frame's ground truth [H, W] (as fdn.evaluate compares)."""
+        """:meth:`predict` upsampled bilinearly to each frame's ground truth [H, W] (as fdn.evaluation.evaluate compares)."""
         return [F.interpolate(torch.from_numpy(p)[None, None], size=gt.shape, mode="bilinear",
                               align_corners=False)[0, 0].numpy() for p, gt in zip(self.predict(net, batch_size), self.gt)]  # fmt: skip
 
@@ -176,7 +176,7 @@ class HeldOutFrames:
                 "scale": {f"{c:g}": res[c]["scale_median"] for c in self.caps}, "frames": len(self)}  # fmt: skip
 
     def breakdown(self, net: torch.nn.Module, cap: float = 40.0, batch_size: int = 8, **bands: Any) -> dict[str, Any]:
-        """fdn.metrics.error_breakdown of ``net`` on these frames: Abs Rel per distance band and image band."""
+        """fdn.evaluation.metrics.error_breakdown of ``net`` on these frames: Abs Rel per distance band and image band."""
         return error_breakdown(self.predict_upsampled(net, batch_size), self.gt, self.valid, cap, **bands)
 
 

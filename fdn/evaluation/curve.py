@@ -78,7 +78,7 @@ class LearningCurve:
     def add(self, step: int, elapsed_s: float, **values: Any) -> dict[str, Any]:
         """Append the point of optimiser step ``step`` (``elapsed_s`` training seconds) and write the file."""
         if self.points and step < int(self.points[-1]["step"]):
-            raise ValueError(f"fdn.curve: step {step} after step {self.points[-1]['step']}")
+            raise ValueError(f"fdn.evaluation.curve: step {step} after step {self.points[-1]['step']}")
         point = {"step": int(step), "elapsed_s": float(elapsed_s), **_clean(values)}
         if self.points and int(self.points[-1]["step"]) == step:
             self.points[-1] = point  # the same step evaluated again (e.g. the final point)
@@ -124,7 +124,7 @@ def draw_run_curve(curve_path: str | os.PathLike[str], out_png: str | os.PathLik
     horizontal lines. Returns the PNG path.
     """
     from fdn import viz
-    from fdn.baselines import BASELINE_NAMES, baselines_if_available
+    from fdn.evaluation.baselines import BASELINE_NAMES, baselines_if_available
 
     curve = load_curve(curve_path)
     lines: dict[str, float] = {}

@@ -52,14 +52,14 @@ import numpy as np
 import torch
 
 from fdn.atomic import atomic_write_text, write_json
-from fdn.camera import CalibrationError
 from fdn.checkpoint import load_distance_net, resolve_device
-from fdn.data import network_camera, preprocess_image, scaled_crop
+from fdn.data.snippets import network_camera, preprocess_image, scaled_crop
 from fdn.errors import UserError
-from fdn.evaluate import predict_frame
-from fdn.io_kitti import read_calib_cam_to_cam, read_depth_png
-from fdn.io_woodscape import FormatError, MissingDataError
-from fdn.metrics import METRIC_NAMES, distance_metrics, eigen_crop_mask
+from fdn.evaluation.evaluate import predict_frame
+from fdn.evaluation.metrics import METRIC_NAMES, distance_metrics, eigen_crop_mask
+from fdn.geometry.camera import CalibrationError
+from fdn.sources.kitti import read_calib_cam_to_cam, read_depth_png
+from fdn.sources.woodscape import FormatError, MissingDataError
 
 __all__ = [
     "KITTI_SPLITS",
@@ -297,7 +297,7 @@ def _image_metrics(pred: np.ndarray, gt: np.ndarray, split: str) -> dict[str, fl
     p, g = pred[mask].astype(np.float64), gt[mask].astype(np.float64)
     ratio = float(np.median(g) / np.median(p))
     p = np.clip(p * ratio, MIN_DEPTH, MAX_DEPTH)
-    # the clamp is done; a cap above every gt value keeps fdn.metrics from masking or clamping again
+    # the clamp is done; a cap above every gt value keeps fdn.evaluation.metrics from masking or clamping again
     m = distance_metrics(p, g, cap=max(MAX_DEPTH, float(g.max())), min_distance=min(MIN_DEPTH, float(g.min())) / 2)
     m["scale"] = ratio
     return m
@@ -394,7 +394,7 @@ def evaluate_checkpoint(
     return results
 
 
-def main(argv: Sequence[str] | None = None, prog: str = "python -m fdn.kitti_eigen") -> int:
+def main(argv: Sequence[str] | None = None, prog: str = "python -m fdn.evaluation.kitti_eigen") -> int:
     parser = argparse.ArgumentParser(prog=prog, description="Evaluate a checkpoint on a KITTI test split "
                                      "(eigen: Velodyne ground truth; eigen_benchmark: depth-benchmark maps).")  # fmt: skip
     parser.add_argument("--checkpoint", required=True)

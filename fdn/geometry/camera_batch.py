@@ -3,8 +3,8 @@
 A batch of snippets carries ``camera``: one camera when every sample shares the
 calibration (the cheap, common case: one pixel-ray cache, vectorised over the
 batch) or a sequence of B cameras (mixed batches, e.g. front and rear views;
-each sample is then vectorised on its own). fdn.data builds it
-(:func:`batch_camera`), fdn.warp and fdn.objective consume it
+each sample is then vectorised on its own). fdn.data.snippets builds it
+(:func:`batch_camera`), fdn.geometry.warp and fdn.objective.objective consume it
 (:func:`per_sample`, :func:`pixel_valid`, :func:`depth_to_distance`).
 """
 
@@ -17,8 +17,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from fdn import camera as _camera
-from fdn.camera import CameraModel, PinholeCamera
+from fdn.geometry import camera as _camera
+from fdn.geometry.camera import CameraModel, PinholeCamera
 
 __all__ = ["Cameras", "per_sample", "pixel_valid", "depth_to_distance", "same_camera", "batch_camera"]
 
@@ -46,7 +46,7 @@ def pixel_valid(
 
 
 def depth_to_distance(depth: Tensor, camera: Cameras) -> Tensor:
-    """Depth z [B, 1, H, W] -> Euclidean distance [B, 1, H, W] (fdn.camera.depth_to_distance per camera)."""
+    """Depth z [B, 1, H, W] -> Euclidean distance [B, 1, H, W] (fdn.geometry.camera.depth_to_distance per camera)."""
     cameras = per_sample(camera, depth.shape[0])
     if cameras is None:
         return _camera.depth_to_distance(depth, camera)

@@ -3,7 +3,7 @@
 Two predictors that never look at the test image, fitted on the ground truth of
 the *training* split with exactly the preprocessing of training and evaluation
 (``data.crop`` scaled to the recording, then the nearest-neighbour resample of
-the ground truth to the network size, ``fdn.data.FrameDataset``):
+the ground truth to the network size, ``fdn.data.snippets.FrameDataset``):
 
 * **constant**: the median of every valid ground-truth distance of every
   training frame (one number, metres);
@@ -30,9 +30,9 @@ import torch
 from torch import Tensor, nn
 
 from fdn.config import Config
-from fdn.data import FrameDataset, sequences_for_split
+from fdn.data.snippets import FrameDataset, sequences_for_split
 from fdn.errors import UserError
-from fdn.validation import HeldOutFrames
+from fdn.evaluation.validation import HeldOutFrames
 
 __all__ = ["Baselines", "BaselineNet", "median_maps", "fit_baselines", "evaluate_baselines", "describe", "BASELINE_NAMES",
            "baselines_if_available", "markdown_rows"]
@@ -54,11 +54,11 @@ def median_maps(distances: np.ndarray, max_distance: float = np.inf) -> tuple[fl
     """
     d = np.asarray(distances, dtype=np.float64)
     if d.ndim != 3:
-        raise ValueError(f"fdn.baselines.median_maps: expected [F, h, w], got shape {d.shape}")
+        raise ValueError(f"fdn.evaluation.baselines.median_maps: expected [F, h, w], got shape {d.shape}")
     with np.errstate(invalid="ignore"):
         valid = np.isfinite(d) & (d > 0) & (d <= max_distance)
     if not valid.any():
-        raise ValueError("fdn.baselines.median_maps: no valid ground-truth value")
+        raise ValueError("fdn.evaluation.baselines.median_maps: no valid ground-truth value")
     constant = float(np.median(d[valid]))
     masked = np.where(valid, d, np.nan)
     seen = valid.any(axis=0)
@@ -83,7 +83,7 @@ class Baselines:
             return np.full(self.prior.shape, self.constant, dtype=np.float32)
         if name == "prior":
             return self.prior
-        raise ValueError(f"fdn.baselines: unknown baseline {name!r} (have {sorted(BASELINE_NAMES)})")
+        raise ValueError(f"fdn.evaluation.baselines: unknown baseline {name!r} (have {sorted(BASELINE_NAMES)})")
 
     def net(self, name: str) -> "BaselineNet":
         return BaselineNet(self.map(name))
@@ -99,12 +99,12 @@ class BaselineNet(nn.Module):
         super().__init__()
         m = torch.as_tensor(np.asarray(distance_map, dtype=np.float32))
         if m.dim() != 2:
-            raise ValueError(f"fdn.baselines.BaselineNet: expected an [h, w] map, got shape {tuple(m.shape)}")
+            raise ValueError(f"fdn.evaluation.baselines.BaselineNet: expected an [h, w] map, got shape {tuple(m.shape)}")
         self.register_buffer("distance_map", m)
 
     def forward(self, image: Tensor) -> dict[int, Tensor]:
         if image.shape[-2:] != self.distance_map.shape:
-            raise ValueError(f"fdn.baselines.BaselineNet: image is {tuple(image.shape[-2:])}, "
+            raise ValueError(f"fdn.evaluation.baselines.BaselineNet: image is {tuple(image.shape[-2:])}, "
                              f"the map {tuple(self.distance_map.shape)}")  # fmt: skip
         return {0: self.distance_map.to(image.device).expand(image.shape[0], 1, *self.distance_map.shape)}
 
@@ -147,8 +147,8 @@ def evaluate_baselines(cfg: Config, data: str | Path | None = None, split: str =
     """Fit the baselines on ``train_split`` and score them on ``split`` as ``fdn eval`` scores a model.
 
     Returns {"constant": {"metrics": {cap: ...}, "scale": {...}}, "prior": {...}, "fit": describe(...)}.
-    The comparison is fdn.validation.HeldOutFrames (same crop, upsampling, pixel
-    selection and metrics as fdn.evaluate; tests/test_validation.py checks it).
+    The comparison is fdn.evaluation.validation.HeldOutFrames (same crop, upsampling, pixel
+    selection and metrics as fdn.evaluation.evaluate; tests/test_validation.py checks it).
     """
 
     fitted = fit_baselines(cfg, data, train_split)
@@ -170,8 +170,8 @@ def baselines_if_available(cfg: Config, data: str | Path, split: str, caps: tupl
 
 
 def markdown_rows(baselines: dict[str, Any], images: int | str = "") -> list[str]:
-    """Rows ``| name | cap m | images | metrics... |`` (fdn.evaluate's table layout) for both baselines."""
-    from fdn.metrics import METRIC_NAMES
+    """Rows ``| name | cap m | images | metrics... |`` (fdn.evaluation.evaluate's table layout) for both baselines."""
+    from fdn.evaluation.metrics import METRIC_NAMES
 
     rows = []
     for key, title in BASELINE_NAMES.items():

@@ -1,5 +1,5 @@
-"""Training snippets from sequence folders: WoodScape schema (fdn.io_woodscape) or raw
-KITTI drives (fdn.io_kitti), chosen by ``data.format`` ("auto" detects the layout).
+"""Training snippets from sequence folders: WoodScape schema (fdn.sources.woodscape) or raw
+KITTI drives (fdn.sources.kitti), chosen by ``data.format`` ("auto" detects the layout).
 
 A snippet is N consecutive frames (paper: N = 3) of one sequence; the centre
 frame is the target of the forward sequence. Snippets with a frame slower than
@@ -41,7 +41,7 @@ index              int                         snippet index in the dataset
 
 :func:`collate_snippets` stacks samples into a batch; ``camera`` becomes one
 camera when every sample has the same calibration, else a list of B cameras
-(``fdn.warp`` accepts either; fdn.camera_batch).
+(``fdn.geometry.warp`` accepts either; fdn.geometry.camera_batch).
 
 Ground truth (distance, poses) is read only when asked: ``load_distance`` /
 ``load_pose``. The self-supervised trainer asks for neither, so its loss
@@ -61,13 +61,13 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from fdn.camera_batch import batch_camera, camera_key, same_camera
 from fdn.config import Config, DataConfig
 from fdn.errors import UserError
-from fdn.io_kitti import KittiDrive, is_kitti_drive
-from fdn.io_woodscape import SequenceFolder
-from fdn.io_woodscape_release import reject_release
-from fdn.pose import vehicle_displacement
+from fdn.geometry.camera_batch import batch_camera, camera_key, same_camera
+from fdn.geometry.pose import vehicle_displacement
+from fdn.sources.kitti import KittiDrive, is_kitti_drive
+from fdn.sources.woodscape import SequenceFolder
+from fdn.sources.woodscape_release import reject_release
 
 __all__ = [
     "DataError",
@@ -243,7 +243,7 @@ def color_jitter(images: torch.Tensor, params: dict[str, Any]) -> torch.Tensor:
 
 
 def displacement_matrix(speeds_kmh: Sequence[float], timestamps_us: Sequence[float]) -> torch.Tensor:
-    """[N, N] vehicle displacement (metres) between every pair of frames, via fdn.pose.
+    """[N, N] vehicle displacement (metres) between every pair of frames, via fdn.geometry.pose.
 
     dx[i, j] = 0.5 (v_i + v_j) |t_j - t_i| (speeds km/h -> m/s, times us -> s); the
     paper's Delta x for the pose of frame i relative to frame j.
@@ -400,7 +400,7 @@ class SnippetDataset(Dataset):
     ``augment`` turns on the colour jitter (``data.color_augmentation`` must be on too).
     ``load_distance`` / ``load_pose`` read the ground-truth distance / camera poses
     (``distance``, ``T_gt``, ``T_world_camera``); off, those keys hold zeros / identities
-    and ``has_distance`` / ``has_pose`` are False (the self-supervised default of fdn.train).
+    and ``has_distance`` / ``has_pose`` are False (the self-supervised default of fdn.training.train).
     The jitter of snippet ``index`` in epoch ``e`` is drawn from a generator seeded
     with (seed, e, index), so it does not depend on worker processes or on how
     many batches were drawn before: resuming mid-epoch reproduces the same batches.
@@ -455,7 +455,7 @@ class SnippetDataset(Dataset):
     ) -> "SnippetDataset":
         """The snippets of ``split`` (default data.split); jitter on for the training split by default."""
         if cfg.data.format == "woodscape-release":  # pairs, not sequences (import here: it imports this module)
-            from fdn.data_release import ReleasePairDataset
+            from fdn.data.release import ReleasePairDataset
 
             return ReleasePairDataset.from_config(cfg, split, augment, load_distance, load_pose)  # type: ignore[return-value]
         split = split or cfg.data.split

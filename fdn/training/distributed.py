@@ -3,7 +3,7 @@
 torchrun sets RANK, WORLD_SIZE, LOCAL_RANK, MASTER_ADDR and MASTER_PORT;
 :func:`from_env` joins the process group (NCCL on CUDA, one GPU per local rank;
 gloo on the CPU) and :class:`DistributedTrainer` runs the ordinary
-:class:`fdn.train.Trainer` step on every rank with these differences:
+:class:`fdn.training.train.Trainer` step on every rank with these differences:
 
 * both networks are wrapped in DistributedDataParallel: gradients are averaged
   over the ranks in ``backward``, so every rank applies the same Adam update and
@@ -45,7 +45,7 @@ from torch.nn.parallel import DistributedDataParallel
 
 from fdn.config import Config
 from fdn.errors import UserError
-from fdn.train import Trainer
+from fdn.training.train import Trainer
 
 __all__ = ["Context", "DistributedTrainer", "from_env", "rank_batches"]
 
@@ -119,7 +119,7 @@ class _DDP(DistributedDataParallel):
 
 
 class DistributedTrainer(Trainer):
-    """:class:`fdn.train.Trainer` on one rank of a data-parallel group (see the module docstring).
+    """:class:`fdn.training.train.Trainer` on one rank of a data-parallel group (see the module docstring).
 
     ``context`` defaults to :func:`from_env` (the process group torchrun set up).
     The other arguments are the Trainer's.

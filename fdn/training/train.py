@@ -9,7 +9,7 @@ the target c = N // 2 (for N = 3: t-1, t, t+1 = 0, 1, 2):
    (images area-averaged, camera resized exactly; ``loss.scale_resolution =
    "own"``), so the coarse scales reach motion errors of 2^s input pixels, or,
    with ``"input"`` (monodepth2), every map is upsampled to the input size first
-   (fdn.objective's docstring says why "own" is the default). A depth network
+   (fdn.objective.objective's docstring says why "own" is the default). A depth network
    (``model.output = depth``, pinhole/KITTI) has its depth z converted to
    distance z / cos(theta) before warping and CSDCL.
 2. PoseNet on each (centre, source) pair -> T_{s}_{c} (the paper's T_{t->t'}) for
@@ -19,13 +19,13 @@ the target c = N // 2 (for N = 3: t-1, t, t+1 = 0, 1, 2):
    pixels; ``"target_first"`` feeds (I_c, I_s). ``model.pose_init = "travel"``
    starts the translation output along the direction of travel in the camera
    frame (from the extrinsic: a rear camera travels backwards).
-   The translation is made metric with fdn.pose.scale_translation(t, dx_{c,s})
-   (Sec. "Solving Scale Factor Ambiguity"): fdn.objective.network_poses. Poses
-   between other frames are composed (fdn.objective.snippet_poses):
+   The translation is made metric with fdn.geometry.pose.scale_translation(t, dx_{c,s})
+   (Sec. "Solving Scale Factor Ambiguity"): fdn.objective.objective.network_poses. Poses
+   between other frames are composed (fdn.objective.objective.snippet_poses):
    T_{j}_{i} = T_{j}_{c} T_{c}_{i} with T_{c}_{i} = T_{i}_{c}^-1. The backward
    sequence uses these inverses rather than a second pose prediction: the pose
    of a pair is then one consistent rigid motion.
-3. Eq. (13) on those distances and poses: fdn.objective.objective (forward and
+3. Eq. (13) on those distances and poses: fdn.objective.objective.objective (forward and
    backward photometric terms, CSDCL over every pair both directions, smoothness,
    the multi-scale sum). The oracle tests call the same function with ground
    truth.
@@ -39,9 +39,9 @@ DistanceNet alone on the ground-truth distance (L1 on log distance at every
 scale, upsampled as above). ``"self"`` (default) is the paper's method.
 
 Ground-truth validation (``train.val_every`` steps / ``train.val_every_s``
-seconds): DistanceNet on a fixed subset of ``data.val_split`` (fdn.validation,
+seconds): DistanceNet on a fixed subset of ``data.val_split`` (fdn.evaluation.validation,
 the protocol of fdn eval) and the pose error against ground truth, written to
-``<out>/curve.json`` (fdn.curve) and TensorBoard (``val/...``). Only the
+``<out>/curve.json`` (fdn.evaluation.curve) and TensorBoard (``val/...``). Only the
 validation reads ground truth; its time is not counted as training time.
 
 Command line: ``fdn train --config FILE|preset [key=value ...] [--out DIR] [--resume]``.
@@ -66,8 +66,7 @@ import torch
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
-from fdn import losses, objective, viz
-from fdn.camera_batch import depth_to_distance as _depth_to_distance  # noqa: F401 - tests/test_kitti.py
+from fdn import viz
 from fdn.checkpoint import (
     CHECKPOINT_VERSION,
     architecture_changes,
@@ -82,13 +81,15 @@ from fdn.checkpoint import (
     set_rng_state,
 )
 from fdn.config import Config, apply_overrides, config_to_dict, load_config, save_config
-from fdn.curve import LearningCurve
-from fdn.data import SnippetDataset, collate_snippets
+from fdn.data.snippets import SnippetDataset, collate_snippets
 from fdn.errors import UserError
+from fdn.evaluation.curve import LearningCurve
+from fdn.evaluation.validation import HeldOutFrames, HeldOutSnippets
+from fdn.geometry.camera_batch import depth_to_distance as _depth_to_distance  # noqa: F401 - tests/test_kitti.py
+from fdn.geometry.pose import invert_transform, scale_translation
 from fdn.nn.networks import pose_pairs, travel_direction
 from fdn.nn.precision import autocast, to_float32
-from fdn.pose import invert_transform, scale_translation
-from fdn.validation import HeldOutFrames, HeldOutSnippets
+from fdn.objective import losses, objective
 
 # build_networks, load_checkpoint, save_model_checkpoint, resolve_device: fdn.checkpoint
 # (imported here too, for callers of the old names)
@@ -269,7 +270,7 @@ class Trainer:
 
     # ------------------------------------------------------------------ the objective
     def compute_losses(self, batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        """Eq. (13) for one batch (fdn.objective on the networks' outputs). Returns (total loss, detached logs).
+        """Eq. (13) for one batch (fdn.objective.objective on the networks' outputs). Returns (total loss, detached logs).
 
         Reads only images, images_aug, dx and camera: never the ground truth.
         """
@@ -325,7 +326,7 @@ class Trainer:
         order = self.cfg.model.pose_order
         first, second = pose_pairs(net_in, c, sources, order)
         with autocast(net_in.device, self.cfg.train.precision):  # PoseNet under the configured precision
-            # the module's forward (not a method): a DDP-wrapped PoseNet (fdn.distributed) works the same
+            # the module's forward (not a method): a DDP-wrapped PoseNet (fdn.training.distributed) works the same
             euler, trans = to_float32(self.pose_net(first, second))
         b = net_in.shape[0]
         euler, trans = euler.reshape(b, len(sources), 3), trans.reshape(b, len(sources), 3)
@@ -705,9 +706,9 @@ def _distributed() -> bool:
 
 
 def _trainer_class() -> type[Trainer]:
-    """Trainer, or under torchrun (WORLD_SIZE > 1) fdn.distributed.DistributedTrainer."""
+    """Trainer, or under torchrun (WORLD_SIZE > 1) fdn.training.distributed.DistributedTrainer."""
     if _distributed():
-        from fdn.distributed import DistributedTrainer  # it imports this module: imported when used
+        from fdn.training.distributed import DistributedTrainer  # it imports this module: imported when used
 
         return DistributedTrainer
     return Trainer

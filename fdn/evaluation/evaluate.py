@@ -13,9 +13,9 @@ in one of two ways (``--compare-at``):
   ground truth is never resampled; the evaluated pixels are those of the crop
   with ground truth and inside the recorded camera's field of view.
 * ``network``: the ground truth is resampled nearest-neighbour to the network
-  size (fdn.data.resample_nearest) and compared there.
+  size (fdn.data.snippets.resample_nearest) and compared there.
 
-Metrics (fdn.metrics, Eigen et al.) for caps 80, 40 and 30 m, predictions
+Metrics (fdn.evaluation.metrics, Eigen et al.) for caps 80, 40 and 30 m, predictions
 clamped to [1e-3, cap], no median scaling (fisheye distance is metric; the
 check is ``scale_ratio`` = median over images of median(gt / pred)). Per-image
 metrics and two aggregates: ``mean`` over images (the paper's protocol) and
@@ -27,12 +27,12 @@ evaluated on DEPTH (z), as the KITTI Eigen protocol does: its prediction is
 compared with the folder's depth ground truth (a KITTI drive's
 proj_depth/groundtruth PNGs as stored; a WoodScape-schema folder's distance
 converted with z = distance cos(theta)), inside the Eigen crop
-(fdn.metrics.eigen_crop_mask of the compared image) and with per-image median
+(fdn.evaluation.metrics.eigen_crop_mask of the compared image) and with per-image median
 scaling, both on by default for depth (``median_scaling`` / ``eigen_crop`` =
 None) and switchable (``--[no-]median-scaling``, ``--[no-]eigen-crop``).
 
 Beside the checkpoint's rows the report has the image-blind baselines of
-fdn.baselines (the training split's median and per-pixel median distance, scored
+fdn.evaluation.baselines (the training split's median and per-pixel median distance, scored
 on the same frames with the same protocol) and says whether the checkpoint beats
 the prior; a checkpoint of a run with ground-truth validation (``<run>/curve.json``)
 gets its learning curve drawn (``curve.png``).
@@ -56,16 +56,16 @@ import torch.nn.functional as F
 
 from fdn import viz
 from fdn.atomic import atomic_write_text, write_json, write_npy
-from fdn.camera import depth_to_distance, distance_to_depth
 from fdn.checkpoint import check_output_dir, load_distance_net, resolve_device
 from fdn.config import Config
-from fdn.data import FrameDataset, resample_nearest, sequences_for_split
-from fdn.baselines import baselines_if_available, markdown_rows
-from fdn.curve import draw_run_curve
+from fdn.data.snippets import FrameDataset, resample_nearest, sequences_for_split
 from fdn.errors import UserError
-from fdn.io_woodscape_release import is_woodscape_release
-from fdn.metrics import METRIC_NAMES, MetricAccumulator, eigen_crop_mask
+from fdn.evaluation.baselines import baselines_if_available, markdown_rows
+from fdn.evaluation.curve import draw_run_curve
+from fdn.evaluation.metrics import METRIC_NAMES, MetricAccumulator, eigen_crop_mask
+from fdn.geometry.camera import depth_to_distance, distance_to_depth
 from fdn.nn.precision import PRECISIONS, autocast, resolve_precision, to_float32
+from fdn.sources.woodscape_release import is_woodscape_release
 
 __all__ = ["PAPER_WOODSCAPE", "PAPER_KITTI", "evaluate", "predict_frame", "metrics_markdown", "main"]
 
@@ -126,13 +126,13 @@ def metrics_markdown(results: dict[str, Any], title: str = "This checkpoint", cu
         values = ["–"] * len(METRIC_NAMES) if m is None else [f"{m[k]:.3f}" for k in METRIC_NAMES]
         lines.append(f"| {title} | {cap} m | {entry['images']} | " + " | ".join(values) + " |")
     if results.get("quantity") == "depth":
-        # The paper's KITTI row is the eigen split (697 images, Velodyne): comparable only there (fdn.kitti_eigen).
+        # The paper's KITTI row is the eigen split (697 images, Velodyne): comparable only there (fdn.evaluation.kitti_eigen).
         lines.append("\nThe paper's KITTI figures (eigen split, 697 images, Velodyne ground truth) are not comparable "
-                     "with these folders; evaluate that split with `fdn eval --kitti-split eigen` (fdn/kitti_eigen.py).")
+                     "with these folders; evaluate that split with `fdn eval --kitti-split eigen` (fdn/evaluation/kitti_eigen.py).")
     else:
         for cap, m in PAPER_WOODSCAPE.items():
             lines.append(f"| Paper (WoodScape) | {cap} m | 697 | " + " | ".join(f"{m[k]:.3f}" for k in METRIC_NAMES) + " |")
-    if results.get("baselines"):  # image-blind rows (fdn.baselines): what a model must beat
+    if results.get("baselines"):  # image-blind rows (fdn.evaluation.baselines): what a model must beat
         lines += markdown_rows(results["baselines"])
     scale = "–" if results["scale_ratio"] is None else f"{results['scale_ratio']:.3f}"
     extra = (f"\nScale check median(gt / pred): {scale} "
@@ -298,8 +298,8 @@ def evaluate(
 
 def main(argv: Sequence[str] | None = None, prog: str = "fdn eval") -> int:
     argv = list(argv) if argv is not None else sys.argv[1:]
-    if any(a.split("=")[0] == "--kitti-split" for a in argv):  # a KITTI test split as released: fdn/kitti_eigen.py
-        from fdn.kitti_eigen import main as kitti_main  # here: it imports this module
+    if any(a.split("=")[0] == "--kitti-split" for a in argv):  # a KITTI test split as released: fdn/evaluation/kitti_eigen.py
+        from fdn.evaluation.kitti_eigen import main as kitti_main  # here: it imports this module
 
         return kitti_main(argv, prog)
     parser = argparse.ArgumentParser(prog=prog, description="Evaluate a checkpoint against ground-truth distance (or depth, for a depth network).")
@@ -323,11 +323,11 @@ def main(argv: Sequence[str] | None = None, prog: str = "fdn eval") -> int:
                         help="the network's precision (default float32; bfloat16 / auto: mixed, fdn.nn.precision)")
     parser.add_argument("--kitti-split", choices=("eigen", "eigen_benchmark"),
                         help="KITTI test split as released (--data RAW --split-file FILE [--benchmark DIR]); "
-                             "see fdn/kitti_eigen.py")  # fmt: skip
+                             "see fdn/evaluation/kitti_eigen.py")  # fmt: skip
     args = parser.parse_args(argv)
     check_output_dir(args.out)  # before the evaluation, not after it
-    if is_woodscape_release(args.data):  # a rendered WoodScape release (pairs): fdn/eval_release.py
-        from fdn.eval_release import evaluate_release  # here: it imports this module
+    if is_woodscape_release(args.data):  # a rendered WoodScape release (pairs): fdn/evaluation/release.py
+        from fdn.evaluation.release import evaluate_release  # here: it imports this module
 
         if args.precision != "float32":
             raise UserError(f"{args.data}: --precision {args.precision} is not supported for a WoodScape release "

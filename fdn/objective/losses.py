@@ -1,6 +1,6 @@
 """Self-supervised training losses of FisheyeDistanceNet (paper Sec. III).
 
-Pure functions on torch tensors; the trainer (``fdn.train``) assembles them.
+Pure functions on torch tensors; the trainer (``fdn.training.train``) assembles them.
 Every function is differentiable where the paper needs a gradient and never
 produces NaN/inf in the forward value or the gradient for finite inputs.
 
@@ -70,7 +70,7 @@ TERM_NAMES: tuple[str, ...] = (
 def _check_4d(name: str, x: Tensor) -> None:
     if not isinstance(x, Tensor) or x.dim() != 4:
         shape = tuple(x.shape) if isinstance(x, Tensor) else type(x).__name__
-        raise ValueError(f"fdn.losses: {name} must be a [B, C, H, W] tensor, got {shape}")
+        raise ValueError(f"fdn.objective.losses: {name} must be a [B, C, H, W] tensor, got {shape}")
 
 
 def _check_pair(where: str, a_name: str, a: Tensor, b_name: str, b: Tensor) -> None:
@@ -78,21 +78,21 @@ def _check_pair(where: str, a_name: str, a: Tensor, b_name: str, b: Tensor) -> N
     _check_4d(a_name, a)
     _check_4d(b_name, b)
     if a.shape != b.shape:
-        raise ValueError(f"fdn.losses.{where}: {a_name} {tuple(a.shape)} and {b_name} {tuple(b.shape)} differ")
+        raise ValueError(f"fdn.objective.losses.{where}: {a_name} {tuple(a.shape)} and {b_name} {tuple(b.shape)} differ")
 
 
 def _as_mask(name: str, mask: Tensor, like: Tensor) -> Tensor:
     """Bool mask broadcast to ``like``'s batch and spatial shape (1 channel)."""
     _check_4d(name, mask)
     if mask.shape[1] != 1:
-        raise ValueError(f"fdn.losses: {name} must have 1 channel, got shape {tuple(mask.shape)}")
+        raise ValueError(f"fdn.objective.losses: {name} must have 1 channel, got shape {tuple(mask.shape)}")
     mask = mask != 0
     b, _, h, w = like.shape
     try:
         return mask.expand(b, 1, h, w)
     except RuntimeError as exc:
         raise ValueError(
-            f"fdn.losses: {name} of shape {tuple(mask.shape)} does not match {tuple(like.shape)}"
+            f"fdn.objective.losses: {name} of shape {tuple(mask.shape)} does not match {tuple(like.shape)}"
         ) from exc
 
 
@@ -141,10 +141,10 @@ def ssim(x: Tensor, y: Tensor, window: int = 3, mask: Tensor | None = None) -> T
     """
     _check_pair("ssim", "x", x, "y", y)
     if window < 1 or window % 2 == 0:
-        raise ValueError(f"fdn.losses.ssim: window must be a positive odd integer, got {window}")
+        raise ValueError(f"fdn.objective.losses.ssim: window must be a positive odd integer, got {window}")
     pad = window // 2
     if min(x.shape[-2:]) <= pad:
-        raise ValueError(f"fdn.losses.ssim: image {tuple(x.shape[-2:])} too small for window {window}")
+        raise ValueError(f"fdn.objective.losses.ssim: image {tuple(x.shape[-2:])} too small for window {window}")
 
     def pool(t: Tensor) -> Tensor:
         return _box_mean(F.pad(t, (pad, pad, pad, pad), mode="reflect"), window)
@@ -189,7 +189,7 @@ def photometric_error(
     """
     _check_pair("photometric_error", "target", target, "prediction", prediction)
     if not 0.0 <= alpha <= 1.0:
-        raise ValueError(f"fdn.losses.photometric_error: alpha must be in [0, 1], got {alpha}")
+        raise ValueError(f"fdn.objective.losses.photometric_error: alpha must be in [0, 1], got {alpha}")
     mask = None if valid is None else _as_mask("valid", valid, target)
     if mask is not None:
         # Zero invalid pixels first so that inf/NaN there cannot reach the gradient.
@@ -211,12 +211,12 @@ def is_valid_error(error: Tensor) -> Tensor:
 
 def _stack_errors(name: str, errors: Sequence[Tensor]) -> Tensor:
     if len(errors) == 0:
-        raise ValueError(f"fdn.losses: {name} is empty")
+        raise ValueError(f"fdn.objective.losses: {name} is empty")
     for i, e in enumerate(errors):
         _check_4d(f"{name}[{i}]", e)
         if e.shape[1] != 1 or e.shape != errors[0].shape:
             raise ValueError(
-                f"fdn.losses: {name}[{i}] has shape {tuple(e.shape)}, expected [B, 1, H, W] "
+                f"fdn.objective.losses: {name}[{i}] has shape {tuple(e.shape)}, expected [B, 1, H, W] "
                 f"like {name}[0] {tuple(errors[0].shape)}"
             )
     return torch.cat(list(errors), dim=1)
@@ -254,7 +254,7 @@ def automask(
     identity = _stack_errors("identity_errors", identity_errors).detach()
     if identity.shape[0] != warped.shape[0] or identity.shape[2:] != warped.shape[2:]:
         raise ValueError(
-            f"fdn.losses.automask: identity errors {tuple(identity.shape)} do not match "
+            f"fdn.objective.losses.automask: identity errors {tuple(identity.shape)} do not match "
             f"warped errors {tuple(warped.shape)}"
         )
     identity = identity.min(dim=1, keepdim=True).values
@@ -273,7 +273,7 @@ def percentile_threshold(error: Tensor, valid: Tensor | None = None, q: float = 
     ``error``: ``[B, 1, H, W]`` (any ``[B, ...]`` works).
     """
     if not 0.0 <= q <= 100.0:
-        raise ValueError(f"fdn.losses.percentile_threshold: q must be in [0, 100], got {q}")
+        raise ValueError(f"fdn.objective.losses.percentile_threshold: q must be in [0, 100], got {q}")
     b = error.shape[0]
     flat = error.detach().reshape(b, -1)
     keep = is_valid_error(flat) & torch.isfinite(flat)
@@ -341,7 +341,7 @@ def reprojection_loss(
         valid = [None] * len(warped)
     if len(valid) != len(warped):
         raise ValueError(
-            f"fdn.losses.reprojection_loss: {len(warped)} warped images but {len(valid)} masks"
+            f"fdn.objective.losses.reprojection_loss: {len(warped)} warped images but {len(valid)} masks"
         )
     errors = [photometric_error(target, w, alpha, v) for w, v in zip(warped, valid)]
     error = min_reprojection(errors)
@@ -377,7 +377,7 @@ def smoothness_loss(distance: Tensor, image: Tensor, valid: Tensor | None = None
     _check_4d("image", image)
     if distance.shape[1] != 1 or distance.shape[0] != image.shape[0] or distance.shape[2:] != image.shape[2:]:
         raise ValueError(
-            f"fdn.losses.smoothness_loss: distance {tuple(distance.shape)} must be [B,1,H,W] "
+            f"fdn.objective.losses.smoothness_loss: distance {tuple(distance.shape)} must be [B,1,H,W] "
             f"matching image {tuple(image.shape)}"
         )
     inverse = 1.0 / distance
@@ -411,7 +411,7 @@ def distance_consistency(sampled: Tensor, transformed: Tensor, valid: Tensor | N
 
     ``sampled`` D^_{t->t'}: the source distance map D^_{t'} bilinearly sampled
     at p^_{t'}; ``transformed`` D_{t->t'} = ||T_{t->t'} P_t||; ``valid`` the ego
-    mask M_{t->t'}; all ``[B,1,H,W]`` (``fdn.warp.warp_distance`` returns them).
+    mask M_{t->t'}; all ``[B,1,H,W]`` (``fdn.geometry.warp.warp_distance`` returns them).
     No valid pixel: 0 with a zero (finite) gradient.
     """
     _check_pair("distance_consistency", "sampled", sampled, "transformed", transformed)
@@ -440,7 +440,7 @@ def multiscale_total(
     ``loss``, ``L_n/scale{s}``, and each term averaged over the scales present.
     """
     if len(per_scale) == 0:
-        raise ValueError("fdn.losses.multiscale_total: per_scale is empty")
+        raise ValueError("fdn.objective.losses.multiscale_total: per_scale is empty")
     total: Tensor | None = None
     logs: dict[str, Tensor] = {}
     sums: dict[str, Tensor] = {}
@@ -449,19 +449,19 @@ def multiscale_total(
                "distance_consistency": gamma, "smoothness": beta}
     for s in sorted(per_scale):
         if not isinstance(s, int) or isinstance(s, bool) or s < 0:
-            raise ValueError(f"fdn.losses.multiscale_total: scale key must be an int >= 0, got {s!r}")
+            raise ValueError(f"fdn.objective.losses.multiscale_total: scale key must be an int >= 0, got {s!r}")
         terms = per_scale[s]
         unknown = set(terms) - set(TERM_NAMES)
         if unknown:
             raise ValueError(
-                f"fdn.losses.multiscale_total: unknown term(s) {sorted(unknown)} at scale {s}; "
+                f"fdn.objective.losses.multiscale_total: unknown term(s) {sorted(unknown)} at scale {s}; "
                 f"expected {TERM_NAMES}"
             )
         level: Tensor | None = None
         for name, value in terms.items():
             if value.dim() != 0:
                 raise ValueError(
-                    f"fdn.losses.multiscale_total: {name} at scale {s} must be a scalar, "
+                    f"fdn.objective.losses.multiscale_total: {name} at scale {s} must be a scalar, "
                     f"got shape {tuple(value.shape)}"
                 )
             weighted = factors[name] * value
@@ -474,7 +474,7 @@ def multiscale_total(
         contribution = level / (2.0**s)
         total = contribution if total is None else total + contribution
     if total is None:
-        raise ValueError("fdn.losses.multiscale_total: no terms given at any scale")
+        raise ValueError("fdn.objective.losses.multiscale_total: no terms given at any scale")
     if mean_over_scales:
         total = total / len(per_scale)
     for name, value in sums.items():

@@ -109,7 +109,7 @@ class CameraModel(ABC):
     def at_size(self, width: int, height: int) -> "CameraModel":
         """``resized(width, height)``, cached on this camera (with its pixel rays); self at its own size.
 
-        The training objective asks for every scale's camera at every step (fdn.objective.camera_at).
+        The training objective asks for every scale's camera at every step (fdn.objective.objective.camera_at).
         """
         if (width, height) == (self.width, self.height):
             return self

@@ -28,10 +28,10 @@ Conversions at this border (CONVENTIONS.md):
   ``distance(i)`` converts it to Euclidean distance with the recorded camera
   (distance = z / cos(theta), exact per pixel) for the parts of the pipeline
   that compare distances; the evaluation of a depth network (``model.output =
-  depth``) compares depth with ``depth(i)`` directly (fdn.evaluate).
+  depth``) compares depth with ``depth(i)`` directly (fdn.evaluation.evaluate).
 
-Malformed files raise :class:`fdn.io_woodscape.FormatError` (calibration:
-:class:`fdn.camera.CalibrationError`), missing ones :class:`MissingDataError`;
+Malformed files raise :class:`fdn.sources.woodscape.FormatError` (calibration:
+:class:`fdn.geometry.camera.CalibrationError`), missing ones :class:`MissingDataError`;
 messages name the file, the line and the field. :meth:`KittiDrive.validate`
 checks a whole drive before training or evaluation starts (image sizes from the
 PNG headers, one timestamp per frame, the vehicle data as a series).
@@ -48,8 +48,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from fdn.camera import CalibrationError, PinholeCamera, depth_to_distance
-from fdn.io_woodscape import FormatError, MissingDataError, check_vehicle_series, image_size
+from fdn.geometry.camera import CalibrationError, PinholeCamera, depth_to_distance
+from fdn.sources.woodscape import FormatError, MissingDataError, check_vehicle_series, image_size
 
 __all__ = [
     "OXTS_FIELDS",
@@ -205,7 +205,7 @@ def is_kitti_drive(path: str | os.PathLike) -> bool:
 
 
 class KittiDrive:
-    """One raw KITTI drive folder, with the interface of fdn.io_woodscape.SequenceFolder.
+    """One raw KITTI drive folder, with the interface of fdn.sources.woodscape.SequenceFolder.
 
     ``frames``: sorted frame indices (from image_02/data); ``camera``: PinholeCamera
     at S_rect_02 size (from ``<drive>/../calib_cam_to_cam.txt``, or one inside the
@@ -321,7 +321,7 @@ class KittiDrive:
 
         The calibration; every image's size against S_rect_02 (PNG headers, nothing
         decoded); every depth PNG present has that size too; one timestamp per frame;
-        the vehicle data as a series (fdn.io_woodscape.check_vehicle_series).
+        the vehicle data as a series (fdn.sources.woodscape.check_vehicle_series).
         """
         cam = self.camera
         for i in self.frames:

@@ -5,7 +5,7 @@ distance of every image (``synthetic/ground_truth``). Each sample's current imag
 goes through the network with its own calibration (cropped and resized exactly as
 in training), the prediction is upsampled to the recorded resolution and compared
 with the distance inside that camera's field of view: the fisheye protocol of
-fdn.evaluate (caps, no median scaling, means over images, the paper's WoodScape
+fdn.evaluation.evaluate (caps, no median scaling, means over images, the paper's WoodScape
 rows beside it), per camera as well as overall.
 """
 
@@ -21,11 +21,11 @@ import torch.nn.functional as F
 
 from fdn.atomic import atomic_write_text, write_json
 from fdn.checkpoint import load_distance_net, resolve_device
-from fdn.data import network_camera, preprocess_image, scaled_crop
+from fdn.data.snippets import network_camera, preprocess_image, scaled_crop
 from fdn.errors import UserError
-from fdn.evaluate import PAPER_WOODSCAPE, metrics_markdown, predict_frame
-from fdn.io_woodscape_release import WoodScapeRelease
-from fdn.metrics import MetricAccumulator
+from fdn.evaluation.evaluate import PAPER_WOODSCAPE, metrics_markdown, predict_frame
+from fdn.evaluation.metrics import MetricAccumulator
+from fdn.sources.woodscape_release import WoodScapeRelease
 
 __all__ = ["evaluate_release"]
 
@@ -47,7 +47,7 @@ def evaluate_release(
 ) -> dict[str, Any]:
     """Evaluate a distance checkpoint on the current images of a rendered release's ``split``.
 
-    ``split``: a split file, a name (ROOT/<name>.txt) or "all". Returns fdn.evaluate's
+    ``split``: a split file, a name (ROOT/<name>.txt) or "all". Returns fdn.evaluation.evaluate's
     result dict (``caps``, ``metrics``, ``per_image``, ...) plus ``per_camera``.
     """
     net, cfg, state = load_distance_net(checkpoint, resolve_device(device))

@@ -11,7 +11,7 @@ Inputs, for a batch of N-frame snippets with the target c = N // 2:
   camera a (CONVENTIONS.md), so the paper's T_{t->t'} is ``poses[(t', t)]``. Built
   from PoseNet (:func:`network_poses` + :func:`snippet_poses`) or from ground truth
   (:func:`ground_truth_poses`). Only the pairs that a term uses are read;
-- ``camera``: one camera or a list of B cameras (fdn.camera_batch).
+- ``camera``: one camera or a list of B cameras (fdn.geometry.camera_batch).
 
 Nothing here knows about networks, the dataset or ground truth: the trainer and
 the oracle tests call the same code.
@@ -44,7 +44,7 @@ Terms of one scale:
 - ^nL_s (:func:`smoothness`, Eq. 11): every target's map at the scale's own
   resolution against the image area-averaged to it, averaged;
 
-and :func:`objective` sums them over the scales (Eq. 13, fdn.losses.multiscale_total).
+and :func:`objective` sums them over the scales (Eq. 13, fdn.objective.losses.multiscale_total).
 """
 
 from __future__ import annotations
@@ -56,12 +56,12 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from fdn import losses
-from fdn.camera import CameraModel
-from fdn.camera_batch import Cameras, depth_to_distance, pixel_valid
 from fdn.config import SCALE_RESOLUTIONS, LossConfig
-from fdn.pose import invert_transform, pose_to_transform, scale_translation
-from fdn.warp import inverse_warp, warp_distance
+from fdn.geometry.camera import CameraModel
+from fdn.geometry.camera_batch import Cameras, depth_to_distance, pixel_valid
+from fdn.geometry.pose import invert_transform, pose_to_transform, scale_translation
+from fdn.geometry.warp import inverse_warp, warp_distance
+from fdn.objective import losses
 
 __all__ = [
     "Poses",
@@ -103,7 +103,7 @@ class ObjectiveOptions:
 
     def __post_init__(self) -> None:
         if self.scale_resolution not in SCALE_RESOLUTIONS:
-            raise ValueError(f"fdn.objective: scale_resolution must be one of {SCALE_RESOLUTIONS}, "
+            raise ValueError(f"fdn.objective.objective: scale_resolution must be one of {SCALE_RESOLUTIONS}, "
                              f"got {self.scale_resolution!r}")
 
     @classmethod
@@ -134,7 +134,7 @@ def network_poses(euler: Tensor, translation: Tensor, dx: Tensor, centre: int, s
 
     euler, translation [B, S, 3] (PoseNet(I_c, I_s) for the sources in order, the paper's
     T_{t->t'}); dx [B, N, N] vehicle displacement in metres. The translation is scaled to
-    |t| = dx[c, s] (Sec. "Solving Scale Factor Ambiguity", fdn.pose.scale_translation).
+    |t| = dx[c, s] (Sec. "Solving Scale Factor Ambiguity", fdn.geometry.pose.scale_translation).
     """
     return {s: pose_to_transform(euler[:, k], scale_translation(translation[:, k], dx[:, centre, s]))
             for k, s in enumerate(sources)}  # fmt: skip
@@ -179,7 +179,7 @@ def upsample_distances(
     """``{frame: D [B,1,h,w]}`` -> ``{frame: distance [B,1,H,W]}`` at the input size.
 
     Bilinear (align_corners=False) where h, w differ from ``size``; a depth map z becomes the
-    distance z / cos(theta) (fdn.warp backprojects along unit rays).
+    distance z / cos(theta) (fdn.geometry.warp backprojects along unit rays).
     """
     full = {f: (d if tuple(d.shape[-2:]) == tuple(size)
                 else F.interpolate(d, size=size, mode="bilinear", align_corners=False))
@@ -197,7 +197,7 @@ def photometric_forward(
     images: Tensor, distance: Tensor, poses: Poses, camera: Cameras, centre: int, sources: Sequence[int],
     options: ObjectiveOptions, keep: Masks | None = None,
 ) -> tuple[Tensor, dict[str, Tensor], list[Tensor]]:  # fmt: skip
-    """^nL_p^f: I_c reconstructed from every source (Eq. 7-10, fdn.losses.reprojection_loss).
+    """^nL_p^f: I_c reconstructed from every source (Eq. 7-10, fdn.objective.losses.reprojection_loss).
 
     images [B,N,3,H,W]; distance of the centre [B,1,H,W]; uses poses[(s, c)] = T_s_c.
     ``keep[c]`` (optional) removes target pixels, e.g. moving objects for an oracle.
@@ -242,7 +242,7 @@ def distance_consistency(
     keep: Masks | None = None, defined: Masks | None = None,
 ) -> Tensor:  # fmt: skip
     """^nL_dc, Eq. (12): sum over every pair i < j of ``frames``, both directions (a -> b), of
-    mean_valid |D_{a->b} - D^_{a->b}| (fdn.warp.warp_distance + fdn.losses.distance_consistency).
+    mean_valid |D_{a->b} - D^_{a->b}| (fdn.geometry.warp.warp_distance + fdn.objective.losses.distance_consistency).
 
     distances {frame: [B,1,H,W]}; uses poses[(b, a)] = T_b_a for both orders. ``keep[a]``
     removes target pixels; ``defined[b]`` (ground truth with holes) keeps only samples whose

@@ -30,12 +30,12 @@ import torch.nn.functional as F
 
 from fdn import viz
 from fdn.atomic import write_npy
-from fdn.camera import depth_to_distance
 from fdn.checkpoint import check_output_dir, load_distance_net, resolve_device
 from fdn.config import Config
-from fdn.data import CropBox, network_camera, preprocess_image, scaled_crop
+from fdn.data.snippets import CropBox, network_camera, preprocess_image, scaled_crop
 from fdn.errors import UserError
-from fdn.io_woodscape import load_calibration
+from fdn.geometry.camera import depth_to_distance
+from fdn.sources.woodscape import load_calibration
 
 __all__ = ["IMAGE_EXTENSIONS", "VIDEO_EXTENSIONS", "Predictor", "iter_inputs", "main"]
 

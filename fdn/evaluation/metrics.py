@@ -49,7 +49,7 @@ def _to_numpy(name: str, x: Any) -> np.ndarray:
     try:
         return np.asarray(x, dtype=np.float64)
     except (TypeError, ValueError) as exc:
-        raise ValueError(f"fdn.metrics: {name} is not numeric ({type(x).__name__})") from exc
+        raise ValueError(f"fdn.evaluation.metrics: {name} is not numeric ({type(x).__name__})") from exc
 
 
 def _to_bool(name: str, x: Any) -> np.ndarray:
@@ -63,14 +63,14 @@ def _match(name: str, x: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
         return x
     if x.size == math.prod(shape) and np.squeeze(x).shape == tuple(d for d in shape if d != 1):
         return x.reshape(shape)  # e.g. [1, 1, H, W] against [H, W]
-    raise ValueError(f"fdn.metrics: {name} has shape {x.shape}, ground truth has {shape}")
+    raise ValueError(f"fdn.evaluation.metrics: {name} has shape {x.shape}, ground truth has {shape}")
 
 
 def evaluation_mask(gt: Any, cap: float, min_distance: float = 1e-3, valid: Any = None) -> np.ndarray:
     """Bool mask of the evaluated pixels: gt finite, min_distance < gt <= cap, valid."""
     gt_np = _to_numpy("gt", gt)
     if not (cap > min_distance > 0):
-        raise ValueError(f"fdn.metrics: need cap > min_distance > 0, got cap={cap}, min_distance={min_distance}")
+        raise ValueError(f"fdn.evaluation.metrics: need cap > min_distance > 0, got cap={cap}, min_distance={min_distance}")
     with np.errstate(invalid="ignore"):
         mask = np.isfinite(gt_np) & (gt_np > min_distance) & (gt_np <= cap)
     if valid is not None:
@@ -84,12 +84,12 @@ def _select(pred: Any, gt: Any, cap: float, min_distance: float, valid: Any) -> 
     mask = evaluation_mask(gt_np, cap, min_distance, valid)
     if not mask.any():
         raise EmptySelectionError(
-            f"fdn.metrics: no ground-truth pixel in ({min_distance}, {cap}] "
+            f"fdn.evaluation.metrics: no ground-truth pixel in ({min_distance}, {cap}] "
             f"(of {gt_np.size}; valid mask {'given' if valid is not None else 'none'})"
         )
     p, g = pred_np[mask], gt_np[mask]
     if np.isnan(p).any():
-        raise ValueError(f"fdn.metrics: pred has {int(np.isnan(p).sum())} NaN values at evaluated pixels")
+        raise ValueError(f"fdn.evaluation.metrics: pred has {int(np.isnan(p).sum())} NaN values at evaluated pixels")
     return p, g
 
 
@@ -154,7 +154,7 @@ def median_scale(pred: Any, gt: Any, cap: float = 80.0, min_distance: float = 1e
     """
     p, g = _select(pred, gt, cap, min_distance, valid)
     if not (np.isfinite(p).all() and (p > 0).all()):
-        raise ValueError("fdn.metrics.median_scale: pred must be finite and > 0 at evaluated pixels")
+        raise ValueError("fdn.evaluation.metrics.median_scale: pred must be finite and > 0 at evaluated pixels")
     return float(np.median(g / p))
 
 
@@ -247,10 +247,10 @@ class MetricAccumulator:
         median_scaling: bool = False,
     ) -> None:
         if len(caps) == 0:
-            raise ValueError("fdn.metrics.MetricAccumulator: caps is empty")
+            raise ValueError("fdn.evaluation.metrics.MetricAccumulator: caps is empty")
         for cap in caps:
             if not cap > min_distance > 0:
-                raise ValueError(f"fdn.metrics.MetricAccumulator: need cap > min_distance > 0, got {cap}")
+                raise ValueError(f"fdn.evaluation.metrics.MetricAccumulator: need cap > min_distance > 0, got {cap}")
         self.caps = tuple(float(c) for c in caps)
         self.min_distance = float(min_distance)
         self.median_scaling = bool(median_scaling)
@@ -275,7 +275,7 @@ class MetricAccumulator:
                 ratio = float(np.median(g / p)) if (p > 0).all() and np.isfinite(p).all() else float("nan")
             if self.median_scaling:
                 if not math.isfinite(ratio):
-                    raise ValueError("fdn.metrics: median scaling needs finite pred > 0 at evaluated pixels")
+                    raise ValueError("fdn.evaluation.metrics: median scaling needs finite pred > 0 at evaluated pixels")
                 p = p * ratio
             p = np.clip(p, self.min_distance, cap)
             sums = _sums(p, g)
@@ -319,7 +319,7 @@ class MetricAccumulator:
         aggregates = tuple(aggregates)
         for agg in aggregates:
             if agg not in ("mean", "pooled"):
-                raise ValueError(f"fdn.metrics.to_markdown: aggregate must be 'mean' or 'pooled', got {agg!r}")
+                raise ValueError(f"fdn.evaluation.metrics.to_markdown: aggregate must be 'mean' or 'pooled', got {agg!r}")
         res = self.results()
         lines = ["| Cap | Aggregate | Images | " + " | ".join(_COLUMN_TITLES) + " |",
                  "|" + "---|" * (3 + len(_COLUMN_TITLES))]

@@ -22,8 +22,8 @@ ground truth the real release does not have, under ``ROOT/synthetic/``::
     synthetic/ground_truth/distance/previous_images/{frame}_{cam}.npy
     synthetic/ground_truth/poses/{frame}_{cam}.json   {"T_world_camera", "T_world_camera_previous"}
 
-Errors name the file and the field (:class:`fdn.io_woodscape.FormatError`,
-:class:`~fdn.io_woodscape.MissingDataError`); a folder in another layout is
+Errors name the file and the field (:class:`fdn.sources.woodscape.FormatError`,
+:class:`~fdn.sources.woodscape.MissingDataError`); a folder in another layout is
 rejected with the layout that was expected, never read as something else.
 """
 
@@ -38,8 +38,8 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from fdn.atomic import atomic_write_text
-from fdn.camera import FisheyeCamera
-from fdn.io_woodscape import FormatError, MissingDataError, image_size, load_calibration, read_json
+from fdn.geometry.camera import FisheyeCamera
+from fdn.sources.woodscape import FormatError, MissingDataError, image_size, load_calibration, read_json
 
 __all__ = [
     "CAMERAS",

@@ -1,0 +1,1 @@
+"""Measurement: metrics, baselines, held-out validation, learning curves and the evaluation protocols."""

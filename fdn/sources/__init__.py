@@ -1,0 +1,1 @@
+"""Readers of the on-disk formats: WoodScape-schema sequences, the WoodScape release, raw KITTI drives."""

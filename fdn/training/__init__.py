@@ -1,0 +1,1 @@
+"""Training: the scale-aware self-supervised Trainer and its data-parallel variant."""
