@@ -7,6 +7,7 @@ README and docs/ARCHITECTURE.md promise), and run the ``fdn`` dispatcher.
 from __future__ import annotations
 
 import ast
+import importlib
 import subprocess
 import sys
 from pathlib import Path
@@ -97,3 +98,26 @@ def test_camera_command_uses_the_packaged_calibration_and_image(tmp_path):
     assert "1280x966" in result.stdout
     with Image.open(out) as im:
         assert im.size == (1280, 966)
+
+
+# Module paths from before the subpackages (issue 18) that users may have typed: one line naming
+# the `fdn` command, never a traceback; imported, the error names the new home.
+OLD_ENTRY_POINTS = {
+    "fdn.train": ("fdn train", "fdn.training.train", "Trainer"),
+    "fdn.evaluate": ("fdn eval", "fdn.evaluation.evaluate", "evaluate"),
+    "fdn.predict": ("fdn predict", "fdn.inference", "Predictor"),
+    "fdn.export": ("fdn export", "fdn.onnx_export", "export_checkpoint"),
+    "fdn.kitti_eigen": ("fdn eval --kitti-split", "fdn.evaluation.kitti_eigen", "KittiEigenSplit"),
+}
+
+
+@pytest.mark.parametrize("old", sorted(OLD_ENTRY_POINTS))
+def test_old_module_paths_point_to_the_command(old):
+    command, new, name = OLD_ENTRY_POINTS[old]
+    result = subprocess.run([sys.executable, "-m", old, "--help"], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert result.returncode == 2
+    assert result.stdout == "" and "Traceback" not in result.stderr
+    assert result.stderr.count("\n") == 1 and f"`{command}" in result.stderr
+    with pytest.raises(ImportError, match=rf"{new}\b.*{name}"):
+        exec(f"from {old} import {name}", {})
+    assert hasattr(importlib.import_module(new), name)  # the pointer names a real home
