@@ -52,18 +52,19 @@ class FixedDataset(torch.utils.data.Dataset):
         raise IndexError(i)
 
 
-def _moved(name: str, module: str, old_module: str) -> Any:
-    """``module.name``, or ``old_module.name`` in a tree from before the subpackages (issue 18).
+def _moved(name: str, *modules: str) -> Any:
+    """``name`` from the first of ``modules`` there is: today's path first, then older ones (issue 18).
 
-    Only the absence of ``module`` itself falls back: an import error inside it is raised.
+    Only the absence of a module itself moves on to the next: an import error inside one is raised.
     """
-    try:
-        return getattr(importlib.import_module(module), name)
-    except ModuleNotFoundError as err:
-        parts = module.split(".")
-        if err.name not in {".".join(parts[:i]) for i in range(2, len(parts) + 1)}:
-            raise
-        return getattr(importlib.import_module(old_module), name)
+    for module in modules[:-1]:
+        try:
+            return getattr(importlib.import_module(module), name)
+        except ModuleNotFoundError as err:
+            parts = module.split(".")
+            if err.name not in {".".join(parts[:i]) for i in range(2, len(parts) + 1)}:
+                raise
+    return getattr(importlib.import_module(modules[-1]), name)
 
 
 def synthetic_batch(config: Any, batch: int) -> dict[str, Any]:
@@ -72,7 +73,7 @@ def synthetic_batch(config: Any, batch: int) -> dict[str, Any]:
 
     network_camera = _moved("network_camera", "fdn.data.snippets", "fdn.data")
     scaled_crop = _moved("scaled_crop", "fdn.data.snippets", "fdn.data")
-    load_calibration = _moved("load_calibration", "fdn.sources.woodscape", "fdn.io_woodscape")
+    load_calibration = _moved("load_calibration", "fdn.sources.base", "fdn.sources.woodscape", "fdn.io_woodscape")
 
     width, height = config.data.width, config.data.height
     cam = load_calibration(default_calibration())

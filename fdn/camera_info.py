@@ -19,7 +19,7 @@ import numpy as np
 from fdn.errors import UserError
 from fdn.geometry.camera import FisheyeCamera
 from fdn.paths import default_calibration, default_image
-from fdn.sources.woodscape import load_calibration
+from fdn.sources.base import load_calibration
 from fdn.viz import draw_theta_isolines, save_png
 
 __all__ = ["check_output_path", "describe", "draw_theta_isolines", "main"]

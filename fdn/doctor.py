@@ -40,12 +40,12 @@ import numpy as np
 from fdn.camera_info import describe
 from fdn.errors import UserError
 from fdn.geometry.camera import CalibrationError, FisheyeCamera
+from fdn.sources.base import image_size, is_woodscape_release, load_calibration, read_json
 from fdn.sources.kitti import CALIB_FILE, OXTS_FIELDS, KittiDrive, is_kitti_drive, read_calib_cam_to_cam, read_oxts, read_timestamps
-from fdn.sources.woodscape import MIN_FRAME_INTERVAL_US, SequenceFolder, image_size, load_calibration, read_json
+from fdn.sources.woodscape import MIN_FRAME_INTERVAL_US, SequenceFolder
 from fdn.sources.woodscape_release import (
     RELEASE_LAYOUT,
     ReleaseSample,
-    is_woodscape_release,
     parse_sample_name,
     read_split_file,
     sample_paths,

@@ -35,7 +35,7 @@ from fdn.config import Config
 from fdn.data.snippets import CropBox, network_camera, preprocess_image, scaled_crop
 from fdn.errors import UserError
 from fdn.geometry.camera import depth_to_distance
-from fdn.sources.woodscape import load_calibration
+from fdn.sources.base import load_calibration
 
 __all__ = ["IMAGE_EXTENSIONS", "VIDEO_EXTENSIONS", "Predictor", "iter_inputs", "main"]
 

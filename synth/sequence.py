@@ -52,7 +52,8 @@ from fdn.errors import UserError
 from fdn.geometry.camera import CalibrationError
 from fdn.paths import default_calibration
 from fdn.schema import ConfigError
-from fdn.sources.woodscape import MAX_FRAME_INTERVAL_US, MIN_FRAME_INTERVAL_US, load_calibration
+from fdn.sources.base import load_calibration
+from fdn.sources.woodscape import MAX_FRAME_INTERVAL_US, MIN_FRAME_INTERVAL_US
 from synth import scene
 from synth.io import write_json, write_npy, write_ply, write_png
 from synth.render import DEFAULT_ALBEDO_SAMPLES, DEFAULT_SPP, Renderer, select_variant, subpixel_offsets

@@ -29,7 +29,8 @@ import pytest
 
 from fdn.atomic import NonFiniteJSONError, atomic_write_bytes, current_umask, torch_save, write_json, write_npy, write_png
 from fdn.geometry.camera import CalibrationError, FisheyeCamera
-from fdn.sources.woodscape import FormatError, SequenceFolder, check_vehicle_series
+from fdn.sources.base import FormatError
+from fdn.sources.woodscape import SequenceFolder, check_vehicle_series
 from synth.sequence import SequenceError, frame_complete, render_sequence
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -25,7 +25,7 @@ from fdn.config import ConfigError, load_config
 from fdn.evaluation.metrics import METRIC_NAMES, distance_metrics
 from fdn.geometry.camera import CalibrationError, PinholeCamera
 from fdn.sources.kitti import DEPTH_DIR, OXTS_FIELDS, KittiDrive, is_kitti_drive, parse_timestamp_us, read_oxts
-from fdn.sources.woodscape import FormatError
+from fdn.sources.base import FormatError
 
 W, H = 256, 128  # recorded (rectified) size
 FX, FY, CX, CY = 118.0, 121.0, 127.3, 60.2  # off-centre principal point: catches half-pixel slips

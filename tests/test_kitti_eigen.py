@@ -14,7 +14,7 @@ from scipy.spatial.transform import Rotation
 
 from fdn.errors import UserError
 from fdn.evaluation.kitti_eigen import KittiEigenSplit, evaluate_split, read_test_files, report_markdown, velodyne_depth_map
-from fdn.sources.woodscape import FormatError, MissingDataError
+from fdn.sources.base import FormatError, MissingDataError
 
 W, H = 64, 40
 DATE = "2011_09_26"

@@ -13,7 +13,8 @@ import pytest
 import torch
 
 from fdn.geometry.camera import FisheyeCamera
-from fdn.sources.woodscape import FormatError, MissingDataError, SequenceFolder, load_calibration
+from fdn.sources.base import FormatError, MissingDataError, load_calibration
+from fdn.sources.woodscape import SequenceFolder
 from synth.sequence import SequenceError, default_calibration_path, render_sequence, sequence_poses
 from synth.trajectory import Centreline, EgoTrajectory, PathFollower, SpeedProfile
 from synth.world import MovingObject, Surface, World

@@ -23,7 +23,8 @@ from fdn.config import ConfigError, DataConfig, load_config
 from fdn.data.release import ReleasePairDataset
 from fdn.data.snippets import collate_snippets
 from fdn.geometry.warp import inverse_warp
-from fdn.sources.woodscape import FormatError, MissingDataError, SequenceFolder
+from fdn.sources.base import FormatError, MissingDataError
+from fdn.sources.woodscape import SequenceFolder
 from fdn.sources.woodscape_release import CAMERAS, WoodScapeRelease, read_split_file
 
 SIZE = (128, 96)  # rendered = network size (multiples of 32): no resampling between GT and images

@@ -67,7 +67,7 @@ from fdn.geometry.camera_batch import batch_camera, camera_key, same_camera
 from fdn.geometry.pose import vehicle_displacement
 from fdn.sources.kitti import KittiDrive, is_kitti_drive
 from fdn.sources.woodscape import SequenceFolder
-from fdn.sources.woodscape_release import reject_release
+from fdn.sources.base import reject_release
 
 __all__ = [
     "DataError",

@@ -65,7 +65,7 @@ from fdn.evaluation.curve import draw_run_curve
 from fdn.evaluation.metrics import METRIC_NAMES, MetricAccumulator, eigen_crop_mask
 from fdn.geometry.camera import depth_to_distance, distance_to_depth
 from fdn.nn.precision import PRECISIONS, autocast, resolve_precision, to_float32
-from fdn.sources.woodscape_release import is_woodscape_release
+from fdn.sources.base import is_woodscape_release
 
 __all__ = ["PAPER_WOODSCAPE", "PAPER_KITTI", "evaluate", "predict_frame", "metrics_markdown", "main"]
 

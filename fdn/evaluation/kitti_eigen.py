@@ -59,7 +59,7 @@ from fdn.evaluation.evaluate import predict_frame
 from fdn.evaluation.metrics import METRIC_NAMES, distance_metrics, eigen_crop_mask
 from fdn.geometry.camera import CalibrationError
 from fdn.sources.kitti import read_calib_cam_to_cam, read_depth_png
-from fdn.sources.woodscape import FormatError, MissingDataError
+from fdn.sources.base import FormatError, MissingDataError
 
 __all__ = [
     "KITTI_SPLITS",

@@ -30,7 +30,7 @@ Conversions at this border (CONVENTIONS.md):
   that compare distances; the evaluation of a depth network (``model.output =
   depth``) compares depth with ``depth(i)`` directly (fdn.evaluation.evaluate).
 
-Malformed files raise :class:`fdn.sources.woodscape.FormatError` (calibration:
+Malformed files raise :class:`fdn.sources.base.FormatError` (calibration:
 :class:`fdn.geometry.camera.CalibrationError`), missing ones :class:`MissingDataError`;
 messages name the file, the line and the field. :meth:`KittiDrive.validate`
 checks a whole drive before training or evaluation starts (image sizes from the
@@ -49,7 +49,8 @@ import numpy as np
 import torch
 
 from fdn.geometry.camera import CalibrationError, PinholeCamera, depth_to_distance
-from fdn.sources.woodscape import FormatError, MissingDataError, check_vehicle_series, image_size
+from fdn.sources.base import FormatError, MissingDataError, image_size
+from fdn.sources.woodscape import check_vehicle_series
 
 __all__ = [
     "OXTS_FIELDS",

@@ -23,7 +23,6 @@ microseconds, strictly increasing, 1 ms to 10 s apart; speeds finite and >= 0.
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import re
@@ -32,19 +31,21 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from fdn.errors import UserError
-from fdn.geometry.camera import CalibrationError, FisheyeCamera
+from fdn.geometry.camera import FisheyeCamera
+from fdn.sources.base import (
+    FormatError,
+    MissingDataError,
+    image_size,
+    load_calibration,
+    npy_shape,
+    read_json,
+    reject_release,
+)
 
 __all__ = [
-    "FormatError",
-    "MissingDataError",
     "MIN_FRAME_INTERVAL_US",
     "MAX_FRAME_INTERVAL_US",
     "check_vehicle_series",
-    "image_size",
-    "load_calibration",
-    "npy_shape",
-    "read_json",
     "SequenceFolder",
 ]
 
@@ -57,81 +58,6 @@ MAX_FRAME_INTERVAL_US = 10_000_000
 _RGB_DIRS = ("rgb", "rgb_images")
 _IMAGE_EXT = (".png", ".jpg", ".jpeg")
 _STEM = re.compile(r"^(\d+)")
-
-
-class FormatError(UserError, ValueError):
-    """A file of a sequence folder is malformed (message names the file and the field)."""
-
-
-class MissingDataError(UserError, FileNotFoundError):
-    """A file (or a frame's entry) of a sequence folder does not exist."""
-
-
-def read_json(path: str | os.PathLike) -> Any:
-    """Parse a JSON file; errors name the file (and line / column for syntax errors)."""
-    path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise MissingDataError(f"{path}: file not found") from None
-    except IsADirectoryError:
-        raise FormatError(f"{path}: is a folder, expected a JSON file") from None
-    except OSError as e:
-        raise FormatError(f"{path}: cannot read ({e.strerror})") from None
-    except UnicodeDecodeError as e:
-        raise FormatError(f"{path}: not a UTF-8 text file (byte {e.start}: {e.reason}); expected JSON") from None
-    try:
-        return json.loads(text)
-    except json.JSONDecodeError as e:
-        raise FormatError(f"{path}: invalid JSON at line {e.lineno} column {e.colno}: {e.msg}") from None
-
-
-def load_calibration(path: str | os.PathLike) -> FisheyeCamera:
-    """WoodScape calibration JSON -> FisheyeCamera (CalibrationError names file and field)."""
-    path = Path(path)
-    if path.is_dir():
-        raise CalibrationError(f"{path}: is a folder, expected a calibration JSON file")
-    if not path.is_file():
-        raise MissingDataError(f"{path}: calibration file not found")
-    try:
-        data = read_json(path)
-    except FormatError as e:
-        raise CalibrationError(str(e)) from None
-    if not isinstance(data, dict):
-        raise CalibrationError(f"{path}: expected a JSON object with 'intrinsic' and 'extrinsic'")
-    try:
-        return FisheyeCamera.from_woodscape(path)
-    except CalibrationError:
-        raise
-    except (TypeError, ValueError, KeyError) as e:
-        raise CalibrationError(f"{path}: {e}") from None
-
-
-def image_size(path: str | os.PathLike) -> tuple[int, int]:
-    """(width, height) of an image file from its header (PIL; the pixels are not decoded)."""
-    from PIL import Image, UnidentifiedImageError  # PIL only here: the readers decode with OpenCV
-
-    try:
-        with Image.open(path) as im:
-            return int(im.size[0]), int(im.size[1])
-    except FileNotFoundError:
-        raise MissingDataError(f"{path}: file not found") from None
-    except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as e:
-        raise FormatError(f"{path}: not a readable image ({e})") from None
-
-
-def npy_shape(path: str | os.PathLike) -> tuple[tuple[int, ...], np.dtype]:
-    """(shape, dtype) of a .npy file from its header (the array is not read)."""
-    try:
-        with open(path, "rb") as f:
-            version = np.lib.format.read_magic(f)
-            read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
-            shape, _, dtype = read_header(f)
-    except FileNotFoundError:
-        raise MissingDataError(f"{path}: file not found") from None
-    except (OSError, ValueError, SyntaxError) as e:
-        raise FormatError(f"{path}: not a readable .npy array ({e})") from None
-    return tuple(int(n) for n in shape), dtype
 
 
 def _number_field(data: dict, key: str, p: Path) -> float:
@@ -207,8 +133,6 @@ class SequenceFolder:
         self.path = Path(path)
         if not self.path.is_dir():
             raise MissingDataError(f"{self.path}: sequence folder not found")
-        from fdn.sources.woodscape_release import reject_release  # here: that module imports this one
-
         reject_release(self.path, "a sequence folder (calibration.json, rgb/, vehicle_data/)")
         rgb_dir = next((self.path / d for d in _RGB_DIRS if (self.path / d).is_dir()), None)
         if rgb_dir is None:

@@ -22,8 +22,8 @@ ground truth the real release does not have, under ``ROOT/synthetic/``::
     synthetic/ground_truth/distance/previous_images/{frame}_{cam}.npy
     synthetic/ground_truth/poses/{frame}_{cam}.json   {"T_world_camera", "T_world_camera_previous"}
 
-Errors name the file and the field (:class:`fdn.sources.woodscape.FormatError`,
-:class:`~fdn.sources.woodscape.MissingDataError`); a folder in another layout is
+Errors name the file and the field (:class:`fdn.sources.base.FormatError`,
+:class:`~fdn.sources.base.MissingDataError`); a folder in another layout is
 rejected with the layout that was expected, never read as something else.
 """
 
@@ -39,18 +39,16 @@ import numpy as np
 
 from fdn.atomic import atomic_write_text
 from fdn.geometry.camera import FisheyeCamera
-from fdn.sources.woodscape import FormatError, MissingDataError, image_size, load_calibration, read_json
+from fdn.sources.base import FormatError, MissingDataError, image_size, load_calibration, read_json
 
 __all__ = [
     "CAMERAS",
     "RELEASE_LAYOUT",
     "ReleaseSample",
     "WoodScapeRelease",
-    "is_woodscape_release",
     "parse_sample_name",
     "read_split_file",
     "read_vehicle_file",
-    "reject_release",
     "resolve_split_file",
     "sample_paths",
     "write_split_file",
@@ -67,26 +65,6 @@ RELEASE_LAYOUT = (
 _FOLDERS = ("rgb_images", "previous_images", "vehicle_data/rgb_images", "vehicle_data/previous_images",
             "calibration_data/calibration")  # fmt: skip
 _GT = Path("synthetic") / "ground_truth"
-
-
-def is_woodscape_release(path: str | os.PathLike) -> bool:
-    """Whether ``path`` looks like a WoodScape release root (rgb_images/ with previous_images/ or calibration_data/)."""
-    p = Path(path)
-    return (p / "rgb_images").is_dir() and ((p / "previous_images").is_dir() or (p / "calibration_data").is_dir())
-
-
-def reject_release(path: str | os.PathLike, expected: str) -> None:
-    """FormatError when ``path`` is a WoodScape release but ``expected`` (another layout) was asked for.
-
-    Its rgb_images/ would otherwise read as a sequence: unrelated images of four cameras
-    as consecutive frames, with one calibration for all.
-    """
-    if is_woodscape_release(path):
-        raise FormatError(
-            f"{path}: this is a WoodScape release (rgb_images/ + previous_images/ pairs, one calibration per "
-            f"image), not {expected}; read it with data.format = woodscape-release data.root={path} "
-            "(preset: --config woodscape)"
-        )
 
 
 @dataclass(frozen=True, order=True)

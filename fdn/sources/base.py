@@ -1,0 +1,128 @@
+"""What every reader of fdn.sources shares: errors that name the file, header readers, layout tests.
+
+:class:`FormatError` (a malformed file) and :class:`MissingDataError` (a missing
+one, a FileNotFoundError) name the file and the field; :func:`read_json`,
+:func:`load_calibration`, :func:`image_size` and :func:`npy_shape` raise them
+(the last two read headers only, nothing is decoded). :func:`is_woodscape_release`
+tells the WoodScape release's layout from a sequence folder, and :func:`reject_release`
+refuses a release where another layout was asked for: the sequence readers call it,
+so that a release is never read as a sequence.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fdn.errors import UserError
+from fdn.geometry.camera import CalibrationError, FisheyeCamera
+
+__all__ = [
+    "FormatError",
+    "MissingDataError",
+    "image_size",
+    "is_woodscape_release",
+    "load_calibration",
+    "npy_shape",
+    "read_json",
+    "reject_release",
+]
+
+
+class FormatError(UserError, ValueError):
+    """A file of a sequence folder is malformed (message names the file and the field)."""
+
+
+class MissingDataError(UserError, FileNotFoundError):
+    """A file (or a frame's entry) of a sequence folder does not exist."""
+
+
+def read_json(path: str | os.PathLike) -> Any:
+    """Parse a JSON file; errors name the file (and line / column for syntax errors)."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise MissingDataError(f"{path}: file not found") from None
+    except IsADirectoryError:
+        raise FormatError(f"{path}: is a folder, expected a JSON file") from None
+    except OSError as e:
+        raise FormatError(f"{path}: cannot read ({e.strerror})") from None
+    except UnicodeDecodeError as e:
+        raise FormatError(f"{path}: not a UTF-8 text file (byte {e.start}: {e.reason}); expected JSON") from None
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as e:
+        raise FormatError(f"{path}: invalid JSON at line {e.lineno} column {e.colno}: {e.msg}") from None
+
+
+def load_calibration(path: str | os.PathLike) -> FisheyeCamera:
+    """WoodScape calibration JSON -> FisheyeCamera (CalibrationError names file and field)."""
+    path = Path(path)
+    if path.is_dir():
+        raise CalibrationError(f"{path}: is a folder, expected a calibration JSON file")
+    if not path.is_file():
+        raise MissingDataError(f"{path}: calibration file not found")
+    try:
+        data = read_json(path)
+    except FormatError as e:
+        raise CalibrationError(str(e)) from None
+    if not isinstance(data, dict):
+        raise CalibrationError(f"{path}: expected a JSON object with 'intrinsic' and 'extrinsic'")
+    try:
+        return FisheyeCamera.from_woodscape(path)
+    except CalibrationError:
+        raise
+    except (TypeError, ValueError, KeyError) as e:
+        raise CalibrationError(f"{path}: {e}") from None
+
+
+def image_size(path: str | os.PathLike) -> tuple[int, int]:
+    """(width, height) of an image file from its header (PIL; the pixels are not decoded)."""
+    from PIL import Image, UnidentifiedImageError  # PIL only here: the readers decode with OpenCV
+
+    try:
+        with Image.open(path) as im:
+            return int(im.size[0]), int(im.size[1])
+    except FileNotFoundError:
+        raise MissingDataError(f"{path}: file not found") from None
+    except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as e:
+        raise FormatError(f"{path}: not a readable image ({e})") from None
+
+
+def npy_shape(path: str | os.PathLike) -> tuple[tuple[int, ...], np.dtype]:
+    """(shape, dtype) of a .npy file from its header (the array is not read)."""
+    try:
+        with open(path, "rb") as f:
+            version = np.lib.format.read_magic(f)
+            read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+            shape, _, dtype = read_header(f)
+    except FileNotFoundError:
+        raise MissingDataError(f"{path}: file not found") from None
+    except (OSError, ValueError, SyntaxError) as e:
+        raise FormatError(f"{path}: not a readable .npy array ({e})") from None
+    return tuple(int(n) for n in shape), dtype
+
+
+def is_woodscape_release(path: str | os.PathLike) -> bool:
+    """Whether ``path`` looks like a WoodScape release root (rgb_images/ with previous_images/ or calibration_data/)."""
+    p = Path(path)
+    return (p / "rgb_images").is_dir() and ((p / "previous_images").is_dir() or (p / "calibration_data").is_dir())
+
+
+def reject_release(path: str | os.PathLike, expected: str) -> None:
+    """FormatError when ``path`` is a WoodScape release but ``expected`` (another layout) was asked for.
+
+    Its rgb_images/ would otherwise read as a sequence: unrelated images of four cameras
+    as consecutive frames, with one calibration for all.
+    """
+    if is_woodscape_release(path):
+        raise FormatError(
+            f"{path}: this is a WoodScape release (rgb_images/ + previous_images/ pairs, one calibration per "
+            f"image), not {expected}; read it with data.format = woodscape-release data.root={path} "
+            "(preset: --config woodscape)"
+        )
