@@ -71,8 +71,8 @@ def synthetic_batch(config: Any, batch: int) -> dict[str, Any]:
     """A batch of ``batch`` 3-frame snippets at the config's size: random images, 0.5 m per frame."""
     from fdn.paths import default_calibration
 
-    network_camera = _moved("network_camera", "fdn.data.snippets", "fdn.data")
-    scaled_crop = _moved("scaled_crop", "fdn.data.snippets", "fdn.data")
+    network_camera = _moved("network_camera", "fdn.data.preprocessing", "fdn.data.snippets", "fdn.data")
+    scaled_crop = _moved("scaled_crop", "fdn.data.preprocessing", "fdn.data.snippets", "fdn.data")
     load_calibration = _moved("load_calibration", "fdn.sources.base", "fdn.sources.woodscape", "fdn.io_woodscape")
 
     width, height = config.data.width, config.data.height

@@ -32,7 +32,7 @@ from fdn import viz
 from fdn.atomic import write_npy
 from fdn.checkpoint import check_output_dir, load_distance_net, resolve_device
 from fdn.config import Config
-from fdn.data.snippets import CropBox, network_camera, preprocess_image, scaled_crop
+from fdn.data.preprocessing import CropBox, network_camera, preprocess_image, scaled_crop
 from fdn.errors import UserError
 from fdn.geometry.camera import depth_to_distance
 from fdn.sources.base import load_calibration

@@ -259,7 +259,7 @@ def build_sidecar(cfg: Config, net: DistanceNet, width: int, height: int, model:
             "resize": f"crop, then resize to {width}x{height}: area averaging when shrinking, bilinear when "
                       "enlarging, pixel centres on integers (cv2.resize INTER_AREA / INTER_LINEAR)",
             "camera": "the network sees the calibration cropped and resized the same way "
-                      "(fdn.data.snippets.network_camera); pixels outside its field of view carry no meaning",
+                      "(fdn.data.preprocessing.network_camera); pixels outside its field of view carry no meaning",
         },
         "output": {
             "name": quantity["name"],

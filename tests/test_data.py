@@ -17,16 +17,15 @@ import pytest
 import torch
 
 from fdn.config import load_config
-from fdn.data.snippets import (
+from fdn.data.preprocessing import (
     evenly_thinned,
     DataError,
-    SnippetDataset,
-    collate_snippets,
     color_jitter,
     resample_nearest,
     sample_jitter_params,
     scaled_crop,
 )
+from fdn.data.snippets import SnippetDataset, collate_snippets
 from fdn.geometry.camera import FisheyeCamera
 from fdn.objective.objective import ground_truth_poses, snippet_poses
 from fdn.training.train import Trainer

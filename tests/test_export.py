@@ -24,7 +24,7 @@ import onnx  # noqa: E402
 
 from fdn.checkpoint import build_networks, save_model_checkpoint  # noqa: E402
 from fdn.config import load_config  # noqa: E402
-from fdn.data.snippets import preprocess_image, scaled_crop  # noqa: E402
+from fdn.data.preprocessing import preprocess_image, scaled_crop  # noqa: E402
 from fdn.errors import UserError  # noqa: E402
 from fdn.nn import DeformConv2d  # noqa: E402
 from fdn.onnx_export import MIN_OPSET, parse_size, sidecar_path  # noqa: E402

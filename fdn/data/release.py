@@ -35,7 +35,7 @@ import torch
 from torch.utils.data import Dataset
 
 from fdn.config import Config, ConfigError, DataConfig
-from fdn.data.snippets import (
+from fdn.data.preprocessing import (
     DataError,
     color_jitter,
     displacement_matrix,

@@ -13,7 +13,7 @@ in one of two ways (``--compare-at``):
   ground truth is never resampled; the evaluated pixels are those of the crop
   with ground truth and inside the recorded camera's field of view.
 * ``network``: the ground truth is resampled nearest-neighbour to the network
-  size (fdn.data.snippets.resample_nearest) and compared there.
+  size (fdn.data.preprocessing.resample_nearest) and compared there.
 
 Metrics (fdn.evaluation.metrics, Eigen et al.) for caps 80, 40 and 30 m, predictions
 clamped to [1e-3, cap], no median scaling (fisheye distance is metric; the
@@ -58,7 +58,8 @@ from fdn import viz
 from fdn.atomic import atomic_write_text, write_json, write_npy
 from fdn.checkpoint import check_output_dir, load_distance_net, resolve_device
 from fdn.config import Config
-from fdn.data.snippets import FrameDataset, resample_nearest, sequences_for_split
+from fdn.data.preprocessing import resample_nearest
+from fdn.data.snippets import FrameDataset, sequences_for_split
 from fdn.errors import UserError
 from fdn.evaluation.baselines import baselines_if_available, markdown_rows
 from fdn.evaluation.curve import draw_run_curve

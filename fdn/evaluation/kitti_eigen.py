@@ -53,7 +53,7 @@ import torch
 
 from fdn.atomic import atomic_write_text, write_json
 from fdn.checkpoint import load_distance_net, resolve_device
-from fdn.data.snippets import network_camera, preprocess_image, scaled_crop
+from fdn.data.preprocessing import network_camera, preprocess_image, scaled_crop
 from fdn.errors import UserError
 from fdn.evaluation.evaluate import predict_frame
 from fdn.evaluation.metrics import METRIC_NAMES, distance_metrics, eigen_crop_mask

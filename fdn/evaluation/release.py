@@ -21,7 +21,7 @@ import torch.nn.functional as F
 
 from fdn.atomic import atomic_write_text, write_json
 from fdn.checkpoint import load_distance_net, resolve_device
-from fdn.data.snippets import network_camera, preprocess_image, scaled_crop
+from fdn.data.preprocessing import network_camera, preprocess_image, scaled_crop
 from fdn.errors import UserError
 from fdn.evaluation.evaluate import PAPER_WOODSCAPE, metrics_markdown, predict_frame
 from fdn.evaluation.metrics import MetricAccumulator
