@@ -34,13 +34,42 @@ from fdn.checkpoint import check_output_dir, load_distance_net, resolve_device
 from fdn.config import Config
 from fdn.data.preprocessing import CropBox, network_camera, preprocess_image, scaled_crop
 from fdn.errors import UserError
-from fdn.geometry.camera import depth_to_distance
+from fdn.geometry.camera import depth_to_distance, distance_to_depth
+from fdn.nn.precision import autocast, to_float32
 from fdn.sources.base import load_calibration
 
-__all__ = ["IMAGE_EXTENSIONS", "VIDEO_EXTENSIONS", "Predictor", "iter_inputs", "main"]
+__all__ = ["IMAGE_EXTENSIONS", "VIDEO_EXTENSIONS", "Predictor", "iter_inputs", "main", "predict_frame"]
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".webm", ".mpg", ".mpeg")
+
+
+@torch.no_grad()
+def predict_frame(
+    distance_net: torch.nn.Module, image: torch.Tensor, camera: Any, cfg: Config, quantity: str = "distance",
+    precision: str = "float32",
+) -> torch.Tensor:  # fmt: skip
+    """image [3, h, w] (network size, [0, 1]) -> distance (or depth) [h, w] in metres (full-resolution output).
+
+    ``quantity = "distance"``: a depth network's output is converted to Euclidean
+    distance with ``camera``; ``"depth"``: a distance network's output is converted to
+    depth z, a depth network's returned as is. ``precision`` (fdn.nn.precision): the
+    network under autocast ("bfloat16", "auto") or not ("float32", the default: the
+    evaluation's exact-equality tests compare with the float32 network); the output is
+    float32 either way.
+    """
+    if quantity not in ("distance", "depth"):
+        raise ValueError(f"predict_frame: quantity must be 'distance' or 'depth', got {quantity!r}")
+    device = next(distance_net.parameters()).device
+    with autocast(device, precision):
+        out = distance_net(image[None].to(device))
+    out = to_float32(out)
+    pred = out[min(out)][:, :1]
+    if cfg.model.output == "depth" and quantity == "distance":
+        pred = depth_to_distance(pred, camera)
+    elif cfg.model.output == "distance" and quantity == "depth":
+        pred = distance_to_depth(pred, camera)
+    return pred[0, 0].float().cpu()
 
 
 class Predictor:

@@ -30,7 +30,8 @@ from fdn.checkpoint import PUBLISHED, load_checkpoint
 from fdn.config import load_config
 from fdn.errors import UserError
 from fdn.evaluation.baselines import BASELINE_NAMES
-from fdn.evaluation.evaluate import PAPER_WOODSCAPE, evaluate, metrics_markdown
+from fdn.evaluation.evaluate import evaluate
+from fdn.evaluation.report import PAPER_WOODSCAPE, metrics_markdown
 from fdn.evaluation.metrics import comparison_markdown
 from fdn.geometry.camera import FisheyeCamera
 from fdn.paths import default_calibration, default_image

@@ -13,7 +13,8 @@ from scipy.spatial.transform import Rotation
 from fdn.config import load_config
 from fdn.errors import UserError
 from fdn.evaluation.baselines import BaselineNet
-from fdn.evaluation.evaluate import evaluate, metrics_markdown
+from fdn.evaluation.evaluate import evaluate
+from fdn.evaluation.report import metrics_markdown
 from fdn.evaluation.metrics import distance_metrics
 from fdn.evaluation.validation import (HeldOutFrames, HeldOutSnippets, evenly_spaced, pose_errors, rotation_error_deg,
                                        translation_angle_deg)  # fmt: skip

@@ -51,105 +51,28 @@ from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
-import torch
 import torch.nn.functional as F
 
 from fdn import viz
 from fdn.atomic import atomic_write_text, write_json, write_npy
 from fdn.checkpoint import check_output_dir, load_distance_net, resolve_device
-from fdn.config import Config
 from fdn.data.preprocessing import resample_nearest
 from fdn.data.snippets import FrameDataset, sequences_for_split
 from fdn.errors import UserError
-from fdn.evaluation.baselines import baselines_if_available, markdown_rows
+from fdn.evaluation.baselines import baselines_if_available
 from fdn.evaluation.curve import draw_run_curve
-from fdn.evaluation.metrics import METRIC_NAMES, MetricAccumulator, eigen_crop_mask
-from fdn.geometry.camera import depth_to_distance, distance_to_depth
-from fdn.nn.precision import PRECISIONS, autocast, resolve_precision, to_float32
+from fdn.evaluation.kitti_eigen import main as kitti_main
+from fdn.evaluation.metrics import MetricAccumulator, eigen_crop_mask
+from fdn.evaluation.release import evaluate_release
+from fdn.evaluation.report import PAPER_WOODSCAPE, metrics_markdown
+from fdn.inference import predict_frame
+from fdn.nn.precision import PRECISIONS, resolve_precision
 from fdn.sources.base import is_woodscape_release
 
-__all__ = ["PAPER_WOODSCAPE", "PAPER_KITTI", "evaluate", "predict_frame", "metrics_markdown", "main"]
-
-#: FisheyeDistanceNet on WoodScape, paper Table 1 (for reference in reports).
-PAPER_WOODSCAPE: dict[str, dict[str, float]] = {
-    "80": {"abs_rel": 0.167, "sq_rel": 1.108, "rmse": 3.814, "rmse_log": 0.216, "a1": 0.794, "a2": 0.953, "a3": 0.972},
-    "40": {"abs_rel": 0.152, "sq_rel": 0.768, "rmse": 2.723, "rmse_log": 0.210, "a1": 0.812, "a2": 0.954, "a3": 0.974},
-    "30": {"abs_rel": 0.149, "sq_rel": 0.613, "rmse": 2.402, "rmse_log": 0.204, "a1": 0.810, "a2": 0.957, "a3": 0.976},
-}
-#: The pinhole variant on KITTI Eigen (640x192, median scaling, 80 m cap), as the paper quotes it.
-PAPER_KITTI: dict[str, dict[str, float]] = {"80": {"abs_rel": 0.117, "rmse": 4.739}}
-_TITLES = ("Abs Rel", "Sq Rel", "RMSE", "RMSE log", "δ<1.25", "δ<1.25²", "δ<1.25³")
-
+__all__ = ["evaluate", "main"]
 
 def _cap_key(cap: float) -> str:
     return f"{cap:g}"
-
-
-@torch.no_grad()
-def predict_frame(
-    distance_net: torch.nn.Module, image: torch.Tensor, camera: Any, cfg: Config, quantity: str = "distance",
-    precision: str = "float32",
-) -> torch.Tensor:  # fmt: skip
-    """image [3, h, w] (network size, [0, 1]) -> distance (or depth) [h, w] in metres (full-resolution output).
-
-    ``quantity = "distance"``: a depth network's output is converted to Euclidean
-    distance with ``camera``; ``"depth"``: a distance network's output is converted to
-    depth z, a depth network's returned as is. ``precision`` (fdn.nn.precision): the
-    network under autocast ("bfloat16", "auto") or not ("float32", the default: the
-    evaluation's exact-equality tests compare with the float32 network); the output is
-    float32 either way.
-    """
-    if quantity not in ("distance", "depth"):
-        raise ValueError(f"predict_frame: quantity must be 'distance' or 'depth', got {quantity!r}")
-    device = next(distance_net.parameters()).device
-    with autocast(device, precision):
-        out = distance_net(image[None].to(device))
-    out = to_float32(out)
-    pred = out[min(out)][:, :1]
-    if cfg.model.output == "depth" and quantity == "distance":
-        pred = depth_to_distance(pred, camera)
-    elif cfg.model.output == "distance" and quantity == "depth":
-        pred = distance_to_depth(pred, camera)
-    return pred[0, 0].float().cpu()
-
-
-def metrics_markdown(results: dict[str, Any], title: str = "This checkpoint", curve: bool = True) -> str:
-    """A Markdown table in the paper's column order: our rows per cap beside the paper's WoodScape rows.
-
-    ``curve``: end with the learning-curve picture (a link relative to the evaluation folder).
-    """
-    lines = [
-        "| Method | Cap | Images | " + " | ".join(_TITLES) + " |",
-        "|---|---|---|" + "---|" * len(_TITLES),
-    ]
-    for cap, entry in results["caps"].items():
-        m = entry.get("mean")
-        values = ["–"] * len(METRIC_NAMES) if m is None else [f"{m[k]:.3f}" for k in METRIC_NAMES]
-        lines.append(f"| {title} | {cap} m | {entry['images']} | " + " | ".join(values) + " |")
-    if results.get("quantity") == "depth":
-        # The paper's KITTI row is the eigen split (697 images, Velodyne): comparable only there (fdn.evaluation.kitti_eigen).
-        lines.append("\nThe paper's KITTI figures (eigen split, 697 images, Velodyne ground truth) are not comparable "
-                     "with these folders; evaluate that split with `fdn eval --kitti-split eigen` (fdn/evaluation/kitti_eigen.py).")
-    else:
-        for cap, m in PAPER_WOODSCAPE.items():
-            lines.append(f"| Paper (WoodScape) | {cap} m | 697 | " + " | ".join(f"{m[k]:.3f}" for k in METRIC_NAMES) + " |")
-    if results.get("baselines"):  # image-blind rows (fdn.evaluation.baselines): what a model must beat
-        lines += markdown_rows(results["baselines"])
-    scale = "–" if results["scale_ratio"] is None else f"{results['scale_ratio']:.3f}"
-    extra = (f"\nScale check median(gt / pred): {scale} "
-             f"(1 = metric); {results['frames']} frames, {results.get('quantity', 'distance')} compared at "
-             f"{results['compare_at']} resolution"
-             f"{', median scaling' if results['median_scaling'] else ', no median scaling'}"
-             f"{', Eigen crop' if results.get('eigen_crop') else ''}.\n")  # fmt: skip
-    base = results.get("baselines")
-    m40 = results["caps"].get("40", {}).get("mean")
-    if base and m40 and base["prior"]["metrics"].get("40"):
-        prior = base["prior"]["metrics"]["40"]["abs_rel"]
-        extra += (f"\nAt 40 m this checkpoint {'beats' if m40['abs_rel'] < prior else 'does not beat'} the "
-                  f"image-blind per-pixel prior (Abs Rel {m40['abs_rel']:.3f} vs {prior:.3f}).\n")
-    if curve and results.get("curve_png"):
-        extra += f"\n![learning curve]({results['curve_png']})\n"
-    return "\n".join(lines) + "\n" + extra
 
 
 def evaluate(
@@ -300,8 +223,6 @@ def evaluate(
 def main(argv: Sequence[str] | None = None, prog: str = "fdn eval") -> int:
     argv = list(argv) if argv is not None else sys.argv[1:]
     if any(a.split("=")[0] == "--kitti-split" for a in argv):  # a KITTI test split as released: fdn/evaluation/kitti_eigen.py
-        from fdn.evaluation.kitti_eigen import main as kitti_main  # here: it imports this module
-
         return kitti_main(argv, prog)
     parser = argparse.ArgumentParser(prog=prog, description="Evaluate a checkpoint against ground-truth distance (or depth, for a depth network).")
     parser.add_argument("--checkpoint", required=True,
@@ -328,8 +249,6 @@ def main(argv: Sequence[str] | None = None, prog: str = "fdn eval") -> int:
     args = parser.parse_args(argv)
     check_output_dir(args.out)  # before the evaluation, not after it
     if is_woodscape_release(args.data):  # a rendered WoodScape release (pairs): fdn/evaluation/release.py
-        from fdn.evaluation.release import evaluate_release  # here: it imports this module
-
         if args.precision != "float32":
             raise UserError(f"{args.data}: --precision {args.precision} is not supported for a WoodScape release "
                             "(its pairs are evaluated in float32)")

@@ -55,7 +55,7 @@ from fdn.atomic import atomic_write_text, write_json
 from fdn.checkpoint import load_distance_net, resolve_device
 from fdn.data.preprocessing import network_camera, preprocess_image, scaled_crop
 from fdn.errors import UserError
-from fdn.evaluation.evaluate import predict_frame
+from fdn.inference import predict_frame
 from fdn.evaluation.metrics import METRIC_NAMES, distance_metrics, eigen_crop_mask
 from fdn.geometry.camera import CalibrationError
 from fdn.sources.kitti import read_calib_cam_to_cam, read_depth_png

@@ -23,7 +23,8 @@ from fdn.atomic import atomic_write_text, write_json
 from fdn.checkpoint import load_distance_net, resolve_device
 from fdn.data.preprocessing import network_camera, preprocess_image, scaled_crop
 from fdn.errors import UserError
-from fdn.evaluation.evaluate import PAPER_WOODSCAPE, metrics_markdown, predict_frame
+from fdn.evaluation.report import PAPER_WOODSCAPE, metrics_markdown
+from fdn.inference import predict_frame
 from fdn.evaluation.metrics import MetricAccumulator
 from fdn.sources.woodscape_release import WoodScapeRelease
 
