@@ -20,7 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("fdn_cli.demo", "the main job: render a small synthetic set, train, evaluate, report"),
     "camera": ("fdn.camera_info", "inspect a WoodScape calibration: field of view, isolines picture"),
     "synth": ("synth.cli", "render synthetic fisheye sequences and datasets (Mitsuba 3)"),
-    "train": ("fdn.training.train", "train FisheyeDistanceNet (self-supervised, scale-aware)"),
+    "train": ("fdn_cli.train", "train FisheyeDistanceNet (self-supervised, scale-aware)"),
     "eval": ("fdn.evaluation.evaluate", "evaluate a checkpoint against ground-truth distance"),
     "predict": ("fdn.inference", "run a checkpoint on images, folders or videos"),
     "doctor": ("fdn.doctor", "preflight a data folder: layout, calibrations, vehicle data, image sizes"),

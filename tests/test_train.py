@@ -15,7 +15,8 @@ import torch
 from fdn.checkpoint import load_checkpoint
 from fdn.config import ConfigError, available_presets, config_from_dict, config_to_dict, load_config, save_config
 from fdn.data.snippets import SnippetDataset, collate_snippets
-from fdn.training.train import NonFiniteLossError, Trainer, TrainingInterrupted, main
+from fdn.training.train import NonFiniteLossError, Trainer, TrainingInterrupted
+from fdn_cli.train import main
 
 
 # ----------------------------------------------------------------------------- configuration

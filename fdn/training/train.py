@@ -44,13 +44,11 @@ the protocol of fdn eval) and the pose error against ground truth, written to
 ``<out>/curve.json`` (fdn.evaluation.curve) and TensorBoard (``val/...``). Only the
 validation reads ground truth; its time is not counted as training time.
 
-Command line: ``fdn train --config FILE|preset [key=value ...] [--out DIR] [--resume]``.
+Command line: ``fdn train --config FILE|preset [key=value ...] [--out DIR] [--resume]`` (fdn_cli.train).
 """
 
 from __future__ import annotations
 
-import argparse
-import copy
 import math
 import os
 import random
@@ -71,7 +69,6 @@ from fdn.checkpoint import (
     CHECKPOINT_VERSION,
     architecture_changes,
     build_networks,
-    check_output_dir,
     checkpoint_config,
     load_checkpoint,
     resolve_device,
@@ -80,7 +77,7 @@ from fdn.checkpoint import (
     save_model_checkpoint,
     set_rng_state,
 )
-from fdn.config import Config, apply_overrides, config_to_dict, load_config, save_config
+from fdn.config import Config, config_to_dict, save_config
 from fdn.data.snippets import SnippetDataset, collate_snippets
 from fdn.errors import UserError
 from fdn.evaluation.curve import LearningCurve
@@ -93,7 +90,7 @@ from fdn.objective import losses, objective
 
 # build_networks, load_checkpoint, save_model_checkpoint, resolve_device: fdn.checkpoint
 # (imported here too, for callers of the old names)
-__all__ = ["NonFiniteLossError", "StepDropSchedule", "Trainer", "TrainingInterrupted", "main"]
+__all__ = ["NonFiniteLossError", "StepDropSchedule", "Trainer", "TrainingInterrupted"]
 
 class NonFiniteLossError(RuntimeError):
     """The loss or a gradient became NaN/inf; the message names epoch, step and snippets."""
@@ -649,70 +646,3 @@ def _log_l1(dist: dict[int, dict[int, torch.Tensor]], gt: torch.Tensor, frames: 
     if not terms:
         raise UserError("train.supervision = 'gt_distance': the batch has no ground-truth distance")
     return torch.stack(terms).mean()
-
-
-def main(argv: Sequence[str] | None = None, prog: str = "fdn train") -> int:
-    parser = argparse.ArgumentParser(
-        prog=prog,
-        description="Train FisheyeDistanceNet (self-supervised, scale-aware) on WoodScape-schema sequences.",
-    )
-    parser.add_argument("--config", default="paper", help="preset (paper, cpu, smoke, kitti) or a TOML file")
-    parser.add_argument("overrides", nargs="*", metavar="key=value",
-                        help="config overrides, e.g. data.dataset=DIR train.batch_size=4 loss.csdcl=false")
-    parser.add_argument("--data", help="shorthand for data.dataset=DIR")
-    parser.add_argument("--out", default="runs/train", help="output folder (checkpoints, TensorBoard, config)")
-    parser.add_argument("--resume", action="store_true",
-                        help="continue from OUT/checkpoints/last.pt (its configuration, plus any overrides)")
-    args = parser.parse_args(list(argv) if argv is not None else None)
-    overrides = list(args.overrides)
-    if args.data:
-        overrides.append(f"data.dataset={args.data}")
-    out = check_output_dir(args.out)
-    if args.resume:
-        ckpt = out / "checkpoints" / "last.pt"
-        saved = checkpoint_config(load_checkpoint(ckpt), ckpt)
-        cfg = apply_overrides(copy.deepcopy(saved), overrides, origin=f"{ckpt}: config")
-        changed = architecture_changes(saved, cfg)
-        if changed:  # before building anything: the weights could not be loaded
-            raise UserError(f"--resume {ckpt}: cannot change the architecture of a run: {', '.join(changed)}")
-        trainer = _trainer_class()(cfg, out, resume=ckpt)
-    else:
-        cfg = load_config(args.config, overrides)
-        trainer = _trainer_class()(cfg, out)
-    rank = int(os.environ.get("RANK", "0"))  # under torchrun only rank 0 reports progress
-    if rank == 0:
-        print(f"{prog}: {len(trainer.dataset)} snippets ({trainer.dataset.num_static_dropped} static dropped), "
-              f"{trainer.steps_per_epoch} steps/epoch, device {trainer.device}, out {out}")  # fmt: skip
-    try:
-        summary = trainer.train()
-    except NonFiniteLossError as err:
-        print(f"{prog}: stopped{f' (rank {rank})' if _distributed() else ''}: {err}", file=sys.stderr)
-        return 1
-    except TrainingInterrupted as stop:
-        if rank == 0:
-            print(f"{prog}: {stop}; continue with: {prog} --resume --out {out}", file=sys.stderr)
-        return 128 + stop.signum  # the shell's convention for a signal
-    finally:
-        if _distributed() and torch.distributed.is_initialized():
-            torch.distributed.destroy_process_group()
-    if rank == 0:
-        print(f"{prog}: {summary['reason']}: epoch {summary['epoch']}, step {summary['step']}, "
-              f"loss {summary['final_loss']:.4f}, {summary['elapsed_s']:.0f} s; checkpoint {summary['checkpoint']}")
-    return 0
-
-
-def _distributed() -> bool:
-    return int(os.environ.get("WORLD_SIZE", "1")) > 1
-
-
-def _trainer_class() -> type[Trainer]:
-    """Trainer, or under torchrun (WORLD_SIZE > 1) fdn.training.distributed.DistributedTrainer."""
-    if _distributed():
-        from fdn.training.distributed import DistributedTrainer  # it imports this module: imported when used
-
-        return DistributedTrainer
-    return Trainer
-
-
-if __name__ == "__main__":
-    sys.exit(main())
