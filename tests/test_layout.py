@@ -121,3 +121,152 @@ def test_old_module_paths_point_to_the_command(old):
     with pytest.raises(ImportError, match=rf"{new}\b.*{name}"):
         exec(f"from {old} import {name}", {})
     assert hasattr(importlib.import_module(new), name)  # the pointer names a real home
+
+
+# ----------------------------------------------------------------------------- the import graph and the layers
+# docs/ARCHITECTURE.md declares the layers once ("## Layers", a fenced block of `name: paths` lines,
+# top layer first) and the module map ("## Module map"); these tests hold the tree to both.
+
+ARCHITECTURE = ROOT / "docs" / "ARCHITECTURE.md"
+PACKAGES = ("fdn", "synth", "fdn_cli")
+
+
+def _module_name(path: Path) -> str:
+    parts = list(path.relative_to(ROOT).with_suffix("").parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _modules() -> dict[str, Path]:
+    """Every module of fdn, synth and fdn_cli: dotted name -> file."""
+    return {_module_name(p): p for package in PACKAGES for p in _python_files(package)}
+
+
+def _import_graph() -> dict[str, set[str]]:
+    """module -> the modules it imports, anywhere in the file (lazy imports too), relative ones resolved.
+
+    ``from a.b import c`` is an arrow to the module a.b.c where that is one, else to a.b.
+    """
+    modules = _modules()
+
+    def resolve(name: str) -> str | None:
+        while name and name not in modules:
+            name = name.rpartition(".")[0]
+        return name or None
+
+    graph: dict[str, set[str]] = {}
+    for name, path in modules.items():
+        package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+        targets: set[str] = set()
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.Import):
+                targets.update(resolve(alias.name) for alias in node.names)
+            elif isinstance(node, ast.ImportFrom):
+                base = node.module or ""
+                if node.level:
+                    anchor = package.split(".")[: len(package.split(".")) - (node.level - 1)]
+                    base = ".".join(anchor + ([node.module] if node.module else []))
+                targets.update(resolve(f"{base}.{alias.name}") for alias in node.names)
+        for imported in _imported_names(path):  # import_module("...") strings
+            targets.add(resolve(imported))
+        graph[name] = {t for t in targets if t and t != name}
+    return graph
+
+
+def _fenced_block(heading: str) -> list[str]:
+    """The lines of the first fenced block after ``heading`` in docs/ARCHITECTURE.md."""
+    text = ARCHITECTURE.read_text(encoding="utf-8")
+    assert heading in text, f"docs/ARCHITECTURE.md has no section {heading!r}"
+    after = text.split(heading, 1)[1]
+    return after.split("```", 2)[1].split("\n")[1:]
+
+
+def _layers() -> list[tuple[str, list[str]]]:
+    """[(layer, [path or folder/ ...])], bottom layer first, as docs/ARCHITECTURE.md declares them."""
+    layers = []
+    for line in _fenced_block("## Layers"):
+        if line.strip():
+            name, _, members = line.partition(":")
+            layers.append((name.strip(), members.split()))
+    return layers[::-1]
+
+
+def _layer_of(path: Path, layers: list[tuple[str, list[str]]]) -> int:
+    """Index of the layer whose member is ``path`` itself, or its nearest folder."""
+    rel = path.relative_to(ROOT).as_posix()
+    best, depth = -1, -1
+    for index, (_, members) in enumerate(layers):
+        for member in members:
+            if rel == member or (member.endswith("/") and rel.startswith(member) and len(member) > depth):
+                if rel == member:
+                    return index
+                best, depth = index, len(member)
+    return best
+
+
+def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components with more than one module (Tarjan), each sorted."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    found: list[list[str]] = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in sorted(graph.get(v, ())):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            component = []
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                component.append(w)
+                if w == v:
+                    break
+            if len(component) > 1:
+                found.append(sorted(component))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return found
+
+
+def test_the_import_graph_has_no_circles():
+    assert _cycles(_import_graph()) == []
+
+
+def test_every_module_has_a_layer():
+    layers = _layers()
+    assert len(layers) >= 3, "docs/ARCHITECTURE.md: no layers declared"
+    modules = _modules()
+    assert sorted(str(p.relative_to(ROOT)) for p in modules.values() if _layer_of(p, layers) < 0) == []
+
+
+def test_imports_point_down_the_layers():
+    layers, modules = _layers(), _modules()
+    level = {name: _layer_of(path, layers) for name, path in modules.items()}
+    upward = sorted(f"{name} ({layers[level[name]][0]}) imports {target} ({layers[level[target]][0]})"
+                    for name, targets in _import_graph().items() for target in targets
+                    if level[target] > level[name])  # fmt: skip
+    assert upward == []
+
+
+def test_the_checks_see_circles_and_upward_arrows():
+    """The graph tools on a made-up graph: a circle through a lazy import is a circle."""
+    assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+    assert _cycles({"a": {"b"}, "b": set()}) == []
+    graph = _import_graph()
+    assert "fdn.geometry.camera" in graph["fdn.geometry.warp"]  # a top-level import
+    assert "fdn.geometry.camera" in graph["fdn.evaluation.validation"]  # an import inside a function
+    assert "fdn.nn.decoder" in graph["fdn.nn"]  # a relative import
+    layers = _layers()
+    assert _layer_of(ROOT / "fdn_cli" / "__init__.py", layers) == len(layers) - 1
+    assert _layer_of(ROOT / "fdn" / "errors.py", layers) == 0
+
