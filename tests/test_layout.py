@@ -270,3 +270,44 @@ def test_the_checks_see_circles_and_upward_arrows():
     assert _layer_of(ROOT / "fdn_cli" / "__init__.py", layers) == len(layers) - 1
     assert _layer_of(ROOT / "fdn" / "errors.py", layers) == 0
 
+
+# ----------------------------------------------------------------------------- the module map
+
+MAP_DESCRIPTION_COLUMN = 24  # a map line starting here or further right continues the description above
+
+
+def _mapped_files() -> set[str]:
+    """The files the "## Module map" of docs/ARCHITECTURE.md lists, as paths from the repository root.
+
+    A line is ``<indent><entry>[, <entry>...]  <description>``; an entry is a file or a
+    ``folder/``; a folder's entries are indented below it. A folder with files listed
+    under it also lists its ``__init__.py`` (described on the folder's line).
+    """
+    listed: set[str] = set()
+    stack: list[tuple[int, str]] = []  # (indent, folder path)
+    for line in _fenced_block("## Module map"):
+        indent = len(line) - len(line.lstrip(" "))
+        if not line.strip() or indent >= MAP_DESCRIPTION_COLUMN:
+            continue
+        while stack and stack[-1][0] >= indent:
+            stack.pop()
+        folder = stack[-1][1] if stack else ""
+        for entry in (e.strip() for e in line.strip().split("  ")[0].split(",")):
+            if entry.endswith("/"):
+                stack.append((indent, folder + entry))
+            elif entry:
+                listed.add(folder + entry)
+    return listed
+
+
+def _ancestor_packages(path: str) -> set[str]:
+    parts = path.split("/")[:-1]
+    return {"/".join(parts[:i]) + "/__init__.py" for i in range(1, len(parts) + 1)}
+
+
+def test_the_module_map_lists_every_module_and_nothing_else():
+    actual = {str(p.relative_to(ROOT)) for package in PACKAGES for p in _python_files(package)}
+    listed = {p for p in _mapped_files() if p.split("/")[0] in PACKAGES}
+    listed |= {init for p in listed for init in _ancestor_packages(p)} & actual  # packages holding listed files
+    assert sorted(actual - listed) == [], "modules missing from docs/ARCHITECTURE.md's module map"
+    assert sorted(listed - actual) == [], "listed in docs/ARCHITECTURE.md's module map but gone"
