@@ -17,28 +17,23 @@ cv2.VideoCapture; frame k becomes ``<video>_<k:06d>``.
 
 from __future__ import annotations
 
-import argparse
 import os
-import sys
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any, Iterator
 
 import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
 
-from fdn import viz
-from fdn.atomic import write_npy
-from fdn.checkpoint import check_output_dir, load_distance_net, resolve_device
+from fdn.checkpoint import load_distance_net, resolve_device
 from fdn.config import Config
 from fdn.data.preprocessing import CropBox, network_camera, preprocess_image, scaled_crop
 from fdn.errors import UserError
 from fdn.geometry.camera import depth_to_distance, distance_to_depth
 from fdn.nn.precision import autocast, to_float32
-from fdn.sources.base import load_calibration
 
-__all__ = ["IMAGE_EXTENSIONS", "VIDEO_EXTENSIONS", "Predictor", "iter_inputs", "main", "predict_frame"]
+__all__ = ["IMAGE_EXTENSIONS", "VIDEO_EXTENSIONS", "Predictor", "iter_inputs", "predict_frame"]
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".webm", ".mpg", ".mpeg")
@@ -163,45 +158,3 @@ def iter_inputs(path: str | os.PathLike[str], every: int = 1, max_frames: int = 
             raise UserError(f"{path}: the video has no readable frames")
     finally:
         cap.release()
-
-
-def main(argv: Sequence[str] | None = None, prog: str = "fdn predict") -> int:
-    parser = argparse.ArgumentParser(prog=prog, description="Distance maps from a checkpoint for images, folders or videos.")
-    parser.add_argument("--checkpoint", required=True,
-                        help="checkpoint written by fdn train (.pt), or published (the shipped benchmark model)")
-    parser.add_argument("--calib", required=True, help="WoodScape calibration JSON of the input camera")
-    parser.add_argument("--input", required=True, help="an image, a folder of images or a video")
-    parser.add_argument("--out", required=True, help="output folder")
-    parser.add_argument("--crop", default="auto", help="auto (the checkpoint's data.crop), none, or x0,y0,w,h")
-    parser.add_argument("--every", type=int, default=1, help="use every k-th frame/image")
-    parser.add_argument("--max-frames", type=int, default=0, help="stop after this many frames (0 = all)")
-    parser.add_argument("--max-distance", type=float, default=40.0, help="colour map range in metres")
-    parser.add_argument("--panel", action="store_true", help="also write input | distance panels")
-    parser.add_argument("--no-png", action="store_true", help="only the .npy distance maps")
-    parser.add_argument("--device", default="auto", help="auto, cpu, cuda")
-    args = parser.parse_args(list(argv) if argv is not None else None)
-    if args.every < 1:
-        raise UserError(f"--every must be >= 1, got {args.every}")
-    out = check_output_dir(args.out)  # before loading anything
-    camera = load_calibration(args.calib)
-    predictor = Predictor(args.checkpoint, camera, crop=args.crop, device=args.device)
-    count = 0
-    for name, rgb in iter_inputs(args.input, args.every, args.max_frames):
-        distance = predictor.predict(rgb, where=f"{args.input} ({name})")
-        write_npy(out / f"{name}.npy", distance)
-        if not args.no_png:
-            colour = viz.colorize_distance(distance, args.max_distance, 0.5)
-            viz.save_png(out / f"{name}.png", colour)
-            if args.panel:
-                # the picture for people carries the colour bar in metres; name.png stays pixel-aligned
-                panel = viz.side_by_side([rgb, colour], ["input", "distance"])
-                viz.save_png(out / f"{name}_panel.png", viz.with_colorbar(panel, 0.5, args.max_distance))
-        count += 1
-    c = predictor.crop
-    print(f"{prog}: {count} distance map(s) in {out} (crop {c.x0},{c.y0},{c.width}x{c.height} -> "
-          f"{predictor.cfg.data.width}x{predictor.cfg.data.height} network input)")  # fmt: skip
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -37,16 +37,14 @@ raises :class:`fdn.errors.UserError` naming the file or option.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import copy
 import hashlib
 import logging
 import os
-import sys
 import warnings
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any, Iterator
 
 import numpy as np
 import torch
@@ -70,8 +68,7 @@ __all__ = [
     "export_distance_net",
     "export_checkpoint",
     "verify_onnx",
-    "main",
-]
+    ]
 
 SIDECAR_FORMAT = "fdn-distance-onnx"
 SIDECAR_VERSION = 1
@@ -329,41 +326,3 @@ def export_checkpoint(checkpoint: str | os.PathLike[str], out: str | os.PathLike
     except OSError as e:
         raise UserError(f"--out {out}: cannot write ({e.strerror or e})") from None
     return sidecar
-
-
-def main(argv: Sequence[str] | None = None, prog: str = "fdn export") -> int:
-    parser = argparse.ArgumentParser(
-        prog=prog,
-        description="Export a checkpoint's DistanceNet (with its distance head, full resolution) to ONNX, "
-                    "with a JSON sidecar (<out>.json) describing input, preprocessing and output.",
-    )
-    parser.add_argument("--checkpoint", required=True,
-                        help="checkpoint written by fdn train (.pt), or published (the shipped benchmark model)")
-    parser.add_argument("--out", required=True, help="ONNX file to write, e.g. model.onnx")
-    parser.add_argument("--size", default=None,
-                        help="input WIDTHxHEIGHT, multiples of 32 (default: the checkpoint's network size)")
-    parser.add_argument("--static-batch", action="store_true", help="fix the batch size to 1 (default: dynamic)")
-    parser.add_argument("--no-verify", action="store_true", help="skip the onnxruntime-vs-torch check")
-    parser.add_argument("--tolerance", type=float, default=TOLERANCE,
-                        help=f"largest accepted relative error onnxruntime vs torch (default {TOLERANCE:g})")
-    args = parser.parse_args(list(argv) if argv is not None else None)
-    size = parse_size(args.size) if args.size is not None else None
-    if not args.tolerance > 0:
-        raise UserError(f"--tolerance must be > 0, got {args.tolerance}")
-    sidecar = export_checkpoint(args.checkpoint, args.out, size, verify=not args.no_verify,
-                                dynamic_batch=not args.static_batch, tolerance=args.tolerance)
-    inp, outp = sidecar["input"], sidecar["output"]
-    print(f"{args.out}: {inp['name']} [{', '.join(map(str, inp['shape']))}] RGB in [0, 1] -> {outp['name']} "
-          f"[{', '.join(map(str, outp['shape']))}] metres in [{outp['min']:g}, {outp['max']:g}], "
-          f"opset {sidecar['onnx']['opset']}")
-    check = sidecar["verification"]
-    if check and "max_relative_error" in check:
-        print(f"onnxruntime {check['onnxruntime']} vs torch: max relative error {check['max_relative_error']:.2e}")
-    elif check:
-        print(f"not verified: {check['skipped']}")
-    print(f"{sidecar_path(args.out)}: sidecar")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

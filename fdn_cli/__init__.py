@@ -18,13 +18,13 @@ from fdn.errors import UserError
 # name -> (module with main(argv, prog) -> int, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("fdn_cli.demo", "the main job: render a small synthetic set, train, evaluate, report"),
-    "camera": ("fdn.camera_info", "inspect a WoodScape calibration: field of view, isolines picture"),
-    "synth": ("synth.cli", "render synthetic fisheye sequences and datasets (Mitsuba 3)"),
+    "camera": ("fdn_cli.camera", "inspect a WoodScape calibration: field of view, isolines picture"),
+    "synth": ("fdn_cli.synth", "render synthetic fisheye sequences and datasets (Mitsuba 3)"),
     "train": ("fdn_cli.train", "train FisheyeDistanceNet (self-supervised, scale-aware)"),
-    "eval": ("fdn.evaluation.evaluate", "evaluate a checkpoint against ground-truth distance"),
-    "predict": ("fdn.inference", "run a checkpoint on images, folders or videos"),
-    "doctor": ("fdn.doctor", "preflight a data folder: layout, calibrations, vehicle data, image sizes"),
-    "export": ("fdn.onnx_export", "export a checkpoint's distance network to ONNX (with a JSON sidecar)"),
+    "eval": ("fdn_cli.eval", "evaluate a checkpoint against ground-truth distance"),
+    "predict": ("fdn_cli.predict", "run a checkpoint on images, folders or videos"),
+    "doctor": ("fdn_cli.doctor", "preflight a data folder: layout, calibrations, vehicle data, image sizes"),
+    "export": ("fdn_cli.export", "export a checkpoint's distance network to ONNX (with a JSON sidecar)"),
 }
 
 

@@ -25,15 +25,15 @@ import cv2
 
 import synth
 from fdn.atomic import atomic_write_text, write_json
-from fdn.camera_info import describe
 from fdn.checkpoint import PUBLISHED, load_checkpoint
 from fdn.config import load_config
 from fdn.errors import UserError
 from fdn.evaluation.baselines import BASELINE_NAMES
 from fdn.evaluation.evaluate import evaluate
-from fdn.evaluation.report import PAPER_WOODSCAPE, metrics_markdown
 from fdn.evaluation.metrics import comparison_markdown
+from fdn.evaluation.report import PAPER_WOODSCAPE, metrics_markdown
 from fdn.geometry.camera import FisheyeCamera
+from fdn.geometry.camera_info import describe
 from fdn.paths import default_calibration, default_image
 from fdn.training.train import Trainer
 from fdn.viz import draw_theta_isolines, save_png

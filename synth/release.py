@@ -244,7 +244,7 @@ def render_release_dataset(
 
 
 def main_release(args: Any) -> None:
-    """``fdn synth dataset --layout woodscape-release`` (parsed arguments of synth.cli)."""
+    """``fdn synth dataset --layout woodscape-release`` (parsed arguments of fdn_cli.synth)."""
     calibs: dict[str, str] = {}
     for item in args.camera_calib:
         name, sep, path = item.partition("=")

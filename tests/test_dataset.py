@@ -93,7 +93,7 @@ def _files(root: Path) -> dict[str, bytes]:
 
 @pytest.mark.slow
 def test_sharded_render_is_byte_identical(tmp_path, monkeypatch, capsys):
-    from synth.cli import main as synth_main
+    from fdn_cli.synth import main as synth_main
 
     cfg = tmp_path / "tiny.toml"
     cfg.write_text(TINY)
@@ -148,7 +148,7 @@ def test_sharded_render_is_byte_identical(tmp_path, monkeypatch, capsys):
 
 
 def test_verify_errors(tmp_path, capsys):
-    from synth.cli import main as synth_main
+    from fdn_cli.synth import main as synth_main
 
     assert synth_main(["verify", str(tmp_path / "nowhere")]) == 2
     assert "nowhere" in capsys.readouterr().err

@@ -12,8 +12,9 @@ import cv2
 import numpy as np
 import pytest
 
-from fdn.doctor import detect_layout, diagnose, main
 from fdn.errors import UserError
+from fdn.sources.doctor import detect_layout, diagnose
+from fdn_cli.doctor import main
 
 
 @pytest.fixture(scope="module")

@@ -275,7 +275,7 @@ def replace(src, dst, *a, **k):
     return real_replace(src, dst, *a, **k)
 
 os.replace = replace
-from synth.cli import main
+from fdn_cli.synth import main
 sys.exit(main(["render", *sys.argv[4:], "--out", out]))
 """
 

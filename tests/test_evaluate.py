@@ -14,9 +14,9 @@ import torch.nn.functional as F
 
 from fdn.checkpoint import build_networks, save_model_checkpoint
 from fdn.config import load_config
-from fdn.evaluation.evaluate import main
 from fdn.evaluation.metrics import METRIC_NAMES, distance_metrics
 from fdn.geometry.camera import FisheyeCamera
+from fdn_cli.eval import main
 from test_data import write_sequence
 
 W, H = 160, 120

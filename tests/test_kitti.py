@@ -24,8 +24,8 @@ import torch.nn.functional as F
 from fdn.config import ConfigError, load_config
 from fdn.evaluation.metrics import METRIC_NAMES, distance_metrics
 from fdn.geometry.camera import CalibrationError, PinholeCamera
-from fdn.sources.kitti import DEPTH_DIR, OXTS_FIELDS, KittiDrive, is_kitti_drive, parse_timestamp_us, read_oxts
 from fdn.sources.base import FormatError
+from fdn.sources.kitti import DEPTH_DIR, OXTS_FIELDS, KittiDrive, is_kitti_drive, parse_timestamp_us, read_oxts
 
 W, H = 256, 128  # recorded (rectified) size
 FX, FY, CX, CY = 118.0, 121.0, 127.3, 60.2  # off-centre principal point: catches half-pixel slips
@@ -347,8 +347,8 @@ def test_two_training_steps_are_finite(drive, tmp_path):
 
 
 def test_evaluation_compares_depth_with_median_scaling_and_eigen_crop(drive, tmp_path):
-    from fdn.evaluation.evaluate import main
     from fdn.training.train import build_networks, save_model_checkpoint
+    from fdn_cli.eval import main
 
     cfg = _kitti_cfg(drive)
     torch.manual_seed(3)

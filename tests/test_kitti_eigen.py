@@ -197,8 +197,8 @@ def test_bad_split_files_and_missing_files_name_them(kitti, tmp_path) -> None:
 def test_checkpoint_evaluation_end_to_end(kitti, tmp_path) -> None:
     from fdn.checkpoint import build_networks, save_model_checkpoint
     from fdn.config import load_config
-    from fdn.evaluation.evaluate import main
     from fdn.evaluation.kitti_eigen import evaluate_checkpoint
+    from fdn_cli.eval import main
 
     cfg = load_config("kitti", ["data.width=64", "data.height=32", "train.device=cpu"])
     net, _ = build_networks(cfg)

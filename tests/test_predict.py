@@ -16,7 +16,7 @@ from fdn.checkpoint import build_networks, save_model_checkpoint
 from fdn.config import load_config
 from fdn.errors import UserError
 from fdn.geometry.camera import FisheyeCamera
-from fdn.inference import main
+from fdn_cli.predict import main
 
 
 @pytest.fixture(scope="module")

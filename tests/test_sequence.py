@@ -334,7 +334,7 @@ def test_dataset_manifest_and_config_errors(tmp_path):
 
 
 def test_cli(tmp_path, capsys):
-    from synth.cli import main
+    from fdn_cli.synth import main
 
     out = tmp_path / "seq"
     assert main(["render", "--preset", "city", "--seed", "3", "--frames", "1", "--size", "40x30", "--shading", "albedo", "--no-progress", "--out", str(out)]) == 0

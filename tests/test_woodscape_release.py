@@ -261,7 +261,7 @@ def test_bad_files_name_the_file_and_the_field(release: Path, tmp_path: Path) ->
 
 
 def test_cli_writes_the_release_layout(tmp_path: Path) -> None:
-    from synth.cli import main
+    from fdn_cli.synth import main
 
     cfg = tmp_path / "tiny.toml"
     cfg.write_text('frames = 2\nsize = "32x24"\nfps = 10\nshading = "albedo"\n[splits.train]\ncity = [1]\n')
@@ -307,7 +307,7 @@ def test_stand_in_rig_looks_where_its_names_say(front_camera) -> None:
 def test_eval_on_a_rendered_release(release: Path, tmp_path: Path, monkeypatch) -> None:
     import fdn.evaluation.release as er
     from fdn.checkpoint import build_networks, save_model_checkpoint
-    from fdn.evaluation.evaluate import main as eval_main
+    from fdn_cli.eval import main as eval_main
 
     cfg = load_config("woodscape", ["data.crop=[]", "data.width=128", "data.height=96", "model.deformable=false"])
     save_model_checkpoint(tmp_path / "ckpt.pt", cfg, build_networks(cfg)[0])

@@ -43,10 +43,8 @@ rows) and ``pictures/`` (input, prediction, ground truth, relative error).
 
 from __future__ import annotations
 
-import argparse
 import math
 import os
-import sys
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -55,21 +53,18 @@ import torch.nn.functional as F
 
 from fdn import viz
 from fdn.atomic import atomic_write_text, write_json, write_npy
-from fdn.checkpoint import check_output_dir, load_distance_net, resolve_device
+from fdn.checkpoint import load_distance_net, resolve_device
 from fdn.data.preprocessing import resample_nearest
 from fdn.data.snippets import FrameDataset, sequences_for_split
 from fdn.errors import UserError
 from fdn.evaluation.baselines import baselines_if_available
 from fdn.evaluation.curve import draw_run_curve
-from fdn.evaluation.kitti_eigen import main as kitti_main
 from fdn.evaluation.metrics import MetricAccumulator, eigen_crop_mask
-from fdn.evaluation.release import evaluate_release
 from fdn.evaluation.report import PAPER_WOODSCAPE, metrics_markdown
 from fdn.inference import predict_frame
-from fdn.nn.precision import PRECISIONS, resolve_precision
-from fdn.sources.base import is_woodscape_release
+from fdn.nn.precision import resolve_precision
 
-__all__ = ["evaluate", "main"]
+__all__ = ["evaluate"]
 
 def _cap_key(cap: float) -> str:
     return f"{cap:g}"
@@ -218,50 +213,3 @@ def evaluate(
         write_json(out / "metrics.json", result)
         atomic_write_text(out / "metrics.md", metrics_markdown(result))
     return result
-
-
-def main(argv: Sequence[str] | None = None, prog: str = "fdn eval") -> int:
-    argv = list(argv) if argv is not None else sys.argv[1:]
-    if any(a.split("=")[0] == "--kitti-split" for a in argv):  # a KITTI test split as released: fdn/evaluation/kitti_eigen.py
-        return kitti_main(argv, prog)
-    parser = argparse.ArgumentParser(prog=prog, description="Evaluate a checkpoint against ground-truth distance (or depth, for a depth network).")
-    parser.add_argument("--checkpoint", required=True,
-                        help="checkpoint written by fdn train (.pt), or published (the shipped benchmark model)")
-    parser.add_argument("--data", required=True, help="dataset folder with manifest.json, or one sequence folder")
-    parser.add_argument("--split", default="test", help="split of the manifest (default: test)")
-    parser.add_argument("--out", default="runs/eval", help="output folder (metrics.json, metrics.md, pictures/)")
-    parser.add_argument("--caps", type=float, nargs="+", default=[80.0, 40.0, 30.0], help="distance caps in metres")
-    parser.add_argument("--compare-at", choices=("gt", "network"), default="gt",
-                        help="gt: upsample the prediction to the ground truth (default); network: resample GT (nearest)")
-    parser.add_argument("--median-scaling", action=argparse.BooleanOptionalAction, default=None,
-                        help="per-image median scaling (pinhole/KITTI protocol; default: on for a depth network)")
-    parser.add_argument("--eigen-crop", action=argparse.BooleanOptionalAction, default=None,
-                        help="evaluate inside the Eigen crop (default: on for a depth network)")
-    parser.add_argument("--pictures", type=int, default=8, help="number of frames drawn to pictures/")
-    parser.add_argument("--save-predictions", action="store_true", help="write predictions/*.npy")
-    parser.add_argument("--max-frames", type=int, default=0, help="evaluate an evenly spaced subset (0 = all)")
-    parser.add_argument("--device", default="auto", help="auto, cpu, cuda")
-    parser.add_argument("--precision", choices=PRECISIONS, default="float32",
-                        help="the network's precision (default float32; bfloat16 / auto: mixed, fdn.nn.precision)")
-    parser.add_argument("--kitti-split", choices=("eigen", "eigen_benchmark"),
-                        help="KITTI test split as released (--data RAW --split-file FILE [--benchmark DIR]); "
-                             "see fdn/evaluation/kitti_eigen.py")  # fmt: skip
-    args = parser.parse_args(argv)
-    check_output_dir(args.out)  # before the evaluation, not after it
-    if is_woodscape_release(args.data):  # a rendered WoodScape release (pairs): fdn/evaluation/release.py
-        if args.precision != "float32":
-            raise UserError(f"{args.data}: --precision {args.precision} is not supported for a WoodScape release "
-                            "(its pairs are evaluated in float32)")
-        result = evaluate_release(args.checkpoint, args.data, args.split, args.out, args.caps, args.device,
-                                  args.max_frames)  # fmt: skip
-    else:
-        result = evaluate(args.checkpoint, args.data, args.split, args.out, args.caps, args.compare_at,
-                          args.median_scaling, args.pictures, args.device, args.save_predictions, args.max_frames,
-                          args.eigen_crop, precision=args.precision)  # fmt: skip
-    print(metrics_markdown(result))
-    print(f"{prog}: wrote {Path(args.out) / 'metrics.json'}")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -41,25 +41,23 @@ only, and name the split and its size.
 
 from __future__ import annotations
 
-import argparse
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Callable
 
 import cv2
 import numpy as np
 import torch
 
-from fdn.atomic import atomic_write_text, write_json
 from fdn.checkpoint import load_distance_net, resolve_device
 from fdn.data.preprocessing import network_camera, preprocess_image, scaled_crop
 from fdn.errors import UserError
-from fdn.inference import predict_frame
 from fdn.evaluation.metrics import METRIC_NAMES, distance_metrics, eigen_crop_mask
 from fdn.geometry.camera import CalibrationError
-from fdn.sources.kitti import read_calib_cam_to_cam, read_depth_png
+from fdn.inference import predict_frame
 from fdn.sources.base import FormatError, MissingDataError
+from fdn.sources.kitti import read_calib_cam_to_cam, read_depth_png
 
 __all__ = [
     "KITTI_SPLITS",
@@ -73,8 +71,7 @@ __all__ = [
     "evaluate_split",
     "evaluate_checkpoint",
     "report_markdown",
-    "main",
-]
+    ]
 
 #: Standard sizes of the two test splits (monodepth2's splits/<name>/test_files.txt).
 KITTI_SPLITS: dict[str, dict[str, Any]] = {
@@ -392,33 +389,3 @@ def evaluate_checkpoint(
     results = evaluate_split(data, predict, max_images)
     results["checkpoint"] = str(checkpoint)
     return results
-
-
-def main(argv: Sequence[str] | None = None, prog: str = "python -m fdn.evaluation.kitti_eigen") -> int:
-    parser = argparse.ArgumentParser(prog=prog, description="Evaluate a checkpoint on a KITTI test split "
-                                     "(eigen: Velodyne ground truth; eigen_benchmark: depth-benchmark maps).")  # fmt: skip
-    parser.add_argument("--checkpoint", required=True)
-    parser.add_argument("--raw", "--data", dest="raw", required=True,
-                        help="KITTI raw root (<date>/<date>_drive_<id>_sync/...)")
-    parser.add_argument("--split", "--kitti-split", dest="split", required=True, choices=sorted(KITTI_SPLITS))
-    parser.add_argument("--split-file", required=True, help="monodepth2's splits/<split>/test_files.txt")
-    parser.add_argument("--benchmark", help="eigen_benchmark: the depth benchmark's data_depth_annotated root")
-    parser.add_argument("--out", help="write metrics.json and metrics.md here")
-    parser.add_argument("--device", default="auto")
-    parser.add_argument("--max-images", type=int, default=0, help="only the first N (0 = all)")
-    args = parser.parse_args(list(argv) if argv is not None else None)
-    results = evaluate_checkpoint(args.checkpoint, args.raw, args.split, args.split_file, args.benchmark,
-                                  args.device, args.max_images)  # fmt: skip
-    text = report_markdown(results)
-    print(text)
-    if args.out:
-        out = Path(args.out)
-        write_json(out / "metrics.json", results)
-        atomic_write_text(out / "metrics.md", text)
-    return 0
-
-
-if __name__ == "__main__":  # pragma: no cover
-    import sys
-
-    sys.exit(main())

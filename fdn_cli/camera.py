@@ -3,7 +3,7 @@
 Prints the field of view and the image circle, and writes a picture: the image
 (the real one when given, else a grey canvas) with the incidence-angle isolines
 every ``--step`` degrees, the 90-degree line emphasised, and the valid-pixel
-boundary (drawn by :func:`fdn.viz.draw_theta_isolines`, re-exported here).
+boundary (drawn by :func:`fdn.viz.draw_theta_isolines`).
 """
 
 from __future__ import annotations
@@ -17,12 +17,12 @@ import cv2
 import numpy as np
 
 from fdn.errors import UserError
-from fdn.geometry.camera import FisheyeCamera
+from fdn.geometry.camera_info import describe
 from fdn.paths import default_calibration, default_image
 from fdn.sources.base import load_calibration
 from fdn.viz import draw_theta_isolines, save_png
 
-__all__ = ["check_output_path", "describe", "draw_theta_isolines", "main"]
+__all__ = ["check_output_path", "main"]
 
 
 def check_output_path(path: Path, option: str = "--out") -> None:
@@ -44,27 +44,8 @@ def check_output_path(path: Path, option: str = "--out") -> None:
         raise UserError(f"{option} {path}: folder {parent} is not writable")
 
 
-def describe(camera: FisheyeCamera) -> dict[str, float]:
-    """Field-of-view figures of a fisheye camera (degrees and pixels)."""
-    fov = camera.fov_degrees()
-    theta = camera.pixel_theta()
-    rho_90 = float(camera.rho_numpy(math.pi / 2))
-    return {
-        "width": camera.width,
-        "height": camera.height,
-        "fov_horizontal_deg": fov["horizontal"],
-        "fov_vertical_deg": fov["vertical"],
-        "fov_diagonal_deg": fov["diagonal"],
-        "theta_image_deg": math.degrees(camera.theta_image),
-        "theta_max_deg": math.degrees(camera.theta_max),
-        "image_circle_90deg_radius_px": rho_90,
-        "model_circle_radius_px": camera.rho_limit,
-        "image_corner_radius_px": camera.image_radius,
-        "fraction_pixels_beyond_90deg": float((theta > math.pi / 2).mean()),
-    }
-
-
 def main(argv: list[str], prog: str = "fdn camera") -> int:
+    """``fdn camera``: print the field of view of a calibration and write its isolines picture."""
     parser = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
     parser.add_argument("--calib", type=Path, default=None, help="WoodScape calibration JSON (default: the front camera)")
     parser.add_argument("--image", type=Path, default=None, help="image to draw on (default: the real front image when the default calibration is used)")

@@ -168,7 +168,3 @@ def _run(args: argparse.Namespace, prog: str) -> int:
         print(f"{prog}: error: {e.filename or args.out}: {e.strerror or e}", file=sys.stderr)
         return 2
     return 0
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())

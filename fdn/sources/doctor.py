@@ -26,7 +26,6 @@ and exits with status 1 when there is an error (0 with warnings only).
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
@@ -37,9 +36,9 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from fdn.camera_info import describe
 from fdn.errors import UserError
 from fdn.geometry.camera import CalibrationError, FisheyeCamera
+from fdn.geometry.camera_info import describe
 from fdn.sources.base import image_size, is_woodscape_release, load_calibration, read_json
 from fdn.sources.kitti import CALIB_FILE, OXTS_FIELDS, KittiDrive, is_kitti_drive, read_calib_cam_to_cam, read_oxts, read_timestamps
 from fdn.sources.woodscape import MIN_FRAME_INTERVAL_US, SequenceFolder
@@ -51,7 +50,7 @@ from fdn.sources.woodscape_release import (
     sample_paths,
 )
 
-__all__ = ["LAYOUTS", "Problem", "Report", "detect_layout", "diagnose", "format_report", "main"]
+__all__ = ["LAYOUTS", "Problem", "Report", "detect_layout", "diagnose", "format_report"]
 
 LAYOUTS = {
     "woodscape-release": f"a WoodScape release ({RELEASE_LAYOUT})",
@@ -508,21 +507,3 @@ def format_report(report: Report, max_problems: int = 200) -> str:
     if len(report.problems) > max_problems:
         lines.append(f"... and {len(report.problems) - max_problems} more problems")
     return "\n".join(lines)
-
-
-def main(argv: Sequence[str] | None = None, prog: str = "fdn doctor") -> int:
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0].split(": ", 1)[-1])
-    parser.add_argument("data", help="the data folder (layout detected)")
-    parser.add_argument("--split", help="WoodScape release: check only the samples of this split file")
-    parser.add_argument("--static-kmh", type=float, default=2.0, help="static threshold (paper: 2 km/h)")
-    parser.add_argument("--max-speed-kmh", type=float, default=250.0, help="faster is an error (units check)")
-    parser.add_argument("--max-gap", type=float, default=3.0,
-                        help="a frame interval over this many times the typical one is an error")
-    parser.add_argument("--max-interval-s", type=float, default=1.0, help="a frame interval over this is an error")
-    parser.add_argument("--snippet-length", type=int, default=3, help="N of the training snippets of sequences (paper: 3)")
-    parser.add_argument("--max-problems", type=int, default=200, help="problem lines printed")
-    args = parser.parse_args(list(argv) if argv is not None else None)
-    report = diagnose(args.data, static_kmh=args.static_kmh, max_speed_kmh=args.max_speed_kmh, max_gap=args.max_gap,
-                      max_interval_s=args.max_interval_s, split=args.split, snippet_length=args.snippet_length)  # fmt: skip
-    print(format_report(report, args.max_problems))
-    return 1 if report.errors else 0

@@ -1,0 +1,96 @@
+"""``fdn eval``: the command line of fdn.evaluation.
+
+``fdn eval --checkpoint CKPT --data DIR [--split test] [--out DIR] ...`` evaluates on a
+dataset, a sequence folder or a KITTI drive (fdn.evaluation.evaluate); a rendered
+WoodScape release root goes to fdn.evaluation.release (per camera); ``--kitti-split
+eigen|eigen_benchmark`` to fdn.evaluation.kitti_eigen, which has options of its own
+(``--split-file``, ``--benchmark``, ``--max-images``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Sequence
+
+from fdn.atomic import atomic_write_text, write_json
+from fdn.checkpoint import check_output_dir
+from fdn.errors import UserError
+from fdn.evaluation.evaluate import evaluate
+from fdn.evaluation.kitti_eigen import KITTI_SPLITS, evaluate_checkpoint, report_markdown
+from fdn.evaluation.release import evaluate_release
+from fdn.evaluation.report import metrics_markdown
+from fdn.nn.precision import PRECISIONS
+from fdn.sources.base import is_woodscape_release
+
+__all__ = ["kitti_main", "main"]
+
+
+def main(argv: Sequence[str] | None = None, prog: str = "fdn eval") -> int:
+    """``fdn eval``: a dataset, sequence folder or KITTI drive; a rendered WoodScape release; a KITTI split."""
+    argv = list(argv) if argv is not None else sys.argv[1:]
+    if any(a.split("=")[0] == "--kitti-split" for a in argv):  # a KITTI test split as released: fdn/evaluation/kitti_eigen.py
+        return kitti_main(argv, prog)
+    parser = argparse.ArgumentParser(prog=prog, description="Evaluate a checkpoint against ground-truth distance (or depth, for a depth network).")
+    parser.add_argument("--checkpoint", required=True,
+                        help="checkpoint written by fdn train (.pt), or published (the shipped benchmark model)")
+    parser.add_argument("--data", required=True, help="dataset folder with manifest.json, or one sequence folder")
+    parser.add_argument("--split", default="test", help="split of the manifest (default: test)")
+    parser.add_argument("--out", default="runs/eval", help="output folder (metrics.json, metrics.md, pictures/)")
+    parser.add_argument("--caps", type=float, nargs="+", default=[80.0, 40.0, 30.0], help="distance caps in metres")
+    parser.add_argument("--compare-at", choices=("gt", "network"), default="gt",
+                        help="gt: upsample the prediction to the ground truth (default); network: resample GT (nearest)")
+    parser.add_argument("--median-scaling", action=argparse.BooleanOptionalAction, default=None,
+                        help="per-image median scaling (pinhole/KITTI protocol; default: on for a depth network)")
+    parser.add_argument("--eigen-crop", action=argparse.BooleanOptionalAction, default=None,
+                        help="evaluate inside the Eigen crop (default: on for a depth network)")
+    parser.add_argument("--pictures", type=int, default=8, help="number of frames drawn to pictures/")
+    parser.add_argument("--save-predictions", action="store_true", help="write predictions/*.npy")
+    parser.add_argument("--max-frames", type=int, default=0, help="evaluate an evenly spaced subset (0 = all)")
+    parser.add_argument("--device", default="auto", help="auto, cpu, cuda")
+    parser.add_argument("--precision", choices=PRECISIONS, default="float32",
+                        help="the network's precision (default float32; bfloat16 / auto: mixed, fdn.nn.precision)")
+    parser.add_argument("--kitti-split", choices=("eigen", "eigen_benchmark"),
+                        help="KITTI test split as released (--data RAW --split-file FILE [--benchmark DIR]); "
+                             "see fdn/evaluation/kitti_eigen.py")  # fmt: skip
+    args = parser.parse_args(argv)
+    check_output_dir(args.out)  # before the evaluation, not after it
+    if is_woodscape_release(args.data):  # a rendered WoodScape release (pairs): fdn/evaluation/release.py
+        if args.precision != "float32":
+            raise UserError(f"{args.data}: --precision {args.precision} is not supported for a WoodScape release "
+                            "(its pairs are evaluated in float32)")
+        result = evaluate_release(args.checkpoint, args.data, args.split, args.out, args.caps, args.device,
+                                  args.max_frames)  # fmt: skip
+    else:
+        result = evaluate(args.checkpoint, args.data, args.split, args.out, args.caps, args.compare_at,
+                          args.median_scaling, args.pictures, args.device, args.save_predictions, args.max_frames,
+                          args.eigen_crop, precision=args.precision)  # fmt: skip
+    print(metrics_markdown(result))
+    print(f"{prog}: wrote {Path(args.out) / 'metrics.json'}")
+    return 0
+
+
+def kitti_main(argv: Sequence[str] | None = None, prog: str = "fdn eval") -> int:
+    """``fdn eval --kitti-split eigen|eigen_benchmark``: a KITTI test split as released (its own options)."""
+    parser = argparse.ArgumentParser(prog=prog, description="Evaluate a checkpoint on a KITTI test split "
+                                     "(eigen: Velodyne ground truth; eigen_benchmark: depth-benchmark maps).")  # fmt: skip
+    parser.add_argument("--checkpoint", required=True)
+    parser.add_argument("--raw", "--data", dest="raw", required=True,
+                        help="KITTI raw root (<date>/<date>_drive_<id>_sync/...)")
+    parser.add_argument("--split", "--kitti-split", dest="split", required=True, choices=sorted(KITTI_SPLITS))
+    parser.add_argument("--split-file", required=True, help="monodepth2's splits/<split>/test_files.txt")
+    parser.add_argument("--benchmark", help="eigen_benchmark: the depth benchmark's data_depth_annotated root")
+    parser.add_argument("--out", help="write metrics.json and metrics.md here")
+    parser.add_argument("--device", default="auto")
+    parser.add_argument("--max-images", type=int, default=0, help="only the first N (0 = all)")
+    args = parser.parse_args(list(argv) if argv is not None else None)
+    results = evaluate_checkpoint(args.checkpoint, args.raw, args.split, args.split_file, args.benchmark,
+                                  args.device, args.max_images)  # fmt: skip
+    text = report_markdown(results)
+    print(text)
+    if args.out:
+        out = Path(args.out)
+        write_json(out / "metrics.json", results)
+        atomic_write_text(out / "metrics.md", text)
+    return 0
