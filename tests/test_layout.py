@@ -108,6 +108,7 @@ OLD_ENTRY_POINTS = {
     "fdn.predict": ("fdn predict", "fdn.inference", "Predictor"),
     "fdn.export": ("fdn export", "fdn.onnx_export", "export_checkpoint"),
     "fdn.kitti_eigen": ("fdn eval --kitti-split", "fdn.evaluation.kitti_eigen", "KittiEigenSplit"),
+    "synth.cli": ("fdn synth", "fdn_cli.synth", "main"),
 }
 
 
