@@ -312,3 +312,35 @@ def test_the_module_map_lists_every_module_and_nothing_else():
     listed |= {init for p in listed for init in _ancestor_packages(p)} & actual  # packages holding listed files
     assert sorted(actual - listed) == [], "modules missing from docs/ARCHITECTURE.md's module map"
     assert sorted(listed - actual) == [], "listed in docs/ARCHITECTURE.md's module map but gone"
+
+
+# ----------------------------------------------------------------------------- the commands at the top
+
+BUILD_STEP = "fdn/nn/build.py"  # `python -m fdn.nn.build` compiles the C++ kernels (scripts/setup.sh): not an fdn command
+
+
+def test_fdn_and_synth_keep_library_functions_only():
+    """Every argparse command line lives in fdn_cli; fdn and synth have no `if __name__ == "__main__":` block."""
+    offenders = []
+    for path in _python_files("fdn") + _python_files("synth"):
+        rel = str(path.relative_to(ROOT))
+        tree = ast.parse(path.read_text(encoding="utf-8"))
+        if "argparse" in _imported_names(path):
+            offenders.append(f"{rel}: imports argparse")
+        for node in tree.body:
+            if (isinstance(node, ast.If) and isinstance(node.test, ast.Compare)
+                    and isinstance(node.test.left, ast.Name) and node.test.left.id == "__name__"
+                    and rel != BUILD_STEP):  # fmt: skip
+                offenders.append(f"{rel}: has a __main__ block")
+    assert offenders == []
+
+
+def test_every_command_module_has_an_fdn_usage_line():
+    import fdn_cli
+
+    for command, (module, _) in fdn_cli.COMMANDS.items():
+        assert module.startswith("fdn_cli."), command
+        tree = ast.parse((ROOT / (module.replace(".", "/") + ".py")).read_text(encoding="utf-8"))
+        main = next(n for n in tree.body if isinstance(n, ast.FunctionDef) and n.name == "main")
+        prog = main.args.defaults[-1]
+        assert isinstance(prog, ast.Constant) and prog.value == f"fdn {command}", (module, ast.dump(prog))
