@@ -30,9 +30,10 @@ import importlib
 import json
 import sys
 import time
+from pathlib import Path
 from typing import Any, Callable, Sequence
 
-import fdn  # noqa: F401  before torch: fdn sets the allocator's environment (fdn/__init__.py)
+import fdn  # before torch: fdn sets the allocator's environment (fdn/__init__.py)
 import torch
 
 __all__ = ["FixedDataset", "synthetic_batch", "perturb_offsets", "make_trainer", "make_inference", "synced",
@@ -53,18 +54,17 @@ class FixedDataset(torch.utils.data.Dataset):
 
 
 def _moved(name: str, *modules: str) -> Any:
-    """``name`` from the first of ``modules`` there is: today's path first, then older ones (issue 18).
+    """``name`` from the first of ``modules`` that the timed tree has: today's path first, then older ones.
 
-    Only the absence of a module itself moves on to the next: an import error inside one is raised.
+    Decided by the files of the ``fdn`` first on sys.path, not by trying the import: the
+    editable install's finder would supply a module the older tree lacks from today's tree.
     """
-    for module in modules[:-1]:
-        try:
+    tree = Path(fdn.__file__).resolve().parent.parent
+    for module in modules:
+        path = tree / module.replace(".", "/")
+        if path.with_suffix(".py").is_file() or (path / "__init__.py").is_file():
             return getattr(importlib.import_module(module), name)
-        except ModuleNotFoundError as err:
-            parts = module.split(".")
-            if err.name not in {".".join(parts[:i]) for i in range(2, len(parts) + 1)}:
-                raise
-    return getattr(importlib.import_module(modules[-1]), name)
+    raise ImportError(f"step_timer: none of {', '.join(modules)} in {tree}")
 
 
 def synthetic_batch(config: Any, batch: int) -> dict[str, Any]:
