@@ -105,21 +105,23 @@ def _trained(data: Path, shared_dir: Path, width: int, height: int) -> dict[str,
         return scores
 
 
-def _check_beats_the_prior(got: dict[str, float], size: tuple[int, int]) -> None:
-    print(f"{size[0]}x{size[1]}: {got}")
-    assert got["abs_rel"] < got["prior"] < got["constant"], f"{size[0]}x{size[1]}, Abs Rel at 40 m: {got}"
-    assert 0.8 < got["scale"] < 1.25  # metric scale from the vehicle speed, no median scaling
+def _beats_the_prior(got: dict[str, float]) -> bool:
+    """Ours below the per-pixel prior below the constant, and metric scale from the vehicle speed
+    (no median scaling)."""
+    print(got)
+    return got["abs_rel"] < got["prior"] < got["constant"] and 0.8 < got["scale"] < 1.25
 
 
 @pytest.mark.slow
 def test_short_training_beats_the_image_blind_prior_on_a_held_out_scene(gate_data, shared_dir):
-    _check_beats_the_prior(_trained(gate_data, shared_dir, *LOW), LOW)
+    low = _trained(gate_data, shared_dir, *LOW)
+    assert _beats_the_prior(low), f"{LOW[0]}x{LOW[1]}, Abs Rel at 40 m: {low}"
 
 
 @pytest.mark.slow
 def test_at_the_larger_size_it_beats_its_prior_and_learns_no_worse_at_equal_steps(gate_data, shared_dir):
     high = _trained(gate_data, shared_dir, *HIGH)
-    _check_beats_the_prior(high, HIGH)
+    assert _beats_the_prior(high), f"{HIGH[0]}x{HIGH[1]}, Abs Rel at 40 m: {high}"
     low = _trained(gate_data, shared_dir, *LOW)  # the other test's run (trained here if it has not run)
     assert high["abs_rel"] <= low["abs_rel"] + MARGIN, (
         f"Abs Rel at 40 m after {STEPS} steps: {HIGH[0]}x{HIGH[1]} {high['abs_rel']:.3f}, "
