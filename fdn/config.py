@@ -34,6 +34,7 @@ from fdn.atomic import atomic_write_text
 from fdn.nn.decoder import NUM_CH_DEC, DistanceDecoder
 from fdn.nn.networks import DistanceNet
 from fdn.nn.resnet import NUM_LAYERS, NormKind
+from fdn.sources.registry import DATA_FORMATS
 from fdn.schema import Bool, Choice, ConfigError, Field, Float, Int, List, Str, check_value, config_error, read_toml
 
 __all__ = [
@@ -212,7 +213,7 @@ RULES: dict[tuple[str, str], Field] = {
     ("model", "min_distance"): Float(0.0, lo_open=True),
     ("model", "max_distance"): Float(0.0, lo_open=True),
     ("model", "init_distance"): Float(0.0),
-    ("data", "format"): Choice("auto", "woodscape", "kitti", "woodscape-release"),  # fdn.data.snippets.open_sequence, fdn.data.release
+    ("data", "format"): Choice(*DATA_FORMATS),  # the layouts of fdn.sources.registry, and "auto"
     ("data", "cameras"): List(Choice("FV", "MVL", "MVR", "RV")),  # fdn.sources.woodscape_release.CAMERAS
     ("data", "snippet_length"): Int(2),
     ("data", "frame_stride"): Int(1),

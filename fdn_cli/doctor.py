@@ -7,6 +7,7 @@ from typing import Sequence
 
 from fdn.sources import doctor
 from fdn.sources.doctor import diagnose, format_report
+from fdn.sources.vehicle import MAX_GAP, MAX_SPEED_KMH, NEIGHBOUR_INTERVAL_S
 
 __all__ = ["main"]
 
@@ -17,10 +18,11 @@ def main(argv: Sequence[str] | None = None, prog: str = "fdn doctor") -> int:
     parser.add_argument("data", help="the data folder (layout detected)")
     parser.add_argument("--split", help="WoodScape release: check only the samples of this split file")
     parser.add_argument("--static-kmh", type=float, default=2.0, help="static threshold (paper: 2 km/h)")
-    parser.add_argument("--max-speed-kmh", type=float, default=250.0, help="faster is an error (units check)")
-    parser.add_argument("--max-gap", type=float, default=3.0,
-                        help="a frame interval over this many times the typical one is an error")
-    parser.add_argument("--max-interval-s", type=float, default=1.0, help="a frame interval over this is an error")
+    parser.add_argument("--max-speed-kmh", type=float, default=MAX_SPEED_KMH, help="faster is a warning (units check)")
+    parser.add_argument("--max-gap", type=float, default=MAX_GAP,
+                        help="a frame interval over this many times the typical one is a warning")
+    parser.add_argument("--max-interval-s", type=float, default=NEIGHBOUR_INTERVAL_S,
+                        help="a frame interval over this is a warning (over 10 s, or under 1 ms: an error, as in the readers)")
     parser.add_argument("--snippet-length", type=int, default=3, help="N of the training snippets of sequences (paper: 3)")
     parser.add_argument("--max-problems", type=int, default=200, help="problem lines printed")
     args = parser.parse_args(list(argv) if argv is not None else None)

@@ -22,7 +22,7 @@ from fdn.evaluation.kitti_eigen import KITTI_SPLITS, evaluate_checkpoint, report
 from fdn.evaluation.release import evaluate_release
 from fdn.evaluation.report import metrics_markdown
 from fdn.nn.precision import PRECISIONS
-from fdn.sources.base import is_woodscape_release
+from fdn.sources.registry import detect_layout
 
 __all__ = ["kitti_main", "main"]
 
@@ -56,7 +56,8 @@ def main(argv: Sequence[str] | None = None, prog: str = "fdn eval") -> int:
                              "see fdn/evaluation/kitti_eigen.py")  # fmt: skip
     args = parser.parse_args(argv)
     check_output_dir(args.out)  # before the evaluation, not after it
-    if is_woodscape_release(args.data):  # a rendered WoodScape release (pairs): fdn/evaluation/release.py
+    # the layout from fdn.sources.registry; a folder of none goes to evaluate(), whose readers name what is missing
+    if detect_layout(args.data, default="") == "woodscape-release":  # a rendered release (pairs): fdn/evaluation/release.py
         if args.precision != "float32":
             raise UserError(f"{args.data}: --precision {args.precision} is not supported for a WoodScape release "
                             "(its pairs are evaluated in float32)")

@@ -111,7 +111,8 @@ def test_unrelated_frames_and_bad_calibrations(rendered, tmp_path) -> None:
     cal.write_text(json.dumps(data))
     lines = _lines(diagnose(ws))
     assert any(f"rgb_images/{ids[0]}.json: field 'timestamp'" in s and "not a neighbouring frame" in s for s in lines), lines
-    assert any(f"{ids[1]}.json: field 'ego_speed': negative speed" in s for s in lines), lines
+    # the readers' message (fdn.sources.vehicle.check_speed), which the doctor now shares
+    assert any(f"{ids[1]}.json: field 'ego_speed' is -5.0 km/h: negative" in s for s in lines), lines
     assert any(f"{ids[2]}.json: field 'name' is 'RV'" in s for s in lines), lines
     assert any(f"{ids[3]}.json" in s and "intrinsic.k" in s for s in lines), lines
 

@@ -50,7 +50,6 @@ cannot read them; oracles and evaluation do.
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 from typing import Any, Sequence
@@ -73,9 +72,9 @@ from fdn.data.preprocessing import (
 )
 from fdn.data.release import ReleasePairDataset
 from fdn.geometry.camera_batch import batch_camera, camera_key, same_camera
-from fdn.sources.base import reject_release
-from fdn.sources.kitti import KittiDrive, is_kitti_drive
-from fdn.sources.woodscape import SequenceFolder
+from fdn.sources.base import FormatError, reject_release
+from fdn.sources.dataset import MANIFEST, DatasetFolder
+from fdn.sources.registry import LAYOUTS, SequenceSource, detect_layout, open_source
 
 __all__ = [
     "SnippetDataset",
@@ -91,46 +90,46 @@ __all__ = [
 
 
 def sequences_for_split(cfg: DataConfig, split: str) -> list[Path]:
-    """Sequence folders of ``split``: data.sequences if given, else the dataset manifest's split."""
+    """Sequence folders of ``split``: data.sequences if given, else the dataset manifest's split.
+
+    data.dataset is read by its layout (fdn.sources.registry): a dataset folder's manifest
+    gives the split; a single sequence folder (or KITTI drive) works as a dataset of one.
+    """
     if cfg.sequences:
         seqs = [Path(s) for s in cfg.sequences]
     else:
         if not cfg.dataset:
             raise DataError("data.dataset: no dataset folder (or data.sequences) configured")
         root = Path(cfg.dataset)
-        manifest = root / "manifest.json"
         reject_release(root, "a dataset (manifest.json) or sequence folder")
-        if not manifest.is_file():
-            # A single sequence folder (or KITTI drive) works as a dataset of one.
-            if (root / "calibration.json").is_file() or is_kitti_drive(root):
-                return [root]
-            raise DataError(f"{manifest}: no manifest.json (data.dataset = {cfg.dataset})")
+        layout = detect_layout(root, default="")
+        if layout and LAYOUTS[layout].kind == "sequence":
+            return [root]
+        if layout != "dataset":
+            raise DataError(f"{root / MANIFEST}: no manifest.json (data.dataset = {cfg.dataset})")
         try:
-            with open(manifest) as f:
-                meta = json.load(f)
-            splits = meta["splits"]
-        except (json.JSONDecodeError, KeyError, TypeError) as exc:
-            raise DataError(f"{manifest}: cannot read 'splits': {exc}") from exc
-        if split not in splits:
-            raise DataError(f"{manifest}: no split '{split}' in 'splits' (have {sorted(splits)})")
-        seqs = [Path(s) if os.path.isabs(s) else root / s for s in splits[split]]
+            seqs = DatasetFolder(root).sequences(split)
+        except FormatError as exc:  # names the manifest and the field
+            raise DataError(str(exc)) from None
     missing = [str(s) for s in seqs if not s.is_dir()]
     if missing:
         raise DataError(f"data: sequence folder(s) missing: {', '.join(missing[:5])}")
     return seqs
 
 
-def open_sequence(path: str | os.PathLike[str], fmt: str = "auto") -> Any:
+def open_sequence(path: str | os.PathLike[str], fmt: str = "auto") -> SequenceSource:
     """Open one sequence folder: a WoodScape-schema SequenceFolder or a raw KITTI drive.
 
-    ``fmt`` is ``data.format``: "woodscape", "kitti", or "auto" (a folder with
-    image_02/data and oxts/data is a KITTI drive, anything else WoodScape schema).
+    ``fmt`` is ``data.format``: a sequence layout's value ("woodscape", "kitti"), or
+    "auto": the first sequence layout of fdn.sources.registry that ``path`` has (a folder
+    with image_02/data and oxts/data is a KITTI drive), else the WoodScape schema, whose
+    reader names what is missing.
     """
-    if fmt not in ("auto", "woodscape", "kitti"):
-        raise DataError(f"data.format: must be 'auto', 'woodscape' or 'kitti', got {fmt!r}")
-    if fmt == "kitti" or (fmt == "auto" and is_kitti_drive(path)):
-        return KittiDrive(path)
-    return SequenceFolder(path)
+    sequence_formats = [l.data_format for l in LAYOUTS.values() if l.kind == "sequence" and l.data_format]
+    if fmt != "auto" and fmt not in sequence_formats:
+        raise DataError(f"data.format: must be 'auto', {' or '.join(repr(f) for f in sequence_formats)} for sequence "
+                        f"folders, got {fmt!r}")  # fmt: skip
+    return open_source(path, fmt, kinds=("sequence",), default="sequence")  # type: ignore[return-value]
 
 
 class _Sequence:

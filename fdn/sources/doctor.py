@@ -1,16 +1,18 @@
 """``fdn doctor DATA``: a preflight of a data folder before training on it.
 
-Detects the layout (a WoodScape-schema sequence folder, a dataset with
-manifest.json, the WoodScape release's pairs, a raw KITTI drive or a KITTI raw
-root of date folders) and reads, without decoding any image:
+Detects the layout (fdn.sources.registry: a WoodScape-schema sequence folder, a
+dataset with manifest.json, the WoodScape release's pairs, a raw KITTI drive or a
+KITTI raw root of date folders) and reads, without decoding any image:
 
 * every calibration: field of view, the 90-degree image circle, the range where
   rho(theta) is monotonic (a calibration that turns over inside the image fails);
-* every vehicle-data record: missing or non-numeric ``ego_speed`` / ``timestamp``
-  (KITTI: oxts ``vf`` and the timestamps files), negative or implausible speed,
-  time going backwards or repeating, and a displacement dx = 0.5 (v_a + v_b)
-  |t_b - t_a| implausible for the frame interval (the signature of unrelated
-  images taken as consecutive frames);
+* every vehicle-data record, with the readers' own checks (fdn.sources.vehicle:
+  errors at the readers' thresholds, warnings at the doctor's): missing or
+  non-numeric ``ego_speed`` / ``timestamp`` (KITTI: oxts ``vf`` and the timestamps
+  files), negative speed (an error) or implausible speed (a warning), time going
+  backwards, repeating, under 1 ms or over 10 s apart (errors), and a frame interval long
+  for its series, reported with its displacement dx = 0.5 (v_a + v_b) |t_b - t_a|
+  (a warning: the signature of unrelated images taken as consecutive frames);
 * every image header: it opens, and its size is its calibration's;
 * how many training samples would be dropped as static (a frame under ``--static-kmh``,
   paper: 2 km/h): pairs of a release, N-frame snippets (``--snippet-length``, paper: 3)
@@ -39,9 +41,23 @@ import numpy as np
 from fdn.errors import UserError
 from fdn.geometry.camera import CalibrationError, FisheyeCamera
 from fdn.geometry.camera_info import describe
-from fdn.sources.base import image_size, is_woodscape_release, load_calibration, read_json
-from fdn.sources.kitti import CALIB_FILE, OXTS_FIELDS, KittiDrive, is_kitti_drive, read_calib_cam_to_cam, read_oxts, read_timestamps
-from fdn.sources.woodscape import MIN_FRAME_INTERVAL_US, SequenceFolder
+from fdn.sources.base import image_size, load_calibration, read_json
+from fdn.sources.dataset import DatasetFolder
+from fdn.sources.kitti import CALIB_FILE, OXTS_FIELDS, KittiDrive, KittiRaw, kitti_speed_kmh, read_calib_cam_to_cam, read_oxts, read_timestamps
+from fdn.sources import registry
+from fdn.sources.registry import detect_layout, open_source
+from fdn.sources.vehicle import (
+    MAX_GAP,
+    MAX_SPEED_KMH,
+    NEIGHBOUR_INTERVAL_S,
+    check_interval,
+    check_intervals,
+    check_speed,
+    check_timestamp,
+    typical_interval_us,
+    vehicle_record,
+)
+from fdn.sources.woodscape import SequenceFolder
 from fdn.sources.woodscape_release import (
     RELEASE_LAYOUT,
     ReleaseSample,
@@ -52,13 +68,9 @@ from fdn.sources.woodscape_release import (
 
 __all__ = ["LAYOUTS", "Problem", "Report", "detect_layout", "diagnose", "format_report"]
 
-LAYOUTS = {
-    "woodscape-release": f"a WoodScape release ({RELEASE_LAYOUT})",
-    "dataset": "a dataset folder with manifest.json {\"splits\": {...}} (fdn synth dataset)",
-    "sequence": "a sequence folder (calibration.json, rgb/ or rgb_images/, vehicle_data/)",
-    "kitti-drive": "a raw KITTI drive (image_02/data, oxts/data, ../calib_cam_to_cam.txt)",
-    "kitti-raw": "a KITTI raw root (<date>/calib_cam_to_cam.txt, <date>/<date>_drive_<id>_sync/)",
-}
+#: layout -> description, of the layouts fdn.sources.registry registered at import (the one table;
+#: detect_layout is its); the report reads the table itself.
+LAYOUTS = {name: layout.description for name, layout in registry.LAYOUTS.items()}
 _IMAGE_EXT = (".png", ".jpg", ".jpeg")
 
 
@@ -89,26 +101,6 @@ class Report:
     @property
     def warnings(self) -> list[Problem]:
         return [p for p in self.problems if p.severity == "warning"]
-
-
-def detect_layout(path: str | os.PathLike) -> str:
-    """The layout of ``path`` (a key of LAYOUTS); UserError naming every layout it expected."""
-    p = Path(path)
-    if not p.is_dir():
-        raise UserError(f"{p}: folder not found")
-    if is_woodscape_release(p):
-        return "woodscape-release"
-    if (p / "manifest.json").is_file():
-        return "dataset"
-    if is_kitti_drive(p):
-        return "kitti-drive"
-    if any((d / CALIB_FILE).is_file() for d in p.iterdir() if d.is_dir()) or (p / CALIB_FILE).is_file():
-        return "kitti-raw"
-    if any((p / d).is_dir() for d in ("rgb", "rgb_images")) and (
-        (p / "calibration.json").is_file() or (p / "calibration").is_dir()
-    ):
-        return "sequence"
-    raise UserError(f"{p}: layout not recognised; expected " + "; or ".join(LAYOUTS.values()))
 
 
 # ----------------------------------------------------------------------------- the checks
@@ -179,90 +171,36 @@ class _Checker:
             self.error(f"{path}: image is {got[0]}x{got[1]} but {calib} (fields 'intrinsic.width/height' or "
                        f"S_rect_02) is {size[0]}x{size[1]}")  # fmt: skip
 
-    # -- vehicle data
+    # -- vehicle data (fdn.sources.vehicle: the readers' checks, collected here)
     def vehicle(self, path: Path) -> dict[str, float] | None:
+        """One vehicle_data JSON: fields, speed, time stamp; the record when both fields are numbers."""
         try:
             data = read_json(path)
         except UserError as e:
             self.error(str(e))
             return None
-        if not isinstance(data, dict):
-            self.error(f"{path}: expected a JSON object with 'timestamp' and 'ego_speed'")
+        out = vehicle_record(data, path, self, optional=())
+        if out is None:
             return None
-        out: dict[str, float] = {}
-        for key in ("timestamp", "ego_speed"):
-            if key not in data:
-                self.error(f"{path}: field '{key}' missing")
-                continue
-            v = data[key]
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                self.error(f"{path}: field '{key}' is not a number: {v!r}")
-                continue
-            out[key] = float(v)
-        if len(out) < 2:
-            return None
-        self.speed(out["ego_speed"], f"{path}: field 'ego_speed'")  # reported; the timestamp is still checked
+        check_speed(out["ego_speed"], str(path), self, max_kmh=self.max_speed_kmh)  # reported; the timestamp is still checked
+        check_timestamp(out["timestamp"], str(path), self)
         return out
 
-    def speed(self, kmh: float, where: str) -> bool:
-        if kmh < 0:
-            self.error(f"{where}: negative speed {kmh:g} km/h")
-            return False
-        if kmh > self.max_speed_kmh:
-            self.error(f"{where}: implausible speed {kmh:g} km/h (> {self.max_speed_kmh:g}; km/h expected)")
-            return False
-        return True
-
-    def interval(self, a: dict[str, float], b: dict[str, float], where_a: str, where_b: str,
-                 typical_s: float | None) -> None:  # fmt: skip
-        """Time must go forward from record a to record b; dx must fit the frame interval."""
-        dt = (b["timestamp"] - a["timestamp"]) * 1e-6
-        if dt == 0:
-            self.error(f"{where_b}: field 'timestamp' repeats {where_a}'s ({b['timestamp']:.0f} us)")
-            return
-        if dt < 0:
-            self.error(f"{where_b}: field 'timestamp' {b['timestamp']:.0f} us goes backwards from {where_a}'s "
-                       f"{a['timestamp']:.0f} us")  # fmt: skip
-            return
-        if dt * 1e6 < MIN_FRAME_INTERVAL_US:
-            self.error(f"{where_b}: field 'timestamp': {dt * 1e6:g} us after {where_a}: timestamps must be "
-                       "microseconds (these look like seconds or milliseconds)")  # fmt: skip
-            return
-        dx = 0.5 * (a["ego_speed"] + b["ego_speed"]) / 3.6 * dt
-        limit = self.max_interval_s if typical_s is None else min(self.max_interval_s, self.max_gap * typical_s)
-        if dt > limit:
-            typ = "" if typical_s is None else f", typical frame interval {typical_s * 1e3:.0f} ms"
-            self.error(f"{where_b}: field 'timestamp': {dt:.3f} s after {where_a} (dx = {dx:.2f} m{typ}): "
-                       "not a neighbouring frame")  # fmt: skip
-        accel = abs(b["ego_speed"] - a["ego_speed"]) / 3.6 / dt
-        if accel > 15.0:
-            self.warning(f"{where_b}: field 'ego_speed' changes by {accel:.1f} m/s^2 from {where_a} (> 1.5 g)")
-
-
-def _typical_interval_s(records: Sequence[tuple[str, dict]]) -> float | None:
-    """Median positive frame interval in seconds of (where, vehicle record) pairs, or None."""
-    dts = [(b["timestamp"] - a["timestamp"]) * 1e-6 for (_, a), (_, b) in zip(records, records[1:])]
-    positive = [d for d in dts if d > 0]
-    return float(np.median(positive)) if positive else None
-
-
-def _check_intervals(ck: Any, records: Sequence[tuple[str, dict]]) -> None:
-    """Every consecutive pair of a series against the series' typical frame interval."""
-    typical = _typical_interval_s(records)
-    for (wa, a), (wb, b) in zip(records, records[1:]):
-        ck.interval(a, b, wa, wb, typical)
+    def intervals(self, records: Sequence[tuple[str, dict]]) -> None:
+        """Every consecutive pair of a series, against the series' typical frame interval."""
+        check_intervals(records, self, self.max_gap, self.max_interval_s)
 
 
 def _report_series(rep: Any, ck: Any, kind: str, label: str, frames: int, cam: Any,
                    records: Sequence[tuple[str, dict]], static_flags: Sequence[bool]) -> None:
     """One table row for a sequence or a drive; its snippet counts added to the report's totals."""
-    typical = _typical_interval_s(records)
+    typical = typical_interval_us([r["timestamp"] for _, r in records])
     n, dropped = _snippets(static_flags, ck.snippet_length)
     rep.samples += n
     rep.static += dropped
     rep.columns = [kind, "frames", *_CAMERA_COLUMNS, "frame interval ms", "static frames",
                    f"snippets (N={ck.snippet_length})", "static snippets"]  # fmt: skip
-    rep.rows.append([label, str(frames), *_camera_cells(cam), f"{typical * 1e3:.1f}" if typical else "?",
+    rep.rows.append([label, str(frames), *_camera_cells(cam), f"{typical * 1e-3:.1f}" if typical else "?",
                      str(sum(static_flags)), str(n), str(dropped)])  # fmt: skip
 
 
@@ -336,19 +274,19 @@ def _release(ck: _Checker, root: Path, split: Path | None) -> None:
             if min(prev["ego_speed"], cur["ego_speed"]) < ck.static_kmh:
                 row["static"] += 1
                 rep.static += 1
-    dts = [(c["timestamp"] - p["timestamp"]) * 1e-6 for _, p, c in records]
-    positive = [d for d in dts if d > 0]
-    typical = float(np.median(positive)) if positive else None
+    dts = np.array([c["timestamp"] - p["timestamp"] for _, p, c in records], dtype=np.float64)
+    typical = float(np.median(dts[dts > 0])) if (dts > 0).any() else None  # us, previous -> current
     for s, prev, cur in records:
         paths = sample_paths(root, s)
-        ck.interval(prev, cur, str(paths["previous_vehicle"]), str(paths["vehicle"]), typical)
+        check_interval(prev, cur, str(paths["previous_vehicle"]), str(paths["vehicle"]), ck, typical, ck.max_gap,
+                       ck.max_interval_s)  # fmt: skip
     rep.samples = len(samples)
     rep.columns = ["camera", "pairs", "calibrations", *_CAMERA_COLUMNS, "static"]
     for name in sorted(per_cam):
         row = per_cam[name]
         rep.rows.append([name, str(row["n"]), str(len(row["calibs"])), *_camera_cells(row["cam"]), str(row["static"])])
     if typical is not None:
-        rep.notes.append(f"typical interval previous -> current: {typical * 1e3:.1f} ms")
+        rep.notes.append(f"typical interval previous -> current: {typical * 1e-3:.1f} ms")
 
 
 def _sequence(ck: _Checker, path: Path, label: str) -> None:
@@ -364,7 +302,7 @@ def _sequence(ck: _Checker, path: Path, label: str) -> None:
         calib = files[0]
     cam = ck.calibration(calib)
     if rgb_dir is None:
-        ck.error(f"{path}: no rgb/ folder (expected {LAYOUTS['sequence']})")
+        ck.error(f"{path}: no rgb/ folder (expected {registry.LAYOUTS['sequence'].description})")
         return
     images = sorted(p for p in rgb_dir.iterdir() if p.suffix.lower() in _IMAGE_EXT and not p.name.startswith("."))
     if not images:
@@ -378,33 +316,41 @@ def _sequence(ck: _Checker, path: Path, label: str) -> None:
         if v is not None:
             records.append((str(vpath), v))
         static_flags.append(v is not None and v["ego_speed"] < ck.static_kmh)
-    _check_intervals(ck, records)
+    ck.intervals(records)
     ck.reader_validate(lambda: SequenceFolder(path).validate())
     _report_series(rep, ck, "sequence", label, len(images), cam, records, static_flags)
 
 
-def _dataset(ck: _Checker, root: Path) -> None:
-    manifest = root / "manifest.json"
+def _leaf(ck: _Checker, path: Path, label: str) -> None:
+    """One folder of a collection, checked as the readers will open it (fdn.data.snippets.open_sequence)."""
+    layout = detect_layout(path, kinds=("sequence",), default="sequence")
+    _CHECKS.get(layout, _reader_only)(ck, path, label)
+
+
+def _dataset(ck: _Checker, root: Path, label: str) -> None:
     try:
-        splits = read_json(manifest)["splits"]
-        assert isinstance(splits, dict)
+        members = DatasetFolder(root).members()
     except UserError as e:
         ck.error(str(e))
         return
-    except (KeyError, TypeError, AssertionError):
-        ck.error(f"{manifest}: field 'splits' missing or not an object")
-        return
-    for split, seqs in splits.items():
-        for rel in seqs:
-            p = Path(rel) if os.path.isabs(rel) else root / rel
-            if not p.is_dir():
-                ck.error(f"{manifest}: field 'splits.{split}': sequence folder {p} missing")
-                continue
-            _sequence(ck, p, f"{split}/{Path(rel).name}")
-    ck.report.columns[0] = "split/sequence"
+    for m in members:
+        if not m.path.is_dir():
+            ck.error(f"{m.where}: sequence folder {m.path} missing")
+            continue
+        _leaf(ck, m.path, m.label)
+    if ck.report.columns:
+        ck.report.columns[0] = "split/sequence"
 
 
-def _kitti_drive(ck: _Checker, drive: Path) -> None:
+def _kitti_raw(ck: _Checker, root: Path, label: str) -> None:
+    drives = KittiRaw(root).drives
+    if not drives:
+        ck.error(f"{root}: no drive folders (<date>_drive_<id>_sync with image_02/data and oxts/data)")
+    for d in drives:
+        _kitti_drive(ck, d, d.name)
+
+
+def _kitti_drive(ck: _Checker, drive: Path, label: str) -> None:
     rep = ck.report
     ck.start_folder()
     calib = next((p for p in (drive.parent / CALIB_FILE, drive / CALIB_FILE) if p.is_file()), None)
@@ -440,28 +386,47 @@ def _kitti_drive(ck: _Checker, drive: Path) -> None:
         except UserError as e:
             ck.error(str(e))
             continue
-        kmh = 3.6 * float(o[vf])
-        # vf is signed (reversing): the paper's speed is its magnitude
-        if not ck.speed(abs(kmh), f"{oxts}: field 'vf'"):
+        kmh = kitti_speed_kmh(float(o[vf]), f"{oxts}: line 1", ck)  # the reader's km/h (backwards: an error)
+        if kmh is None or not check_speed(kmh, f"{oxts}: line 1", ck, field="vf", max_kmh=ck.max_speed_kmh):
             continue
-        static_flags.append(abs(kmh) < ck.static_kmh)
+        static_flags.append(kmh < ck.static_kmh)
         if stamps is not None and int(p.stem) < len(stamps):
-            records.append((f"{stamp_file}: line {int(p.stem) + 1}", {"timestamp": stamps[int(p.stem)], "ego_speed": abs(kmh)}))
-    _check_intervals(ck, records)
+            records.append((f"{stamp_file}: line {int(p.stem) + 1}", {"timestamp": stamps[int(p.stem)], "ego_speed": kmh}))
+    ck.intervals(records)
     ck.reader_validate(lambda: KittiDrive(drive).validate())
-    _report_series(rep, ck, "drive", drive.name, len(images), cam, records, static_flags)
+    _report_series(rep, ck, "drive", label, len(images), cam, records, static_flags)
+
+
+def _reader_only(ck: _Checker, path: Path, label: str) -> None:
+    """A layout with no check of its own here: its reader's validate() (it stops at its first problem)."""
+    ck.start_folder()
+    ck.reader_validate(lambda: open_source(path).validate())
+
+
+#: The doctor's own checks, by layout (fdn.sources.registry); any other registered layout gets _reader_only.
+_CHECKS = {
+    "dataset": _dataset,
+    "kitti-drive": _kitti_drive,
+    "kitti-raw": _kitti_raw,
+    "sequence": _sequence,
+}
 
 
 def diagnose(
     data: str | os.PathLike,
     static_kmh: float = 2.0,
-    max_speed_kmh: float = 250.0,
-    max_gap: float = 3.0,
-    max_interval_s: float = 1.0,
+    max_speed_kmh: float = MAX_SPEED_KMH,
+    max_gap: float = MAX_GAP,
+    max_interval_s: float = NEIGHBOUR_INTERVAL_S,
     split: str | os.PathLike | None = None,
     snippet_length: int = 3,
 ) -> Report:
-    """Check a data folder (see the module docstring); the Report lists the problems."""
+    """Check a data folder (see the module docstring); the Report lists the problems.
+
+    ``max_speed_kmh``, ``max_gap`` and ``max_interval_s`` are the warning thresholds of
+    fdn.sources.vehicle (the errors are the readers'); ``static_kmh`` and ``snippet_length``
+    count the samples training would drop.
+    """
     root = Path(data)
     layout = detect_layout(root)
     report = Report(layout, root)
@@ -469,29 +434,17 @@ def diagnose(
         raise UserError(f"--snippet-length must be >= 2, got {snippet_length}")
     ck = _Checker(report, static_kmh, max_speed_kmh, max_gap, max_interval_s, snippet_length)
     if split is not None and layout != "woodscape-release":
-        raise UserError(f"--split: only a WoodScape release has split files, {root} is {LAYOUTS[layout]}")
+        raise UserError(f"--split: only a WoodScape release has split files, {root} is {registry.LAYOUTS[layout].description}")
     if layout == "woodscape-release":
         _release(ck, root, Path(split) if split is not None else None)
-    elif layout == "dataset":
-        _dataset(ck, root)
-    elif layout == "sequence":
-        _sequence(ck, root, root.name)
-    elif layout == "kitti-drive":
-        _kitti_drive(ck, root)
     else:
-        drives = sorted(d for date in root.iterdir() if date.is_dir() for d in date.iterdir() if is_kitti_drive(d))
-        if (root / CALIB_FILE).is_file():
-            drives += sorted(d for d in root.iterdir() if is_kitti_drive(d))
-        if not drives:
-            ck.error(f"{root}: no drive folders (<date>_drive_<id>_sync with image_02/data and oxts/data)")
-        for d in drives:
-            _kitti_drive(ck, d)
+        _CHECKS.get(layout, _reader_only)(ck, root, root.name)
     return report
 
 
 def format_report(report: Report, max_problems: int = 200) -> str:
     """The table and one line per problem (at most ``max_problems``, then a count)."""
-    lines = [f"{report.root}: {LAYOUTS[report.layout]}"]
+    lines = [f"{report.root}: {registry.LAYOUTS[report.layout].description}"]
     if report.rows:
         table = [report.columns, *report.rows]
         widths = [max(len(r[i]) for r in table) for i in range(len(report.columns))]

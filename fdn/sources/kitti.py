@@ -50,7 +50,7 @@ import torch
 
 from fdn.geometry.camera import CalibrationError, PinholeCamera, depth_to_distance
 from fdn.sources.base import FormatError, MissingDataError, image_size
-from fdn.sources.woodscape import check_vehicle_series
+from fdn.sources.vehicle import STRICT, ProblemSink, check_vehicle_series
 
 __all__ = [
     "OXTS_FIELDS",
@@ -60,7 +60,10 @@ __all__ = [
     "read_oxts",
     "read_depth_png",
     "is_kitti_drive",
+    "is_kitti_raw",
+    "kitti_speed_kmh",
     "KittiDrive",
+    "KittiRaw",
 ]
 
 #: The 30 values of an oxts line, in order (KITTI raw devkit readme.txt).
@@ -205,6 +208,23 @@ def is_kitti_drive(path: str | os.PathLike) -> bool:
     return (p / "image_02" / "data").is_dir() and (p / "oxts" / "data").is_dir()
 
 
+def is_kitti_raw(path: str | os.PathLike) -> bool:
+    """Whether ``path`` looks like a KITTI raw root: calib_cam_to_cam.txt in it or in one of its (date) folders."""
+    p = Path(path)
+    return (p / CALIB_FILE).is_file() or any((d / CALIB_FILE).is_file() for d in p.iterdir() if d.is_dir())
+
+
+def kitti_speed_kmh(vf: float, where: str, sink: ProblemSink = STRICT) -> float | None:
+    """oxts ``vf`` (m/s, signed) -> ego speed in km/h: 3.6 vf, a standing car's noise vf in
+    [-VF_NOISE_MPS, 0) read as 0; faster backwards is an error (``where`` names the file and line),
+    then None when ``sink`` collects."""
+    if vf < -VF_NOISE_MPS:
+        sink.error(f"{where}: field 'vf' is {vf!r} m/s: driving backwards is not supported (the metric scale "
+                   "needs forward motion)")  # fmt: skip
+        return None
+    return max(vf, 0.0) * 3.6
+
+
 class KittiDrive:
     """One raw KITTI drive folder, with the interface of fdn.sources.woodscape.SequenceFolder.
 
@@ -305,15 +325,10 @@ class KittiDrive:
         vf in [-VF_NOISE_MPS, 0) (a standing car's noise) gives 0; below that, FormatError.
         """
         o = self.oxts(i)
-        vf = float(o[_VF])
-        if vf < -VF_NOISE_MPS:
-            raise FormatError(
-                f"{self.path / 'oxts' / 'data' / (self._name(i) + '.txt')}: line 1: field 'vf' is {vf!r} m/s: "
-                "driving backwards is not supported (the metric scale needs forward motion)"
-            )
+        speed = kitti_speed_kmh(float(o[_VF]), f"{self.path / 'oxts' / 'data' / (self._name(i) + '.txt')}: line 1")
         return {
             "timestamp": self.timestamp_us(i),
-            "ego_speed": max(vf, 0.0) * 3.6,
+            "ego_speed": speed,
             "yaw_rate": math.degrees(float(o[_WU])),
         }
 
@@ -322,7 +337,7 @@ class KittiDrive:
 
         The calibration; every image's size against S_rect_02 (PNG headers, nothing
         decoded); every depth PNG present has that size too; one timestamp per frame;
-        the vehicle data as a series (fdn.sources.woodscape.check_vehicle_series).
+        the vehicle data as a series (fdn.sources.vehicle.check_vehicle_series).
         """
         cam = self.camera
         for i in self.frames:
@@ -380,3 +395,30 @@ class KittiDrive:
 
     def __repr__(self) -> str:
         return f"KittiDrive({str(self.path)!r}, {len(self.frames)} frames)"
+
+
+class KittiRaw:
+    """A KITTI raw root: ``<root>/<date>/<date>_drive_<id>_sync/`` drives (or drives beside a
+    calib_cam_to_cam.txt in ``root`` itself). ``drives``: their folders, sorted (date folders
+    first, then drives of the root); each opens as a :class:`KittiDrive`."""
+
+    def __init__(self, path: str | os.PathLike) -> None:
+        self.path = Path(path)
+        if not self.path.is_dir():
+            raise MissingDataError(f"{self.path}: KITTI raw folder not found")
+        dates = sorted(d for date in self.path.iterdir() if date.is_dir() for d in date.iterdir() if is_kitti_drive(d))
+        own = sorted(d for d in self.path.iterdir() if is_kitti_drive(d)) if (self.path / CALIB_FILE).is_file() else []
+        self.drives: list[Path] = dates + own
+
+    def validate(self) -> None:
+        """Every drive's :meth:`KittiDrive.validate`; MissingDataError when there is none."""
+        if not self.drives:
+            raise MissingDataError(f"{self.path}: no drive folders (<date>_drive_<id>_sync with image_02/data and oxts/data)")
+        for d in self.drives:
+            KittiDrive(d).validate()
+
+    def __len__(self) -> int:
+        return len(self.drives)
+
+    def __repr__(self) -> str:
+        return f"KittiRaw({str(self.path)!r}, {len(self.drives)} drives)"

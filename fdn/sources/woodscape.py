@@ -17,17 +17,16 @@ file and the field. fdn never imports synth: this module is the only reader.
 :meth:`SequenceFolder.validate` checks a whole folder before training or
 evaluation starts (fdn.data.snippets calls it): every image's size against the
 calibration (headers only, nothing decoded), every ground-truth file's shape,
-and the vehicle data as a series (:func:`check_vehicle_series`): timestamps in
-microseconds, strictly increasing, 1 ms to 10 s apart; speeds finite and >= 0.
+and the vehicle data as a series (:func:`fdn.sources.vehicle.check_vehicle_series`, re-exported
+here): timestamps in microseconds, strictly increasing, 1 ms to 10 s apart; speeds finite and >= 0.
 """
 
 from __future__ import annotations
 
-import math
 import os
 import re
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -41,72 +40,27 @@ from fdn.sources.base import (
     read_json,
     reject_release,
 )
+from fdn.sources.vehicle import (
+    MAX_FRAME_INTERVAL_US,
+    MIN_FRAME_INTERVAL_US,
+    STRICT,
+    check_speed,
+    check_timestamp,
+    check_vehicle_series,
+    vehicle_record,
+)
 
 __all__ = [
     "MIN_FRAME_INTERVAL_US",
     "MAX_FRAME_INTERVAL_US",
     "check_vehicle_series",
+    "is_sequence_folder",
     "SequenceFolder",
 ]
-
-#: Consecutive frames must be 1 ms to 10 s apart (1000 to 0.1 frames/s): closer
-#: stamps are seconds (or milliseconds) written as microseconds, farther ones
-#: nanoseconds, or frames of different recordings.
-MIN_FRAME_INTERVAL_US = 1_000
-MAX_FRAME_INTERVAL_US = 10_000_000
 
 _RGB_DIRS = ("rgb", "rgb_images")
 _IMAGE_EXT = (".png", ".jpg", ".jpeg")
 _STEM = re.compile(r"^(\d+)")
-
-
-def _number_field(data: dict, key: str, p: Path) -> float:
-    value = data[key]
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise FormatError(f"{p}: field '{key}' must be a number, got {value!r}")
-    if not math.isfinite(value):
-        raise FormatError(f"{p}: field '{key}' must be a finite number, got {value!r}")
-    return float(value)
-
-
-def check_vehicle_series(
-    timestamps_us: Sequence[float], speeds_kmh: Sequence[float], where: Sequence[str], frames: Sequence[int]
-) -> None:
-    """Vehicle data of one sequence, in frame order, as the metric scale needs it.
-
-    The displacement dx = 0.5 (v_t + v_t') |t_t' - t_t| (paper, "Solving Scale Factor
-    Ambiguity") is wrong without microsecond timestamps that increase from frame to
-    frame at a plausible rate, and speeds that are finite and >= 0. ``where[k]``
-    names the file of frame ``frames[k]`` (a vehicle_data JSON, an oxts line).
-    Raises FormatError naming the file, the field and what was found.
-    """
-    t = np.asarray(timestamps_us, dtype=np.float64)
-    v = np.asarray(speeds_kmh, dtype=np.float64)
-    for k in np.nonzero(~np.isfinite(v) | (v < 0))[0]:
-        what = "not a finite number" if not math.isfinite(v[k]) else "negative (driving backwards is not supported)"
-        raise FormatError(f"{where[k]}: field 'ego_speed' is {float(v[k])!r} km/h: {what}")
-    for k in np.nonzero(~np.isfinite(t) | (t < 0))[0]:
-        raise FormatError(f"{where[k]}: field 'timestamp' is {float(t[k])!r}: expected microseconds >= 0")
-    if t.size < 2:
-        return
-    dt = np.diff(t)
-    bad = np.nonzero((dt < MIN_FRAME_INTERVAL_US) | (dt > MAX_FRAME_INTERVAL_US))[0]
-    if bad.size == 0:
-        return
-    k = int(bad[0])
-    found = f"timestamp {t[k + 1]:.0f} after {t[k]:.0f} of frame {frames[k]} ({where[k]})"
-    if dt[k] == 0:
-        why = "a duplicate timestamp (no time between the frames: dx = 0)"
-    elif dt[k] < 0:
-        why = "time runs backwards"
-    elif dt[k] < MIN_FRAME_INTERVAL_US:
-        median = float(np.median(dt[dt > 0])) if (dt > 0).any() else float(dt[k])
-        why = (f"{dt[k]:g} us between frames (median {median:g} us): timestamps must be microseconds, these look "
-               "like seconds or milliseconds")  # fmt: skip
-    else:
-        why = (f"{dt[k] / 1e6:g} s between frames: more than {MAX_FRAME_INTERVAL_US / 1e6:g} s (nanoseconds written "
-               "as microseconds, or frames of different recordings in one folder)")  # fmt: skip
-    raise FormatError(f"{where[k + 1]}: field 'timestamp': {found}: {why}")
 
 
 def _matrix(value: Any, where: str) -> np.ndarray:
@@ -117,6 +71,12 @@ def _matrix(value: Any, where: str) -> np.ndarray:
     if T.shape != (4, 4) or not np.isfinite(T).all():
         raise FormatError(f"{where}: expected a finite 4x4 matrix, got shape {T.shape}")
     return T
+
+
+def is_sequence_folder(path: str | os.PathLike) -> bool:
+    """Whether ``path`` looks like a sequence folder: rgb/ (or rgb_images/) and calibration.json (or calibration/)."""
+    p = Path(path)
+    return any((p / d).is_dir() for d in _RGB_DIRS) and ((p / "calibration.json").is_file() or (p / "calibration").is_dir())
 
 
 class SequenceFolder:
@@ -233,18 +193,10 @@ class SequenceFolder:
         """vehicle_data of frame i: {"timestamp": us, "ego_speed": km/h, "yaw_rate": deg/s, ...}."""
         p = self.path / "vehicle_data" / f"{self._stem(i)}.json"
         data = read_json(p)
-        if not isinstance(data, dict):
-            raise FormatError(f"{p}: expected a JSON object")
-        for key in ("timestamp", "ego_speed"):
-            if key not in data:
-                raise FormatError(f"{p}: missing field '{key}'")
-            _number_field(data, key, p)
-        if "yaw_rate" in data:
-            _number_field(data, "yaw_rate", p)
-        if data["ego_speed"] < 0:
-            raise FormatError(f"{p}: field 'ego_speed' is {data['ego_speed']!r} km/h: negative (driving backwards is not supported)")
-        if data["timestamp"] < 0:
-            raise FormatError(f"{p}: field 'timestamp' is {data['timestamp']!r}: expected microseconds >= 0")
+        record = vehicle_record(data, p, STRICT)  # fields present, numbers, finite (fdn.sources.vehicle)
+        assert record is not None  # STRICT raised otherwise
+        check_speed(record["ego_speed"], str(p), STRICT)
+        check_timestamp(record["timestamp"], str(p), STRICT)
         return data
 
     # ------------------------------------------------------------------ validation

@@ -40,6 +40,7 @@ import numpy as np
 from fdn.atomic import atomic_write_text
 from fdn.geometry.camera import FisheyeCamera
 from fdn.sources.base import FormatError, MissingDataError, image_size, load_calibration, read_json
+from fdn.sources.vehicle import STRICT, displacement_m, vehicle_record
 
 __all__ = [
     "CAMERAS",
@@ -154,24 +155,12 @@ def resolve_split_file(root: str | os.PathLike, split: str) -> Path | None:
     )
 
 
-def _number(data: dict, key: str, path: Path) -> float:
-    if key not in data:
-        raise FormatError(f"{path}: missing field '{key}'")
-    value = data[key]
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise FormatError(f"{path}: field '{key}' must be a number, got {value!r}")
-    if not np.isfinite(value):
-        raise FormatError(f"{path}: field '{key}' must be finite, got {value!r}")
-    return float(value)
-
-
 def read_vehicle_file(path: str | os.PathLike) -> dict[str, float]:
     """One vehicle_data JSON -> {"timestamp": us, "ego_speed": km/h} (floats); errors name file and field."""
     path = Path(path)
-    data = read_json(path)
-    if not isinstance(data, dict):
-        raise FormatError(f"{path}: expected a JSON object with 'timestamp' and 'ego_speed'")
-    return {"timestamp": _number(data, "timestamp", path), "ego_speed": _number(data, "ego_speed", path)}
+    record = vehicle_record(read_json(path), path, STRICT, optional=())  # fdn.sources.vehicle
+    assert record is not None  # STRICT raised otherwise
+    return record
 
 
 class WoodScapeRelease:
@@ -221,6 +210,11 @@ class WoodScapeRelease:
         self._check_files()
         self._cameras: dict[str, FisheyeCamera] = {}  # calibration JSON text -> camera
         self._by_sample: dict[str, FisheyeCamera] = {}  # sample id -> camera (each file read once)
+
+    @property
+    def path(self) -> Path:
+        """The release root (``root``; the name fdn.sources.registry.Source gives it)."""
+        return self.root
 
     # ------------------------------------------------------------------ listing
     def _scan(self) -> list[ReleaseSample]:
@@ -287,9 +281,10 @@ class WoodScapeRelease:
         return prev, cur
 
     def displacement(self, s: ReleaseSample) -> float:
-        """Vehicle displacement from previous to current, metres: 0.5 (v_prev + v_cur) (t_cur - t_prev)."""
+        """Vehicle displacement from previous to current, metres: 0.5 (v_prev + v_cur) (t_cur - t_prev)
+        (fdn.geometry.pose.vehicle_displacement)."""
         prev, cur = self.vehicle(s)
-        return 0.5 * (prev["ego_speed"] + cur["ego_speed"]) / 3.6 * (cur["timestamp"] - prev["timestamp"]) * 1e-6
+        return displacement_m(prev, cur)
 
     def rgb(self, s: ReleaseSample, previous: bool = False) -> np.ndarray:
         """uint8 [H, W, 3] RGB of the current (or previous) image; FormatError when its size is not the calibration's."""
