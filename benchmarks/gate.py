@@ -13,8 +13,8 @@ in benchmarks/results/published.json to 1e-3. Any drift in rendering, geometry,
 preprocessing, the networks or the metrics moves it. ``make test`` runs it
 (tests/test_gate.py).
 
-    python -m benchmarks.gate --publish benchmarks/work/runs/absrel_self/checkpoints/last.pt
-        # write the published weights from a benchmark run (then commit them)
+    fdn publish benchmarks/work/runs/absrel_self/checkpoints/last.pt
+        # write the published weights from a benchmark run (fdn_cli/publish.py; then commit them)
     python -m benchmarks.gate --record
         # at a clean commit: evaluate the published weights on the benchmark's test set
         # and on the gate set, write benchmarks/results/published.json
@@ -33,7 +33,7 @@ from typing import Any
 from benchmarks.absrel import render, render_config_text
 from benchmarks.common import RESULTS, commit, machine, write_json
 from fdn.atomic import file_sha256
-from fdn.checkpoint import PUBLISHED, publish_distance_net
+from fdn.checkpoint import PUBLISHED
 from fdn.errors import UserError
 
 RECORD = RESULTS / "published.json"
@@ -104,19 +104,15 @@ def check(work: Path) -> list[str]:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--publish", type=Path, metavar="CHECKPOINT", help="write the published weights from a run")
+    parser.add_argument("--publish", type=Path, metavar="CHECKPOINT", help=argparse.SUPPRESS)  # moved: fdn publish
     parser.add_argument("--record", action="store_true", help="evaluate the published weights, write published.json")
     parser.add_argument("--work", type=Path, default=Path(__file__).resolve().parent / "work" / "gate",
                         help="where the gate set is rendered (default benchmarks/work/gate)")
     args = parser.parse_args(argv)
     if args.publish:
-        absrel = json.loads((RESULTS / "absrel.json").read_text())
-        source = {"benchmark": "benchmarks/results/absrel.json", "commit": absrel["commit"],
-                  "steps": absrel["runs"]["self"]["steps"], "train_seconds": absrel["runs"]["self"]["train_seconds"],
-                  "dataset": absrel["dataset"]}  # fmt: skip
-        publish_distance_net(args.publish, PUBLISHED, source)
-        print(f"wrote {PUBLISHED} ({PUBLISHED.stat().st_size / 2**20:.1f} MiB) from {args.publish}")
-        return 0
+        print(f"benchmarks.gate: --publish moved: `fdn publish {args.publish}` writes the published weights",
+              file=sys.stderr)  # fmt: skip
+        return 2
     if args.record:
         gate = evaluate_weights(PUBLISHED, render_gate(args.work))
         test = evaluate_weights(PUBLISHED, render("full"), baselines=True)

@@ -25,6 +25,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "predict": ("fdn_cli.predict", "run a checkpoint on images, folders or videos"),
     "doctor": ("fdn_cli.doctor", "preflight a data folder: layout, calibrations, vehicle data, image sizes"),
     "export": ("fdn_cli.export", "export a checkpoint's distance network to ONNX (with a JSON sidecar)"),
+    "publish": ("fdn_cli.publish", "write a benchmark run's DistanceNet as the shipped published model (fp16)"),
 }
 
 
