@@ -22,7 +22,8 @@ test: $(STAMP)
 test-fast: $(STAMP)
 	$(PY) -m pytest -n 2 -m "not slow" $(PYTEST_ARGS)
 
-# Speed benchmarks (a few minutes each); `make absrel` trains for 20 minutes.
+# Speed benchmarks (a few minutes each); `make absrel`, the Abs Rel experiment, trains for 20 minutes
+# (benchmarks/__init__.py: the two kinds and their API).
 bench: $(STAMP)
 	$(PY) -m benchmarks.bench_geometry
 	$(PY) -m benchmarks.bench_render

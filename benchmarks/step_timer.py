@@ -5,10 +5,14 @@ comparison, which runs this file as a script in a subprocess with ``PYTHONPATH``
 to an exported tree of an older commit, so that today's code and the old code are
 timed in the same run on the same inputs. It therefore imports nothing from
 ``benchmarks`` and uses only fdn APIs that have been stable since the first
-training code (load_config, Trainer(config, out_dir, dataset), Trainer.train_step,
-network_camera / scaled_crop, load_calibration, DistanceNet, DeformConv2d.offset_conv).
-Those that moved into fdn's subpackages (issue 18: fdn.train -> fdn.training.train, ...)
-are looked up at today's path first, then at the old one (:func:`_moved`).
+training code: :data:`FDN_API` (load_config, Trainer(config, out_dir, dataset),
+Trainer.train_step, network_camera / scaled_crop, load_calibration, DistanceNet,
+DeformConv2d.offset_conv). Those are frozen for ``--against``: renaming one or changing
+how it is called breaks the timing of older commits. One that moves (issue 18:
+fdn.train -> fdn.training.train, ...) is looked up at today's path first, then at the
+old ones (:func:`_moved`), so a move adds its new home in front in :data:`FDN_API`;
+tests/test_bench_train.py fails when a name is not at its first home or no longer
+takes the call made here.
 
 The batch is synthetic (random images, 0.5 m per frame, the real WoodScape front
 camera cropped and resized exactly as in training), so only compute is measured.
@@ -36,8 +40,20 @@ from typing import Any, Callable, Sequence
 import fdn  # before torch: fdn sets the allocator's environment (fdn/__init__.py)
 import torch
 
-__all__ = ["FixedDataset", "synthetic_batch", "perturb_offsets", "make_trainer", "make_inference", "synced",
-           "measure"]
+__all__ = ["FDN_API", "FixedDataset", "synthetic_batch", "perturb_offsets", "make_trainer", "make_inference",
+           "synced", "measure"]
+
+#: Every fdn name step_timer uses -> the modules that hold it, today's first, then older trees' homes.
+FDN_API: dict[str, tuple[str, ...]] = {
+    "load_config": ("fdn.config",),
+    "default_calibration": ("fdn.paths",),
+    "network_camera": ("fdn.data.preprocessing", "fdn.data.snippets", "fdn.data"),
+    "scaled_crop": ("fdn.data.preprocessing", "fdn.data.snippets", "fdn.data"),
+    "load_calibration": ("fdn.sources.base", "fdn.sources.woodscape", "fdn.io_woodscape"),
+    "Trainer": ("fdn.training.train", "fdn.train"),
+    "DistanceNet": ("fdn.nn",),
+    "DeformConv2d": ("fdn.nn",),
+}
 
 
 class FixedDataset(torch.utils.data.Dataset):
@@ -53,12 +69,14 @@ class FixedDataset(torch.utils.data.Dataset):
         raise IndexError(i)
 
 
-def _moved(name: str, *modules: str) -> Any:
-    """``name`` from the first of ``modules`` that the timed tree has: today's path first, then older ones.
+def _moved(name: str) -> Any:
+    """``name`` from the first of its :data:`FDN_API` modules that the timed tree has: today's path
+    first, then older ones.
 
     Decided by the files of the ``fdn`` first on sys.path, not by trying the import: the
     editable install's finder would supply a module the older tree lacks from today's tree.
     """
+    modules = FDN_API[name]
     tree = Path(fdn.__file__).resolve().parent.parent
     for module in modules:
         path = tree / module.replace(".", "/")
@@ -69,11 +87,10 @@ def _moved(name: str, *modules: str) -> Any:
 
 def synthetic_batch(config: Any, batch: int) -> dict[str, Any]:
     """A batch of ``batch`` 3-frame snippets at the config's size: random images, 0.5 m per frame."""
-    from fdn.paths import default_calibration
-
-    network_camera = _moved("network_camera", "fdn.data.preprocessing", "fdn.data.snippets", "fdn.data")
-    scaled_crop = _moved("scaled_crop", "fdn.data.preprocessing", "fdn.data.snippets", "fdn.data")
-    load_calibration = _moved("load_calibration", "fdn.sources.base", "fdn.sources.woodscape", "fdn.io_woodscape")
+    default_calibration = _moved("default_calibration")
+    network_camera = _moved("network_camera")
+    scaled_crop = _moved("scaled_crop")
+    load_calibration = _moved("load_calibration")
 
     width, height = config.data.width, config.data.height
     cam = load_calibration(default_calibration())
@@ -89,8 +106,7 @@ def synthetic_batch(config: Any, batch: int) -> dict[str, Any]:
 
 def perturb_offsets(*nets: torch.nn.Module) -> None:
     """Offsets of about a pixel and masks around 1, as a trained DCN has (zero offsets at init)."""
-    from fdn.nn import DeformConv2d
-
+    DeformConv2d = _moved("DeformConv2d")
     g = torch.Generator().manual_seed(1)
     for net in nets:
         for m in net.modules():
@@ -101,16 +117,14 @@ def perturb_offsets(*nets: torch.nn.Module) -> None:
 
 
 def _config(width: int, height: int, overrides: Sequence[str]) -> Any:
-    from fdn.config import load_config
-
-    return load_config("paper", [f"data.width={width}", f"data.height={height}", *overrides])
+    return _moved("load_config")("paper", [f"data.width={width}", f"data.height={height}", *overrides])
 
 
 def make_trainer(width: int, height: int, batch: int, deformable: bool, overrides: Sequence[str] = (),
                  device: str = "cpu") -> tuple[Any, dict[str, Any]]:  # fmt: skip
     """(Trainer of the paper preset at width x height on ``device``, a synthetic batch on the CPU:
     the trainer moves it, as it moves a loader's)."""
-    Trainer = _moved("Trainer", "fdn.training.train", "fdn.train")
+    Trainer = _moved("Trainer")
     cfg = _config(width, height, [f"train.batch_size={batch}", f"model.deformable={str(deformable).lower()}",
                                   f"train.device={device}", *overrides])  # fmt: skip
     trainer = Trainer(cfg, out_dir=None, dataset=FixedDataset())  # type: ignore[arg-type]
@@ -120,8 +134,7 @@ def make_trainer(width: int, height: int, batch: int, deformable: bool, override
 
 def make_inference(width: int, height: int, deformable: bool, device: str = "cpu") -> Callable[[], Any]:
     """A call of the paper's DistanceNet (ResNet18, group norm) on one image, eval mode, no grad."""
-    from fdn.nn import DistanceNet
-
+    DistanceNet = _moved("DistanceNet")
     torch.manual_seed(0)
     net = DistanceNet(18, deformable=deformable).eval()
     perturb_offsets(net)

@@ -1,4 +1,11 @@
-"""Inference: distance maps for images, folders of images and videos.
+"""Inference: the one path from an image to a distance map, and distance maps for images, folders and videos.
+
+:class:`DistancePredictor` is how every part of fdn runs a distance network
+(precision, the full-resolution scale, depth <-> distance for the pinhole
+network); :func:`prepare` is the training preprocessing of a recorded image and
+its camera, :func:`upsample` how a prediction is brought to a larger resolution.
+``fdn predict``, ``fdn eval`` (fdn.evaluation.engine), held-out validation, the
+KITTI splits and the ONNX parity check all go through them.
 
 ``fdn predict --checkpoint CKPT --calib FILE --input IMAGE|FOLDER|VIDEO --out DIR``
 
@@ -33,49 +40,113 @@ from fdn.errors import UserError
 from fdn.geometry.camera import depth_to_distance, distance_to_depth
 from fdn.nn.precision import autocast, to_float32
 
-__all__ = ["IMAGE_EXTENSIONS", "VIDEO_EXTENSIONS", "Predictor", "iter_inputs", "predict_frame"]
+__all__ = ["IMAGE_EXTENSIONS", "VIDEO_EXTENSIONS", "DistancePredictor", "Predictor", "iter_inputs", "prepare", "upsample"]
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".webm", ".mpg", ".mpeg")
 
 
-@torch.no_grad()
-def predict_frame(
-    distance_net: torch.nn.Module, image: torch.Tensor, camera: Any, cfg: Config, quantity: str = "distance",
-    precision: str = "float32",
-) -> torch.Tensor:  # fmt: skip
-    """image [3, h, w] (network size, [0, 1]) -> distance (or depth) [h, w] in metres (full-resolution output).
+def prepare(rgb: np.ndarray, camera: Any, crop: CropBox, width: int, height: int) -> tuple[torch.Tensor, Any]:
+    """A recorded image and its camera -> (network input [3, height, width] in [0, 1], network camera).
 
-    ``quantity = "distance"``: a depth network's output is converted to Euclidean
-    distance with ``camera``; ``"depth"``: a distance network's output is converted to
-    depth z, a depth network's returned as is. ``precision`` (fdn.nn.precision): the
-    network under autocast ("bfloat16", "auto") or not ("float32", the default: the
-    evaluation's exact-equality tests compare with the float32 network); the output is
-    float32 either way.
+    The training preprocessing (fdn.data.preprocessing): crop, then resize; the camera
+    goes through exactly the same steps.
     """
-    if quantity not in ("distance", "depth"):
-        raise ValueError(f"predict_frame: quantity must be 'distance' or 'depth', got {quantity!r}")
-    device = next(distance_net.parameters()).device
-    with autocast(device, precision):
-        out = distance_net(image[None].to(device))
-    out = to_float32(out)
-    pred = out[min(out)][:, :1]
-    if cfg.model.output == "depth" and quantity == "distance":
-        pred = depth_to_distance(pred, camera)
-    elif cfg.model.output == "distance" and quantity == "depth":
-        pred = distance_to_depth(pred, camera)
-    return pred[0, 0].float().cpu()
+    return preprocess_image(rgb, crop, width, height), network_camera(camera, crop, width, height)
+
+
+def upsample(pred: torch.Tensor | np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """A map [h, w] -> [H, W] = ``shape``, bilinear on pixel centres (align_corners=False), float32 numpy.
+
+    How every protocol brings a prediction to the ground truth's (or the crop's) resolution.
+    """
+    t = torch.as_tensor(pred, dtype=torch.float32)
+    return F.interpolate(t[None, None], size=tuple(shape), mode="bilinear", align_corners=False)[0, 0].numpy()
+
+
+class DistancePredictor:
+    """The one inference path: a distance (or depth) network, its output kind and its precision.
+
+    ``predict(images [B, 3, h, w], cameras, quantity)`` -> [B, 1, h, w] float32 metres,
+    the full-resolution scale of the network (``min(out)``, scale 0). ``quantity``
+    "distance" converts a depth network's output to Euclidean distance with each
+    image's network camera; "depth" converts a distance network's output to depth z
+    (the KITTI protocol compares depth). ``precision`` (fdn.nn.precision): the network
+    runs under autocast for "bfloat16" / "auto", plainly for "float32" (the default:
+    the evaluation's exact-equality tests compare with the float32 network); the
+    output is float32 either way. The network is put in eval mode for the call and
+    left in the mode it had.
+
+    Used by ``fdn predict`` (:class:`Predictor`), ``fdn eval`` and its protocols
+    (fdn.evaluation.engine), held-out validation while training and the KITTI splits.
+
+    Args:
+        net: a DistanceNet (or anything returning {scale: [B, 1, h, w]}, such as the
+            image-blind baselines of fdn.evaluation.baselines).
+        output: what ``net`` outputs, "distance" or "depth" (``model.output``).
+        precision: "float32", "bfloat16" or "auto".
+    """
+
+    def __init__(self, net: torch.nn.Module, output: str = "distance", precision: str = "float32") -> None:
+        if output not in ("distance", "depth"):
+            raise ValueError(f"DistancePredictor: output must be 'distance' or 'depth', got {output!r}")
+        self.net, self.output, self.precision = net, output, precision
+        self.cfg: Config | None = None
+        self.state: dict[str, Any] = {}
+
+    @classmethod
+    def from_checkpoint(cls, checkpoint: str | os.PathLike[str], device: str = "auto",
+                        precision: str = "float32") -> "DistancePredictor":  # fmt: skip
+        """The distance network of ``checkpoint`` (or ``published``) on ``device``; ``.cfg`` and ``.state`` kept."""
+        net, cfg, state = load_distance_net(checkpoint, resolve_device(device))
+        predictor = cls(net, cfg.model.output, precision)
+        predictor.cfg, predictor.state = cfg, state
+        return predictor
+
+    @property
+    def device(self) -> torch.device:
+        tensor = next(iter(self.net.buffers()), None)
+        return tensor.device if tensor is not None else next(self.net.parameters()).device
+
+    @torch.no_grad()
+    def predict(self, images: torch.Tensor, cameras: Any, quantity: str = "distance") -> torch.Tensor:
+        """images [B, 3, h, w] in [0, 1], cameras (one, or a list of B network cameras) -> [B, 1, h, w] float32."""
+        if quantity not in ("distance", "depth"):
+            raise ValueError(f"DistancePredictor.predict: quantity must be 'distance' or 'depth', got {quantity!r}")
+        was_training = self.net.training
+        self.net.eval()
+        try:
+            device = self.device
+            with autocast(device, self.precision):
+                out = self.net(images.to(device))
+        finally:
+            self.net.train(was_training)
+        pred = to_float32(out)[min(out)][:, :1].float()
+        if self.output == quantity:
+            return pred
+        convert = depth_to_distance if quantity == "distance" else distance_to_depth
+        cams = cameras if isinstance(cameras, (list, tuple)) else [cameras] * pred.shape[0]
+        if len(cams) != pred.shape[0]:
+            raise ValueError(f"DistancePredictor.predict: {pred.shape[0]} images but {len(cams)} cameras")
+        return torch.cat([convert(pred[k : k + 1], cam) for k, cam in enumerate(cams)])
+
+    def predict_frame(self, image: torch.Tensor, camera: Any, quantity: str = "distance") -> torch.Tensor:
+        """image [3, h, w] (network size, [0, 1]) -> [h, w] float32 on the CPU (:meth:`predict` of one)."""
+        return self.predict(image[None], camera, quantity)[0, 0].cpu()
 
 
 class Predictor:
-    """A distance network plus the preprocessing of its checkpoint.
+    """A checkpoint's distance network plus its preprocessing, for recorded images of one camera.
 
-    ``predict(rgb [H, W, 3] uint8)`` -> distance [H, W] float32 metres at the input size.
+    ``predict(rgb [H, W, 3] uint8)`` -> distance [H, W] float32 metres at the input size:
+    the crop's prediction upsampled (:func:`upsample`) into the crop, 0 outside the crop
+    and outside the camera's field of view.
     """
 
-    def __init__(self, checkpoint: str | os.PathLike[str], camera: Any, crop: str = "auto", device: str = "auto"):
-        self.device = resolve_device(device)
-        self.net, self.cfg, _ = load_distance_net(checkpoint, self.device)
+    def __init__(self, checkpoint: str | os.PathLike[str], camera: Any, crop: str = "auto", device: str = "auto",
+                 precision: str = "float32"):  # fmt: skip
+        self.distance = DistancePredictor.from_checkpoint(checkpoint, device, precision)
+        self.net, self.cfg, self.device = self.distance.net, self.distance.cfg, self.distance.device
         self.camera = camera
         self.crop = self._crop(crop, self.cfg, camera.width, camera.height)
         self.net_camera = network_camera(camera, self.crop, self.cfg.data.width, self.cfg.data.height)
@@ -95,7 +166,6 @@ class Predictor:
             raise UserError(f"--crop {spec}: does not fit the {width}x{height} image")
         return CropBox(x0, y0, w, h)
 
-    @torch.no_grad()
     def predict(self, rgb: np.ndarray, where: str = "input") -> np.ndarray:
         h, w = rgb.shape[:2]
         if (w, h) != (self.camera.width, self.camera.height):
@@ -104,13 +174,9 @@ class Predictor:
             )
         c, cfg = self.crop, self.cfg
         image = preprocess_image(rgb, c, cfg.data.width, cfg.data.height)
-        out = self.net(image[None].to(self.device))
-        pred = out[min(out)][:, :1]
-        if cfg.model.output == "depth":
-            pred = depth_to_distance(pred, self.net_camera)
-        pred = F.interpolate(pred.float(), size=(c.height, c.width), mode="bilinear", align_corners=False)
+        pred = self.distance.predict_frame(image, self.net_camera, "distance")
         full = np.zeros((h, w), np.float32)
-        full[c.y0 : c.y0 + c.height, c.x0 : c.x0 + c.width] = pred[0, 0].cpu().numpy()
+        full[c.y0 : c.y0 + c.height, c.x0 : c.x0 + c.width] = upsample(pred, (c.height, c.width))
         full[~self.valid] = 0.0
         return full
 

@@ -54,6 +54,7 @@ from fdn.atomic import atomic_write_bytes, file_sha256, write_json
 from fdn.checkpoint import check_output_dir, load_distance_net, resolve_checkpoint
 from fdn.config import Config
 from fdn.errors import UserError
+from fdn.inference import DistancePredictor
 from fdn.nn import DistanceNet
 
 __all__ = [
@@ -168,7 +169,7 @@ def export_distance_net(net: DistanceNet, width: int, height: int, dynamic_batch
 
 def verify_onnx(model: bytes | str | os.PathLike[str], net: DistanceNet, width: int, height: int,
                 batch: int = 2, threads: int | None = None) -> dict[str, Any]:
-    """Run ``model`` in onnxruntime (CPU) and ``DistanceHead(net)`` in torch on one fixed input.
+    """Run ``model`` in onnxruntime (CPU) and ``net`` through fdn.inference.DistancePredictor on one fixed input.
 
     The input is a seeded uniform [batch, 3, height, width] image in [0, 1].
     Returns {"onnxruntime": version, "max_relative_error": max |ort - torch| / |torch|
@@ -184,8 +185,8 @@ def verify_onnx(model: bytes | str | os.PathLike[str], net: DistanceNet, width: 
     source = model if isinstance(model, bytes) else str(model)
     session = ort.InferenceSession(source, options, providers=["CPUExecutionProvider"])
     got = session.run(None, {INPUT_NAME: image.numpy()})[0]
-    with torch.no_grad():
-        want = DistanceHead(net.float().cpu().eval())(image).numpy()
+    # the torch side is the one inference path of fdn (what fdn eval and fdn predict run)
+    want = DistancePredictor(net.float().cpu(), net.output).predict(image, None, net.output).numpy()
     if got.shape != want.shape:
         raise RuntimeError(f"onnxruntime output shape {got.shape} differs from torch's {want.shape}")
     err = np.abs(got.astype(np.float64) - want.astype(np.float64))

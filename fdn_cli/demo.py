@@ -30,8 +30,7 @@ from fdn.config import load_config
 from fdn.errors import UserError
 from fdn.evaluation.baselines import BASELINE_NAMES
 from fdn.evaluation.evaluate import evaluate
-from fdn.evaluation.metrics import comparison_markdown
-from fdn.evaluation.report import PAPER_WOODSCAPE, metrics_markdown
+from fdn.evaluation.report import PAPER_WOODSCAPE, comparison_markdown, metrics_markdown
 from fdn.geometry.camera import FisheyeCamera
 from fdn.geometry.camera_info import describe
 from fdn.paths import default_calibration, default_image
@@ -185,7 +184,7 @@ def _prior_sentence(results: dict, published: dict | None = None) -> str:
     candidates = [("this demo run", ours["abs_rel"])]
     if published is not None and published["metrics"].get("40"):
         candidates.append(("the published model", published["metrics"]["40"]["abs_rel"]))
-    candidates += [("the constant training median", const), ("the paper (WoodScape)", 0.152)]
+    candidates += [("the constant training median", const), ("the paper (WoodScape)", PAPER_WOODSCAPE["40"]["abs_rel"])]
     beat = [name for name, v in candidates if v < prior]
     return (f"At 40 m the image-blind per-pixel prior scores Abs Rel {prior:.3f}; rows that beat it: "
             f"{', '.join(beat) if beat else 'none'}. A model that does not beat it has not yet learnt to read "

@@ -18,11 +18,12 @@ from fdn.atomic import atomic_write_text, write_json
 from fdn.checkpoint import check_output_dir
 from fdn.errors import UserError
 from fdn.evaluation.evaluate import evaluate
-from fdn.evaluation.kitti_eigen import KITTI_SPLITS, evaluate_checkpoint, report_markdown
+from fdn.evaluation.kitti_eigen import evaluate_checkpoint
 from fdn.evaluation.release import evaluate_release
-from fdn.evaluation.report import metrics_markdown
+from fdn.evaluation.report import kitti_markdown, metrics_markdown
 from fdn.nn.precision import PRECISIONS
 from fdn.sources.registry import detect_layout
+from fdn.sources.kitti_eigen import KITTI_SPLITS
 
 __all__ = ["kitti_main", "main"]
 
@@ -88,7 +89,7 @@ def kitti_main(argv: Sequence[str] | None = None, prog: str = "fdn eval") -> int
     args = parser.parse_args(list(argv) if argv is not None else None)
     results = evaluate_checkpoint(args.checkpoint, args.raw, args.split, args.split_file, args.benchmark,
                                   args.device, args.max_images)  # fmt: skip
-    text = report_markdown(results)
+    text = kitti_markdown(results)
     print(text)
     if args.out:
         out = Path(args.out)

@@ -1,8 +1,11 @@
-"""benchmarks.common: records are scrubbed of machine paths and never come from a dirty tree."""
+"""benchmarks.common: records are scrubbed of machine paths and never come from a dirty tree;
+and the benchmarks' place (benchmarks/__init__.py): packaged, above fdn, synth and fdn_cli."""
 
 from __future__ import annotations
 
+import ast
 import json
+import tomllib
 
 from benchmarks import common
 
@@ -43,3 +46,26 @@ def test_time_alternating_calls_in_rounds_after_warmup():
         rec = out[name]
         assert rec["repeats"] == 3 and len(rec["times"]) == 3
         assert rec["min_s"] <= rec["median_s"] and rec["median_cpu_s"] >= 0
+
+
+def test_benchmarks_are_packaged_without_their_records():
+    from setuptools import find_packages
+
+    find = tomllib.loads((common.ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]["find"]
+    packages = find_packages(str(common.ROOT), include=find["include"])
+    assert "benchmarks" in packages and {"fdn", "fdn_cli", "synth"} <= set(packages)
+    assert not [p for p in packages if p.startswith("benchmarks.")]  # results/ and work/ stay in the checkout
+
+
+def test_nothing_in_fdn_synth_or_the_cli_imports_the_benchmarks():
+    offenders = []
+    for path in sorted(p for package in ("fdn", "synth", "fdn_cli") for p in (common.ROOT / package).rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.Import):
+                names = [alias.name for alias in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.level == 0:
+                names = [node.module or ""]
+            else:
+                continue
+            offenders += [f"{path.relative_to(common.ROOT)}: {n}" for n in names if n.split(".")[0] == "benchmarks"]
+    assert offenders == []

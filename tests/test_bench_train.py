@@ -60,6 +60,38 @@ def test_step_timer_batch_has_the_snippet_layout():
     assert batch["camera"].width == 64 and batch["camera"].height == 32
 
 
+def test_the_fdn_api_step_timer_relies_on_is_at_its_first_home_and_takes_the_calls_made():
+    """benchmarks/step_timer.py times older commits' trees too (bench_train --against) with the fdn
+    names of step_timer.FDN_API: each is frozen for that. A move adds the new home in front there;
+    a changed call breaks the timing of every older commit."""
+    import importlib
+    import inspect
+
+    for name, homes in step_timer.FDN_API.items():
+        assert hasattr(importlib.import_module(homes[0]), name), (
+            f"fdn's {name} is no longer in {homes[0]}: add its new home in front in step_timer.FDN_API")
+    api = {name: step_timer._moved(name) for name in step_timer.FDN_API}
+    calls = {  # name -> (positional, keyword) arguments of the call step_timer makes
+        "load_config": (("paper", ["data.width=64", "data.height=32"]), {}),
+        "default_calibration": ((), {}),
+        "load_calibration": (("front.json",), {}),
+        "scaled_crop": (("data config", 1280, 966), {}),
+        "network_camera": (("camera", "crop", 64, 32), {}),
+        "Trainer": (("config",), {"out_dir": None, "dataset": "dataset"}),
+        "DistanceNet": ((18,), {"deformable": True}),
+    }
+    assert set(calls) | {"DeformConv2d"} == set(step_timer.FDN_API)  # every name's call is checked
+    for name, (args, kwargs) in calls.items():
+        inspect.signature(api[name]).bind(*args, **kwargs)  # TypeError when the call no longer fits
+    inspect.signature(api["Trainer"].train_step).bind("trainer", {"images": None})
+    # DeformConv2d.offset_conv: what perturb_offsets moves off its zero initialisation
+    net = api["DistanceNet"](18, deformable=True)
+    offsets = [m.offset_conv for m in net.modules() if isinstance(m, api["DeformConv2d"])]
+    assert offsets and all(not conv.weight.any() for conv in offsets)
+    step_timer.perturb_offsets(net)
+    assert all(conv.weight.any() and conv.bias.any() for conv in offsets)
+
+
 @pytest.mark.slow
 def test_against_times_an_exported_tree_beside_todays(tmp_path):
     head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=common.ROOT, capture_output=True, text=True)

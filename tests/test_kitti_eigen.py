@@ -13,7 +13,9 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from fdn.errors import UserError
-from fdn.evaluation.kitti_eigen import KittiEigenSplit, evaluate_split, read_test_files, report_markdown, velodyne_depth_map
+from fdn.evaluation.kitti_eigen import evaluate_split
+from fdn.evaluation.report import kitti_markdown
+from fdn.sources.kitti_eigen import KittiEigenSplit, read_test_files, velodyne_depth_map
 from fdn.sources.base import FormatError, MissingDataError
 
 W, H = 64, 40
@@ -160,7 +162,7 @@ def test_eigen_protocol_crop_median_scaling_and_report(kitti) -> None:
     exact = evaluate_split(split, lambda rgb, it: 3.0 * np.where(kitti["truth"][(it.drive, it.frame)][0] > 0,
                                                               kitti["truth"][(it.drive, it.frame)][0], 1.0))  # fmt: skip
     assert exact["metrics"]["abs_rel"] < 1e-6 and exact["metrics"]["a1"] == 1.0
-    text = report_markdown(res)
+    text = kitti_markdown(res)
     assert "eigen (Velodyne" in text and "| 3 |" in text and "Paper" in text and "0.117" in text
     assert "not the same set" in text
 
@@ -174,7 +176,7 @@ def test_eigen_benchmark_reads_the_separate_tree_without_crop(kitti) -> None:
     want = _by_hand(gts, [g > 0 for g in gts], [_RAMP] * 3)  # every pixel with ground truth, beyond 80 m too
     for k, v in want.items():
         assert res["metrics"][k] == pytest.approx(v, rel=1e-6), k
-    text = report_markdown(res)
+    text = kitti_markdown(res)
     assert "eigen_benchmark" in text and "652" in text
     assert "| Paper" not in text and "no paper figure" in text
 

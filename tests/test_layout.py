@@ -265,7 +265,7 @@ def test_the_checks_see_circles_and_upward_arrows():
     assert _cycles({"a": {"b"}, "b": set()}) == []
     graph = _import_graph()
     assert "fdn.geometry.camera" in graph["fdn.geometry.warp"]  # a top-level import
-    assert "fdn.geometry.camera" in graph["fdn.evaluation.validation"]  # an import inside a function
+    assert "fdn.evaluation.baselines" in graph["fdn.evaluation.curve"]  # an import inside a function
     assert "fdn.nn.decoder" in graph["fdn.nn"]  # a relative import
     layers = _layers()
     assert _layer_of(ROOT / "fdn_cli" / "__init__.py", layers) == len(layers) - 1

@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from fdn.evaluation import metrics as M
+from fdn.evaluation import report
 
 
 def _reference(pred: np.ndarray, gt: np.ndarray) -> dict[str, float]:
@@ -164,7 +165,7 @@ def test_accumulator_mean_pooled_caps_and_markdown():
     assert res[80.0]["mean"]["rmse"] != pytest.approx(res[80.0]["pooled"]["rmse"], rel=1e-6)
     assert 0.9 < res[80.0]["scale_median"] < 1.0  # pred biased by exp(0.05): gt/pred ~ 0.95
 
-    table = acc.to_markdown()
+    table = report.accumulator_markdown(acc)
     lines = table.strip().splitlines()
     header = [c.strip() for c in lines[0].strip("|").split("|")]
     assert header[3:] == ["Abs Rel", "Sq Rel", "RMSE", "RMSE log", "δ<1.25", "δ<1.25²", "δ<1.25³"]
@@ -191,7 +192,7 @@ def test_comparison_table_marks_rows_against_the_prior():
     prior = {"abs_rel": 0.317, "sq_rel": 1.0, "rmse": 3.0, "rmse_log": 0.4, "a1": 0.794, "a2": 0.9, "a3": 0.95}
     model = dict(prior, abs_rel=0.25, a1=0.81)
     worse = dict(prior, abs_rel=0.6)
-    text = M.comparison_markdown({"model": model, "prior": prior, "worse": worse, "missing": None},
+    text = report.comparison_markdown({"model": model, "prior": prior, "worse": worse, "missing": None},
                                  reference="prior", extra={"model": {"steps": "400"}})  # fmt: skip
     lines = text.strip().split("\n")
     assert lines[0].startswith("| Method | Abs Rel |") and lines[0].endswith("| steps | Beats the prior |")

@@ -16,7 +16,8 @@ from fdn.evaluation.baselines import BaselineNet
 from fdn.evaluation.evaluate import evaluate
 from fdn.evaluation.report import metrics_markdown
 from fdn.evaluation.metrics import distance_metrics
-from fdn.evaluation.validation import (HeldOutFrames, HeldOutSnippets, evenly_spaced, pose_errors, rotation_error_deg,
+from fdn.data.subsets import evenly_spaced
+from fdn.evaluation.validation import (HeldOutFrames, HeldOutSnippets, pose_errors, rotation_error_deg,
                                        translation_angle_deg)  # fmt: skip
 from fdn.geometry.camera import FisheyeCamera
 from fdn.training.train import build_networks, save_model_checkpoint

@@ -35,7 +35,7 @@ from fdn.errors import UserError
 from fdn.evaluation.validation import HeldOutFrames
 
 __all__ = ["Baselines", "BaselineNet", "median_maps", "fit_baselines", "evaluate_baselines", "describe", "BASELINE_NAMES",
-           "baselines_if_available", "markdown_rows"]
+           "baselines_if_available"]
 
 #: Row titles of the baselines in metrics tables.
 BASELINE_NAMES: dict[str, str] = {
@@ -167,16 +167,3 @@ def baselines_if_available(cfg: Config, data: str | Path, split: str, caps: tupl
         return evaluate_baselines(cfg, data, split, tuple(caps), max_frames=max_frames)
     except (UserError, ValueError):
         return None
-
-
-def markdown_rows(baselines: dict[str, Any], images: int | str = "") -> list[str]:
-    """Rows ``| name | cap m | images | metrics... |`` (fdn.evaluation.evaluate's table layout) for both baselines."""
-    from fdn.evaluation.metrics import METRIC_NAMES
-
-    rows = []
-    for key, title in BASELINE_NAMES.items():
-        for cap, m in baselines[key]["metrics"].items():
-            values = ["–"] * len(METRIC_NAMES) if m is None else [f"{m[k]:.3f}" for k in METRIC_NAMES]
-            rows.append(f"| {title} | {cap} m | {baselines[key]['frames'] if images == '' else images} | "
-                        + " | ".join(values) + " |")  # fmt: skip
-    return rows

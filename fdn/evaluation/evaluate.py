@@ -43,31 +43,54 @@ rows) and ``pictures/`` (input, prediction, ground truth, relative error).
 
 from __future__ import annotations
 
-import math
 import os
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Iterator, Sequence
 
 import numpy as np
-import torch.nn.functional as F
 
 from fdn import viz
 from fdn.atomic import atomic_write_text, write_json, write_npy
-from fdn.checkpoint import load_distance_net, resolve_device
 from fdn.data.preprocessing import resample_nearest
 from fdn.data.snippets import FrameDataset, sequences_for_split
 from fdn.errors import UserError
 from fdn.evaluation.baselines import baselines_if_available
 from fdn.evaluation.curve import draw_run_curve
-from fdn.evaluation.metrics import MetricAccumulator, eigen_crop_mask
+from fdn.evaluation.engine import EvalFrame, Protocol, caps_json, field_of_view, network_predict, per_image_json, run
+from fdn.evaluation.metrics import eigen_crop_mask
 from fdn.evaluation.report import PAPER_WOODSCAPE, metrics_markdown
-from fdn.inference import predict_frame
+from fdn.data.subsets import evenly_spaced
+from fdn.inference import DistancePredictor
 from fdn.nn.precision import resolve_precision
 
 __all__ = ["evaluate"]
 
-def _cap_key(cap: float) -> str:
-    return f"{cap:g}"
+
+def _sequence_frames(frames: FrameDataset, order: Sequence[int], quantity: str, compare_at: str, eigen_crop: bool,
+                     width: int, height: int) -> Iterator[EvalFrame]:  # fmt: skip
+    """The frames of ``order`` with ground truth, as the protocol compares them (module docstring)."""
+    fov: dict[tuple[int, str], np.ndarray] = {}
+    for k, idx in enumerate(order):
+        item = frames[idx]
+        si, frame = frames.items[idx]
+        seq = frames.sequences[si]
+        if not item["has_distance"]:
+            continue
+        depth_full = seq.depth_full(frame) if quantity == "depth" else None
+        if compare_at == "gt":
+            gt = depth_full if depth_full is not None else item["distance_full"]
+            if (si, "gt") not in fov:
+                fov[si, "gt"] = field_of_view(seq.folder.camera, seq.crop)
+            valid = fov[si, "gt"]
+        else:
+            gt = resample_nearest(depth_full, width, height) if depth_full is not None else item["distance"][0].numpy()
+            if (si, "net") not in fov:
+                fov[si, "net"] = item["camera"].pixel_rays("cpu")[1].numpy()
+            valid = fov[si, "net"]
+        if eigen_crop:
+            valid = valid & eigen_crop_mask(*gt.shape)
+        yield EvalFrame(f"{seq.path.name}/{frame:06d}", item["image"], item["camera"], gt, valid,
+                        meta=(k, item, f"{seq.path.name}_{frame:06d}", depth_full))  # fmt: skip
 
 
 def evaluate(
@@ -94,17 +117,17 @@ def evaluate(
     Returns the dict written to ``out_dir/metrics.json`` (when ``out_dir`` is given).
     ``save_predictions`` also writes ``predictions/<sequence>_<frame>.npy`` (the
     prediction at the comparison resolution, float32 metres). ``precision``: the
-    network's (predict_frame: "float32", "bfloat16" or "auto"); "bfloat16" measures
-    what mixed precision costs the metrics.
+    network's (fdn.inference.DistancePredictor: "float32", "bfloat16" or "auto");
+    "bfloat16" measures what mixed precision costs the metrics.
     """
     if compare_at not in ("gt", "network"):
         raise UserError(f"--compare-at must be 'gt' or 'network', got {compare_at!r}")
-    dev = resolve_device(device)
+    predictor = DistancePredictor.from_checkpoint(checkpoint, device, precision)
     try:
-        resolve_precision(precision, dev)
+        dtype = resolve_precision(precision, predictor.device)
     except ValueError as err:  # unknown, or float16 on CPU: one line naming the value
         raise UserError(f"--precision: {str(err).split(': ', 1)[-1]}") from None
-    net, cfg, state = load_distance_net(checkpoint, dev)
+    cfg, state = predictor.cfg, predictor.state
     quantity = "depth" if cfg.model.output == "depth" else "distance"
     if median_scaling is None:
         median_scaling = quantity == "depth"
@@ -112,58 +135,22 @@ def evaluate(
         eigen_crop = quantity == "depth"
     data_cfg = cfg.data
     data_cfg.dataset, data_cfg.sequences = str(data), []
-    seqs = sequences_for_split(data_cfg, split)
-    frames = FrameDataset(seqs, data_cfg)
+    frames = FrameDataset(sequences_for_split(data_cfg, split), data_cfg)
     if len(frames) == 0:
         raise UserError(f"{data}: split '{split}' has no frames")
-    order = list(range(len(frames)))
-    if max_frames and len(order) > max_frames:
-        order = [int(i) for i in np.linspace(0, len(order) - 1, max_frames).round()]
+    order = evenly_spaced(len(frames), max_frames)
     out = Path(out_dir) if out_dir is not None else None
-    picture_ids = set(int(i) for i in np.linspace(0, len(order) - 1, min(pictures, len(order))).round()) if pictures else set()
-    acc = MetricAccumulator(caps=caps, median_scaling=median_scaling)
-    valid_cache: dict[tuple[int, str], np.ndarray] = {}
-    ratios: list[float] = []
-    evaluated = 0
-    for k, idx in enumerate(order):
-        item = frames[idx]
-        si, frame = frames.items[idx]
-        seq = frames.sequences[si]
-        name = f"{seq.path.name}/{frame:06d}"
-        pred = predict_frame(net, item["image"], item["camera"], cfg, quantity, precision)
-        if not item["has_distance"]:
-            continue
-        depth_full = seq.depth_full(frame) if quantity == "depth" else None
-        if compare_at == "gt":
-            gt = depth_full if depth_full is not None else item["distance_full"]
-            key = (si, "gt")
-            if key not in valid_cache:
-                c = seq.crop
-                cam = seq.folder.camera.cropped(c.x0, c.y0, c.width, c.height) if (c.width, c.height) != (
-                    seq.folder.camera.width, seq.folder.camera.height) else seq.folder.camera  # fmt: skip
-                valid_cache[key] = cam.pixel_rays("cpu")[1].numpy()
-            p = F.interpolate(pred[None, None], size=gt.shape, mode="bilinear", align_corners=False)[0, 0].numpy()
-        else:
-            gt = (resample_nearest(depth_full, cfg.data.width, cfg.data.height) if depth_full is not None
-                  else item["distance"][0].numpy())  # fmt: skip
-            key = (si, "net")
-            if key not in valid_cache:
-                valid_cache[key] = item["camera"].pixel_rays("cpu")[1].numpy()
-            p = pred.numpy()
-        valid = valid_cache[key]
-        if eigen_crop:
-            valid = valid & eigen_crop_mask(*gt.shape)
-        record = acc.add(p, gt, valid=valid, name=name)
-        evaluated += 1
-        cap0 = max(acc.caps)
-        if record.get(cap0) is not None and math.isfinite(record[cap0]["scale"]):
-            ratios.append(record[cap0]["scale"])
+    picture_ids = set(evenly_spaced(len(order), min(pictures, len(order)))) if pictures else set()
+    protocol = Protocol("fisheye " + quantity, quantity, "bilinear" if compare_at == "gt" else "none", tuple(caps),
+                        median_scaling)  # fmt: skip
+    vmax = min(float(max(caps)), cfg.model.max_distance)
+
+    def on_frame(frame: EvalFrame, pred: Any, compared: np.ndarray) -> None:
+        k, item, stem, depth_full = frame.meta
         if out is not None and save_predictions:
-            (out / "predictions").mkdir(parents=True, exist_ok=True)
-            write_npy(out / "predictions" / f"{seq.path.name}_{frame:06d}.npy", p.astype(np.float32))
+            write_npy(out / "predictions" / f"{stem}.npy", compared.astype(np.float32))
         if out is not None and k in picture_ids:
             img = viz.to_uint8_rgb(item["image"])
-            vmax = min(float(max(caps)), cfg.model.max_distance)
             gt_net = (resample_nearest(depth_full, cfg.data.width, cfg.data.height) if depth_full is not None
                       else item["distance"][0].numpy())  # fmt: skip
             pred_net = pred.numpy()
@@ -173,35 +160,30 @@ def evaluate(
                 ["input", "prediction", "ground truth", "rel. error"],
             )  # fmt: skip
             # the distance panels' scale in metres (log, 0.5 m .. vmax)
-            viz.save_png(out / "pictures" / f"{seq.path.name}_{frame:06d}.png", viz.with_colorbar(panel, 0.5, vmax))
-    if evaluated == 0:
+            viz.save_png(out / "pictures" / f"{stem}.png", viz.with_colorbar(panel, 0.5, vmax))
+
+    tally = run(network_predict(predictor, quantity),
+                _sequence_frames(frames, order, quantity, compare_at, eigen_crop, cfg.data.width, cfg.data.height),
+                protocol, on_frame=on_frame)  # fmt: skip
+    if tally.frames == 0:
         raise UserError(f"{data}: split '{split}' has no frame with ground truth (distance/*.npy or proj_depth/groundtruth)")
-    res = acc.results()
-    caps_json = {
-        _cap_key(cap): {
-            "mean": entry["mean"], "pooled": entry["pooled"], "images": entry["images"],
-            "skipped": entry["skipped"], "scale_median": entry["scale_median"], "scale_std": entry["scale_std"],
-        }  # fmt: skip
-        for cap, entry in res.items()
-    }
+    caps_entries = caps_json(tally.accumulator)
     result: dict[str, Any] = {
         "checkpoint": str(checkpoint),
         "step": state.get("step"),
         "data": str(data),
         "split": split,
-        "frames": evaluated,
+        "frames": tally.frames,
         "compare_at": compare_at,
         "median_scaling": median_scaling,
-        "precision": str(resolve_precision(precision, dev)).removeprefix("torch."),
+        "precision": str(dtype).removeprefix("torch."),
         "quantity": quantity,
         "eigen_crop": eigen_crop,
         "network_size": [cfg.data.width, cfg.data.height],
-        "metrics": {cap: entry["mean"] for cap, entry in caps_json.items()},
-        "caps": caps_json,
-        "scale_ratio": float(np.median(ratios)) if ratios else None,  # no value (strict JSON has no NaN)
-        "per_image": [
-            {"name": r["name"], "metrics": {_cap_key(c): m for c, m in r["metrics"].items()}} for r in acc.per_image
-        ],
+        "metrics": {cap: entry["mean"] for cap, entry in caps_entries.items()},
+        "caps": caps_entries,
+        "scale_ratio": tally.scale_ratio,  # None without a value (strict JSON has no NaN)
+        "per_image": per_image_json(tally.accumulator),
         "paper_woodscape": PAPER_WOODSCAPE,
     }
     if baselines and quantity == "distance" and not median_scaling and compare_at == "gt":

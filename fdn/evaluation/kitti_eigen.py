@@ -42,245 +42,20 @@ only, and name the split and its size.
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
-from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator, Sequence
 
-import cv2
 import numpy as np
-import torch
 
-from fdn.checkpoint import load_distance_net, resolve_device
-from fdn.data.preprocessing import network_camera, preprocess_image, scaled_crop
+from fdn.data.preprocessing import scaled_crop
 from fdn.errors import UserError
+from fdn.evaluation.engine import EvalFrame, Protocol, run
 from fdn.evaluation.metrics import METRIC_NAMES, distance_metrics, eigen_crop_mask
-from fdn.geometry.camera import CalibrationError
-from fdn.inference import predict_frame
-from fdn.sources.base import FormatError, MissingDataError
-from fdn.sources.kitti import read_calib_cam_to_cam, read_depth_png
+from fdn.inference import DistancePredictor, prepare
+from fdn.sources.kitti_eigen import KITTI_SPLITS, KittiEigenSplit, KittiTestItem
 
-__all__ = [
-    "KITTI_SPLITS",
-    "PAPER_KITTI_EIGEN",
-    "KittiTestItem",
-    "KittiEigenSplit",
-    "read_test_files",
-    "read_calib_fields",
-    "read_velodyne",
-    "velodyne_depth_map",
-    "evaluate_split",
-    "evaluate_checkpoint",
-    "report_markdown",
-    ]
+__all__ = ["MIN_DEPTH", "MAX_DEPTH", "KittiAccumulator", "evaluate_split", "evaluate_checkpoint"]
 
-#: Standard sizes of the two test splits (monodepth2's splits/<name>/test_files.txt).
-KITTI_SPLITS: dict[str, dict[str, Any]] = {
-    "eigen": {"images": 697, "ground_truth": "Velodyne scans projected (export_gt_depth)"},
-    "eigen_benchmark": {"images": 652, "ground_truth": "depth benchmark proj_depth/groundtruth"},
-}
-#: The paper's pinhole variant on KITTI: Eigen split, 697 images, Velodyne ground truth,
-#: 640x192, median scaling, 80 m cap (no other metric is quoted).
-PAPER_KITTI_EIGEN: dict[str, Any] = {"split": "eigen", "images": 697, "abs_rel": 0.117, "rmse": 4.739}
 MIN_DEPTH, MAX_DEPTH = 1e-3, 80.0
-
-
-@dataclass(frozen=True)
-class KittiTestItem:
-    folder: str  # "2011_09_26/2011_09_26_drive_0002_sync"
-    frame: int
-    line: int  # line number in the split file
-
-    @property
-    def date(self) -> str:
-        return self.folder.split("/")[0]
-
-    @property
-    def drive(self) -> str:
-        return self.folder.split("/")[-1]
-
-    @property
-    def name(self) -> str:
-        return f"{self.frame:010d}"
-
-
-def read_test_files(path: str | os.PathLike) -> list[KittiTestItem]:
-    """monodepth2 split file (``<date>/<drive> <frame> l`` per line) -> items; FormatError names the line."""
-    path = Path(path)
-    if not path.is_file():
-        raise MissingDataError(f"{path}: split file not found")
-    items = []
-    for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
-        if not line.strip():
-            continue
-        parts = line.split()
-        if len(parts) not in (2, 3) or "/" not in parts[0] or not parts[1].isdigit():
-            raise FormatError(f"{path}: line {n}: expected '<date>/<drive> <frame> l', got {line.strip()!r}")
-        if len(parts) == 3 and parts[2] != "l":
-            raise FormatError(f"{path}: line {n}: side {parts[2]!r}: only the left colour camera (l, image_02) is evaluated")
-        items.append(KittiTestItem(parts[0].strip("/"), int(parts[1]), n))
-    if not items:
-        raise FormatError(f"{path}: no test files listed")
-    return items
-
-
-def read_calib_fields(path: str | os.PathLike, fields: dict[str, int]) -> dict[str, np.ndarray]:
-    """``KEY: numbers`` lines of a KITTI calibration file -> {key: float64 [count]} for ``fields``."""
-    path = Path(path)
-    if not path.is_file():
-        raise MissingDataError(f"{path}: calibration file not found")
-    found: dict[str, np.ndarray] = {}
-    for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
-        key, sep, value = line.partition(":")
-        key = key.strip()
-        if not sep or key not in fields:
-            continue
-        try:
-            values = np.array([float(v) for v in value.split()], dtype=np.float64)
-        except ValueError:
-            raise CalibrationError(f"{path}: line {n}: field '{key}' is not a list of numbers") from None
-        if values.size != fields[key] or not np.isfinite(values).all():
-            raise CalibrationError(f"{path}: line {n}: field '{key}' needs {fields[key]} finite numbers, got {values.size}")
-        found[key] = values
-    for key in fields:
-        if key not in found:
-            raise CalibrationError(f"{path}: missing field '{key}'")
-    return found
-
-
-def read_velodyne(path: str | os.PathLike) -> np.ndarray:
-    """velodyne_points/data/*.bin -> float32 [N, 4] (x forward, y left, z up, reflectance)."""
-    path = Path(path)
-    if not path.is_file():
-        raise MissingDataError(f"{path}: file not found")
-    raw = np.fromfile(path, dtype=np.float32)
-    if raw.size % 4:
-        raise FormatError(f"{path}: {raw.size} float32 values, not a multiple of 4 (x, y, z, reflectance)")
-    return raw.reshape(-1, 4)
-
-
-def velodyne_depth_map(
-    points: np.ndarray, T_cam0_velo: np.ndarray, R_rect_00: np.ndarray, P_rect_02: np.ndarray, width: int, height: int
-) -> np.ndarray:
-    """Project Velodyne points into image_02 as the standard export does -> float32 [H, W], 0 = none.
-
-    points [N, >=3] (velodyne frame); T_cam0_velo [4, 4] (calib_velo_to_cam R, T);
-    R_rect_00 [3, 3]; P_rect_02 [3, 4]. Points with x < 0 are dropped; the pixel is
-    (round(u) - 1, round(v) - 1) with (u, v) = dehomogenised P_rect_02 R_rect_00 T X;
-    the depth stored is the point's velodyne x; each pixel keeps its smallest depth.
-    """
-    pts = np.asarray(points, dtype=np.float64)
-    pts = pts[pts[:, 0] >= 0]
-    R = np.eye(4)
-    R[:3, :3] = R_rect_00
-    P = np.asarray(P_rect_02, dtype=np.float64) @ R @ np.asarray(T_cam0_velo, dtype=np.float64)
-    hom = np.concatenate([pts[:, :3], np.ones((len(pts), 1))], axis=1)
-    uvw = hom @ P.T
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = np.round(uvw[:, 0] / uvw[:, 2]) - 1
-        v = np.round(uvw[:, 1] / uvw[:, 2]) - 1
-    ok = np.isfinite(u) & np.isfinite(v) & (u >= 0) & (v >= 0) & (u < width) & (v < height)
-    depth = np.full((height, width), np.inf)
-    np.minimum.at(depth, (v[ok].astype(np.int64), u[ok].astype(np.int64)), pts[ok, 0])
-    depth[~np.isfinite(depth) | (depth < 0)] = 0.0
-    return depth.astype(np.float32)
-
-
-class KittiEigenSplit:
-    """The test images and ground truth of ``split`` ("eigen" or "eigen_benchmark").
-
-    ``raw``: the KITTI raw root (``<date>/<date>_drive_<id>_sync/image_02/data``);
-    ``benchmark``: the depth benchmark's data_depth_annotated root (eigen_benchmark;
-    None: looked for inside the raw drives). Every file is checked when the split
-    opens: a missing one fails naming the file (and the split-file line).
-    """
-
-    def __init__(
-        self,
-        raw: str | os.PathLike,
-        split: str,
-        split_file: str | os.PathLike,
-        benchmark: str | os.PathLike | None = None,
-    ) -> None:
-        if split not in KITTI_SPLITS:
-            raise UserError(f"--split: unknown KITTI split {split!r} (splits: {', '.join(KITTI_SPLITS)})")
-        self.raw, self.split, self.split_file = Path(raw), split, Path(split_file)
-        self.benchmark = Path(benchmark) if benchmark is not None else None
-        if not self.raw.is_dir():
-            raise MissingDataError(f"{self.raw}: KITTI raw folder not found")
-        if self.benchmark is not None and not self.benchmark.is_dir():
-            raise MissingDataError(f"{self.benchmark}: depth benchmark folder not found")
-        self.items = read_test_files(self.split_file)
-        self._calib: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray, tuple[int, int]]] = {}
-        for it in self.items:
-            where = f"{self.split_file}: line {it.line}"
-            if not self.image_path(it).is_file():
-                raise MissingDataError(f"{self.image_path(it)}: image not found ({where})")
-            self.ground_truth_path(it)  # raises naming what it looked for
-
-    @property
-    def standard_size(self) -> int:
-        return int(KITTI_SPLITS[self.split]["images"])
-
-    def image_path(self, it: KittiTestItem) -> Path:
-        base = self.raw / it.folder / "image_02" / "data"
-        png = base / f"{it.name}.png"
-        jpg = base / f"{it.name}.jpg"  # monodepth2 users often convert to jpg
-        return png if png.is_file() or not jpg.is_file() else jpg
-
-    def ground_truth_path(self, it: KittiTestItem) -> Path:
-        where = f"{self.split_file}: line {it.line}"
-        if self.split == "eigen":
-            p = self.raw / it.folder / "velodyne_points" / "data" / f"{it.name}.bin"
-            if not p.is_file():
-                raise MissingDataError(f"{p}: Velodyne scan not found ({where}; the eigen split needs velodyne_points)")
-            return p
-        rel = Path("proj_depth") / "groundtruth" / "image_02" / f"{it.name}.png"
-        candidates = []
-        if self.benchmark is not None:
-            candidates += [self.benchmark / s / it.drive / rel for s in ("train", "val")]
-            candidates += [self.benchmark / it.drive / rel]
-        candidates.append(self.raw / it.folder / rel)
-        for c in candidates:
-            if c.is_file():
-                return c
-        raise MissingDataError(
-            f"{where}: no depth-benchmark ground truth for {it.folder} {it.name} (looked for "
-            f"{', '.join(str(c) for c in candidates)}); give the data_depth_annotated root with --benchmark"
-        )
-
-    def _calibration(self, it: KittiTestItem) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[int, int]]:
-        if it.date not in self._calib:
-            cam = read_calib_fields(self.raw / it.date / "calib_cam_to_cam.txt",
-                                    {"R_rect_00": 9, "P_rect_02": 12, "S_rect_02": 2})  # fmt: skip
-            velo = read_calib_fields(self.raw / it.date / "calib_velo_to_cam.txt", {"R": 9, "T": 3})
-            T = np.eye(4)
-            T[:3, :3], T[:3, 3] = velo["R"].reshape(3, 3), velo["T"]
-            size = (int(cam["S_rect_02"][0]), int(cam["S_rect_02"][1]))
-            self._calib[it.date] = (T, cam["R_rect_00"].reshape(3, 3), cam["P_rect_02"].reshape(3, 4), size)
-        return self._calib[it.date]
-
-    def camera(self, it: KittiTestItem) -> Any:
-        """The rectified image_02 PinholeCamera of the item's date (K = P_rect_02[:, :3], S_rect_02)."""
-        return read_calib_cam_to_cam(self.raw / it.date / "calib_cam_to_cam.txt", "02")
-
-    def ground_truth(self, it: KittiTestItem) -> np.ndarray:
-        """float32 [H, W] depth in metres, 0 = none (Velodyne projection or benchmark map)."""
-        path = self.ground_truth_path(it)
-        if self.split == "eigen":
-            T, R, P, (w, h) = self._calibration(it)
-            return velodyne_depth_map(read_velodyne(path), T, R, P, w, h)
-        return read_depth_png(path)
-
-    def rgb(self, it: KittiTestItem) -> np.ndarray:
-        """uint8 [H, W, 3] RGB of the test image."""
-        p = self.image_path(it)
-        img = cv2.imread(str(p), cv2.IMREAD_COLOR)
-        if img is None:
-            raise FormatError(f"{p}: not a readable image")
-        return np.ascontiguousarray(img[:, :, ::-1])
-
-    def __len__(self) -> int:
-        return len(self.items)
 
 
 def _image_metrics(pred: np.ndarray, gt: np.ndarray, split: str) -> dict[str, float] | None:
@@ -300,6 +75,34 @@ def _image_metrics(pred: np.ndarray, gt: np.ndarray, split: str) -> dict[str, fl
     return m
 
 
+class KittiAccumulator:
+    """monodepth2's per-image scorer of a KITTI split, behind fdn.evaluation.engine's accumulator interface.
+
+    ``add(pred, gt)`` (depth at the ground truth's size) -> {MAX_DEPTH: metrics, or None
+    when the image has no evaluated pixel: skipped}. The split decides the pixels
+    (eigen: ground truth in (1e-3, 80) m inside the Eigen crop; eigen_benchmark:
+    every pixel with ground truth), so ``valid`` is not used.
+    """
+
+    def __init__(self, split: str) -> None:
+        self.split = split
+        self.per_image: list[dict[str, Any]] = []
+        self.skipped = 0
+
+    def add(self, pred: Any, gt: Any, valid: Any = None, name: str | None = None) -> dict[float, dict[str, float] | None]:
+        m = _image_metrics(np.asarray(pred), np.asarray(gt), self.split)
+        if m is None:
+            self.skipped += 1
+        else:
+            self.per_image.append({"image": name, **m})
+        return {MAX_DEPTH: m}
+
+
+def _split_frames(split: KittiEigenSplit, items: Sequence[KittiTestItem]) -> Iterator[EvalFrame]:
+    for it in items:
+        yield EvalFrame(f"{it.folder} {it.name}", None, None, split.ground_truth(it), meta=it)
+
+
 def evaluate_split(
     split: KittiEigenSplit, predict: Callable[[np.ndarray, KittiTestItem], np.ndarray], max_images: int = 0
 ) -> dict[str, Any]:
@@ -310,18 +113,19 @@ def evaluate_split(
     "skipped", "metrics" (means over images), "scale_median", "scale_std", "per_image"}.
     """
     items = split.items if not max_images else split.items[:max_images]
-    per_image, skipped = [], 0
-    for it in items:
-        gt = split.ground_truth(it)
-        depth = np.asarray(predict(split.rgb(it), it), dtype=np.float32)
-        if not (np.isfinite(depth).all() and (depth > 0).all()):
-            raise ValueError(f"{split.image_path(it)}: the prediction has non-positive or non-finite depths")
-        disp = cv2.resize(1.0 / depth, (gt.shape[1], gt.shape[0]), interpolation=cv2.INTER_LINEAR)
-        m = _image_metrics(1.0 / disp, gt, split.split)
-        if m is None:
-            skipped += 1
-            continue
-        per_image.append({"image": f"{it.folder} {it.name}", **m})
+
+    def predict_frames(frames: Sequence[EvalFrame]) -> list[np.ndarray]:
+        out = []
+        for f in frames:
+            depth = np.asarray(predict(split.rgb(f.meta), f.meta), dtype=np.float32)
+            if not (np.isfinite(depth).all() and (depth > 0).all()):
+                raise ValueError(f"{split.image_path(f.meta)}: the prediction has non-positive or non-finite depths")
+            out.append(depth)
+        return out
+
+    protocol = Protocol(f"KITTI {split.split}", "depth", "inverse", (MAX_DEPTH,), median_scaling=True)
+    tally = run(predict_frames, _split_frames(split, items), protocol, accumulator=lambda: KittiAccumulator(split.split))
+    per_image = tally.accumulator.per_image
     if not per_image:
         raise UserError(f"{split.split_file}: no image with ground truth to evaluate")
     scales = np.array([m["scale"] for m in per_image])
@@ -331,38 +135,12 @@ def evaluate_split(
         "images": len(per_image),
         "standard_images": split.standard_size,
         "listed": len(split.items),
-        "skipped": skipped,
+        "skipped": tally.accumulator.skipped,
         "metrics": {k: float(np.mean([m[k] for m in per_image])) for k in METRIC_NAMES},
         "scale_median": float(np.median(scales)),
         "scale_std": float(np.std(scales / np.median(scales))),
         "per_image": per_image,
     }
-
-
-_TITLES = ("Abs Rel", "Sq Rel", "RMSE", "RMSE log", "δ<1.25", "δ<1.25²", "δ<1.25³")
-
-
-def report_markdown(results: dict[str, Any], title: str = "This checkpoint") -> str:
-    """The metrics table; the paper's KITTI row appears only beside a result on the eigen split."""
-    split, n, std = results["split"], results["images"], results["standard_images"]
-    lines = ["| Method | Split (ground truth) | Images | " + " | ".join(_TITLES) + " |",
-             "|---|---|---|" + "---|" * len(_TITLES)]  # fmt: skip
-    m = results["metrics"]
-    lines.append(f"| {title} | {split} ({results['ground_truth']}) | {n} | "
-                 + " | ".join(f"{m[k]:.3f}" for k in METRIC_NAMES) + " |")  # fmt: skip
-    notes = [f"Split `{split}`: {n} images evaluated of {results['listed']} listed (standard size {std}); "
-             f"per-image median scaling (median ratio {results['scale_median']:.3f}, std {results['scale_std']:.3f}), "
-             f"depth clamped to [{MIN_DEPTH:g}, {MAX_DEPTH:g}] m, means over images."]  # fmt: skip
-    if split == PAPER_KITTI_EIGEN["split"]:
-        p = PAPER_KITTI_EIGEN
-        lines.append(f"| Paper (FisheyeDistanceNet, pinhole) | eigen (Velodyne) | {p['images']} | "
-                     + " | ".join(f"{p[k]:.3f}" if k in p else "–" for k in METRIC_NAMES) + " |")  # fmt: skip
-        if n != p["images"]:
-            notes.append(f"The paper's row is on all {p['images']} images; this result is on {n}: not the same set.")
-    else:
-        notes.append("The paper reports KITTI only on the eigen split (697 images, Velodyne ground truth); "
-                     "no paper figure is comparable to this split.")  # fmt: skip
-    return "\n".join(lines) + "\n\n" + "\n".join(notes) + "\n"
 
 
 def evaluate_checkpoint(
@@ -376,15 +154,14 @@ def evaluate_checkpoint(
 ) -> dict[str, Any]:
     """A depth (or distance) checkpoint on a KITTI test split (image cropped / resized as in training)."""
     data = KittiEigenSplit(raw, split, split_file, benchmark)
-    net, cfg, _ = load_distance_net(checkpoint, resolve_device(device))
+    predictor = DistancePredictor.from_checkpoint(checkpoint, device)
+    cfg = predictor.cfg
 
     def predict(rgb: np.ndarray, it: KittiTestItem) -> np.ndarray:
         cam = data.camera(it)
-        crop = scaled_crop(cfg.data, cam.width, cam.height)
-        image = preprocess_image(rgb, crop, cfg.data.width, cfg.data.height)
-        with torch.no_grad():
-            depth = predict_frame(net, image, network_camera(cam, crop, cfg.data.width, cfg.data.height), cfg, "depth")
-        return depth.numpy()
+        image, net_camera = prepare(rgb, cam, scaled_crop(cfg.data, cam.width, cam.height), cfg.data.width,
+                                    cfg.data.height)  # fmt: skip
+        return predictor.predict_frame(image, net_camera, "depth").numpy()
 
     results = evaluate_split(data, predict, max_images)
     results["checkpoint"] = str(checkpoint)

@@ -16,7 +16,7 @@ image as skipped for that cap.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -31,12 +31,10 @@ __all__ = [
     "evaluation_mask",
     "median_scale",
     "median_scaled",
-    "comparison_markdown",
 ]
 
 #: Metric keys in the paper's column order.
 METRIC_NAMES: tuple[str, ...] = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
-_COLUMN_TITLES: tuple[str, ...] = ("Abs Rel", "Sq Rel", "RMSE", "RMSE log", "δ<1.25", "δ<1.25²", "δ<1.25³")
 
 
 class EmptySelectionError(ValueError):
@@ -313,57 +311,3 @@ class MetricAccumulator:
                 entry["scale_median"] = entry["scale_std"] = None  # no value (strict JSON has no NaN)
             out[cap] = entry
         return out
-
-    def to_markdown(self, aggregates: Iterable[str] = ("mean", "pooled"), digits: int = 3) -> str:
-        """Markdown table: one row per cap and aggregate, the paper's column order."""
-        aggregates = tuple(aggregates)
-        for agg in aggregates:
-            if agg not in ("mean", "pooled"):
-                raise ValueError(f"fdn.evaluation.metrics.to_markdown: aggregate must be 'mean' or 'pooled', got {agg!r}")
-        res = self.results()
-        lines = ["| Cap | Aggregate | Images | " + " | ".join(_COLUMN_TITLES) + " |",
-                 "|" + "---|" * (3 + len(_COLUMN_TITLES))]
-        for cap in self.caps:
-            for agg in aggregates:
-                metrics = res[cap][agg]
-                values = (["–"] * len(METRIC_NAMES) if metrics is None
-                          else [f"{metrics[k]:.{digits}f}" for k in METRIC_NAMES])
-                lines.append(f"| {cap:g} m | {agg} | {res[cap]['images']} | " + " | ".join(values) + " |")
-        return "\n".join(lines) + "\n"
-
-
-def comparison_markdown(
-    rows: "dict[str, dict[str, float] | None]",
-    reference: str | None = None,
-    extra: "dict[str, dict[str, str]] | None" = None,
-    digits: int = 3,
-) -> str:
-    """Markdown table of several methods at one cap, the paper's column order.
-
-    rows: {method: metrics (``distance_metrics`` keys) or None (a dash row)}, in order.
-    reference: the row others are compared with (the image-blind prior): a last
-    column says whether each row's Abs Rel beats it ("yes" / "no"; "reference").
-    extra: {method: {column: text}} for additional columns (e.g. steps, scale ratio),
-    columns in first-seen order.
-    """
-    extra = extra or {}
-    columns: list[str] = []
-    for cells in extra.values():
-        columns += [c for c in cells if c not in columns]
-    head = ["Method", *_COLUMN_TITLES, *columns]
-    ref = rows.get(reference) if reference is not None else None
-    if reference is not None:
-        head.append("Beats the prior")
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for name, m in rows.items():
-        values = ["–"] * len(METRIC_NAMES) if m is None else [f"{m[k]:.{digits}f}" for k in METRIC_NAMES]
-        cells = [name, *values, *(extra.get(name, {}).get(c, "") for c in columns)]
-        if reference is not None:
-            if name == reference:
-                cells.append("(reference)")
-            elif m is None or ref is None:
-                cells.append("–")
-            else:
-                cells.append("yes" if m["abs_rel"] < ref["abs_rel"] else "no")
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"

@@ -13,30 +13,34 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Iterator, Sequence
 
 import numpy as np
-import torch
-import torch.nn.functional as F
 
 from fdn.atomic import atomic_write_text, write_json
-from fdn.checkpoint import load_distance_net, resolve_device
-from fdn.data.preprocessing import network_camera, preprocess_image, scaled_crop
+from fdn.config import Config
+from fdn.data.preprocessing import scaled_crop
+from fdn.data.subsets import evenly_spaced_items
 from fdn.errors import UserError
+from fdn.evaluation.engine import EvalFrame, Protocol, caps_json, field_of_view, network_predict, per_image_json, run
 from fdn.evaluation.report import PAPER_WOODSCAPE, metrics_markdown
-from fdn.inference import predict_frame
-from fdn.evaluation.metrics import MetricAccumulator
-from fdn.sources.woodscape_release import WoodScapeRelease
+from fdn.inference import DistancePredictor, prepare
+from fdn.sources.woodscape_release import ReleaseSample, WoodScapeRelease
 
 __all__ = ["evaluate_release"]
 
 
-def _caps_json(acc: MetricAccumulator) -> dict[str, dict[str, Any]]:
-    keys = ("mean", "pooled", "images", "skipped", "scale_median", "scale_std")
-    return {f"{cap:g}": {k: entry.get(k) for k in keys} for cap, entry in acc.results().items()}
+def _release_frames(release: WoodScapeRelease, samples: Sequence[ReleaseSample], cfg: Config) -> Iterator[EvalFrame]:
+    """Each sample's current image with its own calibration, grouped by camera (module docstring)."""
+    for s in samples:
+        cam = release.camera(s)
+        crop = scaled_crop(cfg.data, cam.width, cam.height, where=f"{release.calibration_path(s)}: data.crop")
+        image, net_camera = prepare(release.rgb(s), cam, crop, cfg.data.width, cfg.data.height)
+        gt = release.distance(s)[crop.y0 : crop.y0 + crop.height, crop.x0 : crop.x0 + crop.width]
+        gt = np.where(np.isfinite(gt) & (gt > 0), gt, 0.0)
+        yield EvalFrame(s.id, image, net_camera, gt, field_of_view(cam, crop), group=s.camera)
 
 
-@torch.no_grad()
 def evaluate_release(
     checkpoint: str | os.PathLike[str],
     root: str | os.PathLike[str],
@@ -51,37 +55,20 @@ def evaluate_release(
     ``split``: a split file, a name (ROOT/<name>.txt) or "all". Returns fdn.evaluation.evaluate's
     result dict (``caps``, ``metrics``, ``per_image``, ...) plus ``per_camera``.
     """
-    net, cfg, state = load_distance_net(checkpoint, resolve_device(device))
+    predictor = DistancePredictor.from_checkpoint(checkpoint, device)
+    cfg = predictor.cfg
     if cfg.model.output != "distance":
         raise UserError(f"{checkpoint}: a depth network; the WoodScape release is evaluated on fisheye distance")
     release = WoodScapeRelease(root, split, cameras=tuple(cfg.data.cameras))
     if not release.has_ground_truth:
         raise UserError(f"{root}: no synthetic/ground_truth: the real WoodScape release has no distance ground truth")
-    samples = release.samples
-    if max_frames and len(samples) > max_frames:
-        samples = [samples[int(i)] for i in np.linspace(0, len(samples) - 1, max_frames).round()]
-    acc = MetricAccumulator(caps=caps)
-    per_camera: dict[str, MetricAccumulator] = {}
-    ratios = []
-    for s in samples:
-        cam = release.camera(s)
-        crop = scaled_crop(cfg.data, cam.width, cam.height, where=f"{release.calibration_path(s)}: data.crop")
-        image = preprocess_image(release.rgb(s), crop, cfg.data.width, cfg.data.height)
-        pred = predict_frame(net, image, network_camera(cam, crop, cfg.data.width, cfg.data.height), cfg, "distance")
-        gt = release.distance(s)[crop.y0 : crop.y0 + crop.height, crop.x0 : crop.x0 + crop.width]
-        gt = np.where(np.isfinite(gt) & (gt > 0), gt, 0.0)
-        recorded = network_camera(cam, crop, crop.width, crop.height)  # the crop at the recorded resolution
-        valid = recorded.pixel_rays("cpu")[1].numpy()
-        p = F.interpolate(pred[None, None], size=gt.shape, mode="bilinear", align_corners=False)[0, 0].numpy()
-        record = acc.add(p, gt, valid=valid, name=s.id)
-        per_camera.setdefault(s.camera, MetricAccumulator(caps=caps)).add(p, gt, valid=valid, name=s.id)
-        top = record.get(max(acc.caps))
-        if top is not None and np.isfinite(top["scale"]):
-            ratios.append(top["scale"])
-    caps_json = _caps_json(acc)
+    samples = evenly_spaced_items(release.samples, max_frames)
+    tally = run(network_predict(predictor, "distance"), _release_frames(release, samples, cfg),
+                Protocol("woodscape release", caps=tuple(caps)))  # fmt: skip
+    caps_entries = caps_json(tally.accumulator)
     result: dict[str, Any] = {
         "checkpoint": str(checkpoint),
-        "step": state.get("step"),
+        "step": predictor.state.get("step"),
         "data": str(root),
         "layout": "woodscape-release",
         "split": split,
@@ -91,12 +78,11 @@ def evaluate_release(
         "quantity": "distance",
         "eigen_crop": False,
         "network_size": [cfg.data.width, cfg.data.height],
-        "metrics": {cap: entry["mean"] for cap, entry in caps_json.items()},
-        "caps": caps_json,
-        "per_camera": {name: {cap: e["mean"] for cap, e in _caps_json(a).items()} for name, a in sorted(per_camera.items())},
-        "scale_ratio": float(np.median(ratios)) if ratios else float("nan"),
-        "per_image": [{"name": r["name"], "metrics": {f"{c:g}": m for c, m in r["metrics"].items()}}
-                      for r in acc.per_image],  # fmt: skip
+        "metrics": {cap: entry["mean"] for cap, entry in caps_entries.items()},
+        "caps": caps_entries,
+        "per_camera": {name: {cap: e["mean"] for cap, e in caps_json(a).items()} for name, a in sorted(tally.groups.items())},
+        "scale_ratio": tally.scale_ratio if tally.ratios else float("nan"),
+        "per_image": per_image_json(tally.accumulator),
         "paper_woodscape": PAPER_WOODSCAPE,
     }
     if out_dir is not None:

@@ -27,13 +27,15 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 
 from fdn.config import Config
 from fdn.data.snippets import FrameDataset, SnippetDataset, collate_snippets, sequences_for_split
+from fdn.data.subsets import evenly_spaced
 from fdn.errors import UserError
-from fdn.evaluation.metrics import MetricAccumulator, error_breakdown
+from fdn.evaluation.engine import EvalFrame, Protocol, field_of_view, network_predict, run
+from fdn.evaluation.metrics import error_breakdown
+from fdn.inference import DistancePredictor, upsample
 
 __all__ = [
     "HeldOutFrames",
@@ -41,15 +43,7 @@ __all__ = [
     "rotation_error_deg",
     "translation_angle_deg",
     "pose_errors",
-    "evenly_spaced",
 ]
-
-
-def evenly_spaced(n: int, k: int) -> list[int]:
-    """``k`` evenly spaced indices of range(n) (all of them when k <= 0 or k >= n); as fdn eval --max-frames."""
-    if k <= 0 or k >= n:
-        return list(range(n))
-    return [int(i) for i in np.linspace(0, n - 1, k).round()]
 
 
 def rotation_error_deg(R_pred: Tensor, R_gt: Tensor) -> Tensor:
@@ -122,10 +116,7 @@ class HeldOutFrames:
             if gt is None:
                 continue
             if si not in fov:  # field of view of the cropped recording's camera (as fdn.evaluation.evaluate)
-                c, cam = seq.crop, seq.folder.camera
-                if (c.x0, c.y0, c.width, c.height) != (0, 0, cam.width, cam.height):
-                    cam = cam.cropped(c.x0, c.y0, c.width, c.height)
-                fov[si] = cam.pixel_rays("cpu")[1].numpy()
+                fov[si] = field_of_view(seq.folder.camera, seq.crop)
             images.append(seq.image(frame, data_cfg.width, data_cfg.height))
             self.gt.append(gt)
             self.valid.append(fov[si])
@@ -138,40 +129,33 @@ class HeldOutFrames:
     def __len__(self) -> int:
         return len(self.gt)
 
-    @torch.no_grad()
+    def _frames(self) -> list[EvalFrame]:
+        return [EvalFrame(name, image, camera, gt, valid)
+                for name, image, camera, gt, valid in zip(self.names, self.images, self.cameras, self.gt, self.valid)]
+
+    def _predictor(self, net: torch.nn.Module) -> DistancePredictor:
+        return DistancePredictor(net, self.cfg.model.output)
+
     def predict(self, net: torch.nn.Module, batch_size: int = 8) -> list[np.ndarray]:
         """Distance [h, w] at network resolution for every frame (float32 numpy; depth nets converted)."""
-        from fdn.geometry.camera import depth_to_distance
-
-        was_training = net.training
-        net.eval()
-        try:
-            device = next(iter(net.buffers()), None)
-            device = device.device if device is not None else next(net.parameters()).device
-            out: list[np.ndarray] = []
-            for i in range(0, len(self.images), batch_size):
-                res = net(self.images[i : i + batch_size].to(device))
-                pred = res[min(res)][:, :1].float()
-                for k in range(pred.shape[0]):
-                    p = pred[k : k + 1]
-                    if self.cfg.model.output == "depth":
-                        p = depth_to_distance(p, self.cameras[i + k])
-                    out.append(p[0, 0].cpu().numpy())
-            return out
-        finally:
-            net.train(was_training)
+        predictor, out = self._predictor(net), []
+        for i in range(0, len(self.images), batch_size):
+            out += [p[0].cpu().numpy() for p in predictor.predict(self.images[i : i + batch_size],
+                                                                  self.cameras[i : i + batch_size], "distance")]  # fmt: skip
+        return out
 
     def predict_upsampled(self, net: torch.nn.Module, batch_size: int = 8) -> list[np.ndarray]:
         """:meth:`predict` upsampled bilinearly to each frame's ground truth [H, W] (as fdn.evaluation.evaluate compares)."""
-        return [F.interpolate(torch.from_numpy(p)[None, None], size=gt.shape, mode="bilinear",
-                              align_corners=False)[0, 0].numpy() for p, gt in zip(self.predict(net, batch_size), self.gt)]  # fmt: skip
+        return [upsample(p, gt.shape) for p, gt in zip(self.predict(net, batch_size), self.gt)]
 
     def evaluate(self, net: torch.nn.Module, batch_size: int = 8) -> dict[str, Any]:
-        """{"metrics": {cap: mean-over-images metrics}, "scale": {cap: median of per-image median(gt/pred)}, "frames"}."""
-        acc = MetricAccumulator(caps=self.caps)
-        for up, gt, valid, name in zip(self.predict_upsampled(net, batch_size), self.gt, self.valid, self.names):
-            acc.add(up, gt, valid=valid, name=name)
-        res = acc.results()
+        """{"metrics": {cap: mean-over-images metrics}, "scale": {cap: median of per-image median(gt/pred)}, "frames"}.
+
+        The loop of fdn.evaluation.engine with ``fdn eval``'s fisheye protocol.
+        """
+        tally = run(network_predict(self._predictor(net), "distance"), self._frames(),
+                    Protocol("held-out frames", caps=self.caps), batch_size=batch_size)  # fmt: skip
+        res = tally.accumulator.results()
         return {"metrics": {f"{c:g}": res[c]["mean"] for c in self.caps},
                 "scale": {f"{c:g}": res[c]["scale_median"] for c in self.caps}, "frames": len(self)}  # fmt: skip
 
