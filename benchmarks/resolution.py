@@ -59,7 +59,7 @@ def _snippets(dataset: str, width: int, height: int, count: int, overrides: Sequ
     """(config, a collated batch of ``count`` evenly spaced training snippets with ground truth)."""
     from fdn.config import load_config
     from fdn.data.snippets import SnippetDataset, collate_snippets
-    from fdn.evaluation.validation import evenly_spaced
+    from fdn.data.subsets import evenly_spaced
 
     cfg = load_config("cpu", [f"data.dataset={dataset}", f"data.width={width}", f"data.height={height}", *overrides])
     ds = SnippetDataset.from_config(cfg, split="train", augment=False, load_distance=True, load_pose=True)
@@ -68,19 +68,9 @@ def _snippets(dataset: str, width: int, height: int, count: int, overrides: Sequ
 
 def _true_poses(batch: dict) -> dict:
     """Ground-truth relative poses of every pair, translations scaled to the vehicle's dx (as gt_pose trains)."""
-    from fdn.geometry.pose import scale_translation
-    from fdn.objective import objective
+    from fdn.objective.poses import scaled_ground_truth_poses
 
-    n = batch["images"].shape[1]
-    c = n // 2
-    gt = objective.ground_truth_poses(batch["T_world_camera"])
-    T_sc = {}
-    for s in range(n):
-        if s != c:
-            T = gt[(s, c)].clone()
-            T[:, :3, 3] = scale_translation(T[:, :3, 3], batch["dx"][:, c, s])
-            T_sc[s] = T
-    return objective.snippet_poses(T_sc, c)
+    return scaled_ground_truth_poses(batch["T_world_camera"], batch["dx"], batch["images"].shape[1] // 2)
 
 
 def flow_bands(batch: dict, init_distance: float) -> dict[str, Any]:
@@ -176,7 +166,7 @@ def gradient_shares(batch: dict, cfg: Any, scale_resolution: str, seed: int = 0)
     """Each (scale, term)'s share of DistanceNet's gradient norm at initialisation, and how often the
     distance gradient points toward the truth (per distance band), PoseNet's poses."""
     from fdn.checkpoint import build_networks
-    from fdn.geometry.pose import invert_transform
+    from fdn.objective.poses import metric_snippet_poses
     from fdn.nn.networks import pose_pairs, travel_direction
     from fdn.objective import objective
 
@@ -191,10 +181,9 @@ def gradient_shares(batch: dict, cfg: Any, scale_resolution: str, seed: int = 0)
     out = distance_net(images.reshape(b * n, 3, h, w))
     maps = {s: {f: d.reshape(b, n, 1, *d.shape[-2:])[:, f] for f in range(n)} for s, d in out.items()}
     euler, trans = pose_net(*pose_pairs(images, c, sources, "temporal"))
-    T_sc = objective.network_poses(euler.reshape(b, len(sources), 3), trans.reshape(b, len(sources), 3), dx, c, sources)
-    T_sc = {s: (invert_transform(T) if s < c else T) for s, T in T_sc.items()}  # temporal order: past pairs inverted
+    poses = metric_snippet_poses(euler.reshape(b, len(sources), 3), trans.reshape(b, len(sources), 3), dx, c, sources)
     options = dataclasses.replace(objective.ObjectiveOptions.from_config(cfg.loss), scale_resolution=scale_resolution)
-    result = objective.objective(images, maps, objective.snippet_poses(T_sc, c), camera, options)
+    result = objective.objective(images, maps, poses, camera, options)
     weights = {"photometric_forward": 1.0, "photometric_backward": 1.0,
                "distance_consistency": cfg.loss.gamma, "smoothness": cfg.loss.beta}  # fmt: skip
     params = list(distance_net.parameters())

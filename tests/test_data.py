@@ -27,7 +27,7 @@ from fdn.data.preprocessing import (
 )
 from fdn.data.snippets import SnippetDataset, collate_snippets
 from fdn.geometry.camera import FisheyeCamera
-from fdn.objective.objective import ground_truth_poses, snippet_poses
+from fdn.objective.poses import ground_truth_poses, snippet_poses
 from fdn.training.train import Trainer
 
 W, H = 160, 120  # recorded size of the fake sequences

@@ -34,6 +34,7 @@ from fdn.data.snippets import SnippetDataset
 from fdn.evaluation.metrics import distance_metrics
 from fdn.geometry.pose import euler_to_matrix, make_transform
 from fdn.objective import losses, objective
+from fdn.objective import poses as poses_
 
 SIZE = (128, 96)
 STRIDE = 3  # frames between target and sources: 0.75 m baseline at 27 km/h and 30 fps
@@ -82,7 +83,7 @@ def _terms(s, dynamic: torch.Tensor, scale: float, T_source_centre: dict[int, to
     """Eq. (13) through fdn.objective.objective with ground truth in place of the networks' outputs.
 
     distance: the true maps of every frame times ``scale`` (0 = sky stays invalid in the
-    warp); poses: every pair composed from the centre's by fdn.objective.objective.snippet_poses, the
+    warp); poses: every pair composed from the centre's by fdn.objective.poses.snippet_poses, the
     composition the trainer uses on PoseNet's output. Moving objects break the
     static-scene assumption of the warp, so ``keep`` removes them from the targets.
     """
@@ -92,7 +93,7 @@ def _terms(s, dynamic: torch.Tensor, scale: float, T_source_centre: dict[int, to
     # ground truth has holes (0 = sky), and between the pixel centres of an occlusion boundary
     # no distance exists to interpolate: CSDCL samples and smoothness only where it is defined
     defined = {f: _smooth_support(s["distance"][f][None]) & keep[f] for f in range(n)}
-    poses = objective.snippet_poses(T_source_centre, n // 2)
+    poses = poses_.snippet_poses(T_source_centre, n // 2)
     result = objective.objective(s["images"][None], distances, poses, s["camera"], options, keep=keep,
                                  defined=defined)  # fmt: skip
     return {k: float(result.logs[k]) for k in (*TERMS, "loss")}
@@ -105,7 +106,7 @@ def test_true_distance_and_pose_minimise_every_term_of_the_objective(snippet):
     shading, s, dynamic, options = snippet
     c = s["images"].shape[0] // 2
     # the true poses of the centre from the data set's poses.json (float64 composition)
-    gt = objective.ground_truth_poses(s["T_world_camera"][None])
+    gt = poses_.ground_truth_poses(s["T_world_camera"][None])
     true_poses = {k: gt[(k, c)] for k in (0, 2)}  # T_{source}_{target}
     true = _terms(s, dynamic, 1.0, true_poses, options)
     perturbed = {

@@ -9,8 +9,8 @@ Inputs, for a batch of N-frame snippets with the target c = N // 2:
   with the rays of the resolution they are warped at;
 - ``poses``: :data:`Poses`, ``{(a, b): T_a_b [B, 4, 4]}`` mapping camera b into
   camera a (CONVENTIONS.md), so the paper's T_{t->t'} is ``poses[(t', t)]``. Built
-  from PoseNet (:func:`network_poses` + :func:`snippet_poses`) or from ground truth
-  (:func:`ground_truth_poses`). Only the pairs that a term uses are read;
+  from PoseNet or from ground truth by fdn.objective.poses (the pose convention's one
+  home). Only the pairs that a term uses are read;
 - ``camera``: one camera or a list of B cameras (fdn.geometry.camera_batch).
 
 Nothing here knows about networks, the dataset or ground truth: the trainer and
@@ -57,9 +57,9 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from fdn.config import SCALE_RESOLUTIONS, LossConfig
+from fdn.errors import UserError
 from fdn.geometry.camera import CameraModel
 from fdn.geometry.camera_batch import Cameras, depth_to_distance, pixel_valid
-from fdn.geometry.pose import invert_transform, pose_to_transform, scale_translation
 from fdn.geometry.warp import inverse_warp, warp_distance
 from fdn.objective import losses
 
@@ -67,10 +67,8 @@ __all__ = [
     "Poses",
     "ObjectiveOptions",
     "ObjectiveResult",
-    "network_poses",
-    "snippet_poses",
-    "ground_truth_poses",
     "upsample_distances",
+    "log_l1_to_ground_truth",
     "images_at",
     "camera_at",
     "photometric_forward",
@@ -124,50 +122,6 @@ class ObjectiveResult:
     logs: dict[str, Tensor]
     terms: dict[int, dict[str, Tensor]]
     info: dict[str, Tensor] = field(default_factory=dict)
-
-
-# ----------------------------------------------------------------------------- poses
-
-
-def network_poses(euler: Tensor, translation: Tensor, dx: Tensor, centre: int, sources: Sequence[int]) -> dict[int, Tensor]:
-    """PoseNet output -> ``{s: T_s_c [B, 4, 4]}`` with metric translation.
-
-    euler, translation [B, S, 3] (PoseNet(I_c, I_s) for the sources in order, the paper's
-    T_{t->t'}); dx [B, N, N] vehicle displacement in metres. The translation is scaled to
-    |t| = dx[c, s] (Sec. "Solving Scale Factor Ambiguity", fdn.geometry.pose.scale_translation).
-    """
-    return {s: pose_to_transform(euler[:, k], scale_translation(translation[:, k], dx[:, centre, s]))
-            for k, s in enumerate(sources)}  # fmt: skip
-
-
-def snippet_poses(T_source_centre: Mapping[int, Tensor], centre: int) -> dict[tuple[int, int], Tensor]:
-    """Every pose of the snippet from the centre's: ``{(a, b): T_a_b}`` for all a != b.
-
-    T_{s}_{c} given; T_{c}_{s} = T_{s}_{c}^-1; T_{j}_{i} = T_{j}_{c} T_{c}_{i}. The backward
-    sequence and CSDCL use these compositions rather than another prediction, so that
-    the pose of a pair is one consistent rigid motion.
-    """
-    T: dict[tuple[int, int], Tensor] = {}
-    for s, T_sc in T_source_centre.items():
-        T[(s, centre)] = T_sc
-        T[(centre, s)] = invert_transform(T_sc)
-    sources = list(T_source_centre)
-    for i in sources:
-        for j in sources:
-            if i != j:
-                T[(j, i)] = T[(j, centre)] @ T[(centre, i)]
-    return T
-
-
-def ground_truth_poses(T_world_camera: Tensor, dtype: torch.dtype = torch.float32) -> dict[tuple[int, int], Tensor]:
-    """Ground-truth ``{(a, b): T_a_b = T_world_a^-1 T_world_b}`` for all a != b.
-
-    T_world_camera [B, N, 4, 4] (camera -> world, poses.json; float64 recommended), composed in
-    its own precision, returned as ``dtype``.
-    """
-    inv = invert_transform(T_world_camera)
-    n = T_world_camera.shape[1]
-    return {(a, b): (inv[:, a] @ T_world_camera[:, b]).to(dtype) for a in range(n) for b in range(n) if a != b}
 
 
 # ----------------------------------------------------------------------------- terms
@@ -389,3 +343,26 @@ def objective(
     total, logs = losses.multiscale_total(per_scale, beta=options.beta, gamma=options.gamma,
                                           mean_over_scales=options.mean_over_scales)  # fmt: skip
     return ObjectiveResult(total=total, logs=dict(logs), terms=per_scale, info=info0)
+
+
+def log_l1_to_ground_truth(distances: Mapping[int, Mapping[int, Tensor]], gt: Tensor, frames: Sequence[int],
+                           size: tuple[int, int]) -> Tensor:  # fmt: skip
+    """The gt_distance rung's loss (the supervised ceiling): mean |log D - log D_gt| over pixels with ground truth.
+
+    distances {scale: {frame: [B, 1, h, w]}}, each upsampled bilinearly to ``size``;
+    gt [B, N, 1, H, W] (0 = none). Averaged over frames and scales. UserError when the
+    batch has no ground truth at all.
+    """
+    terms = []
+    for s, maps in distances.items():
+        for f in frames:
+            d = maps[f]
+            if tuple(d.shape[-2:]) != tuple(size):
+                d = F.interpolate(d, size=size, mode="bilinear", align_corners=False)
+            g = gt[:, f]
+            valid = g > 0
+            if valid.any():
+                terms.append((d.clamp_min(1e-6).log() - g.clamp_min(1e-6).log()).abs()[valid].mean())
+    if not terms:
+        raise UserError("train.supervision = 'gt_distance': the batch has no ground-truth distance")
+    return torch.stack(terms).mean()

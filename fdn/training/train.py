@@ -20,11 +20,9 @@ the target c = N // 2 (for N = 3: t-1, t, t+1 = 0, 1, 2):
    starts the translation output along the direction of travel in the camera
    frame (from the extrinsic: a rear camera travels backwards).
    The translation is made metric with fdn.geometry.pose.scale_translation(t, dx_{c,s})
-   (Sec. "Solving Scale Factor Ambiguity"): fdn.objective.objective.network_poses. Poses
-   between other frames are composed (fdn.objective.objective.snippet_poses):
-   T_{j}_{i} = T_{j}_{c} T_{c}_{i} with T_{c}_{i} = T_{i}_{c}^-1. The backward
-   sequence uses these inverses rather than a second pose prediction: the pose
-   of a pair is then one consistent rigid motion.
+   (Sec. "Solving Scale Factor Ambiguity") and the poses between other frames are
+   composed, T_{j}_{i} = T_{j}_{c} T_{c}_{i} with T_{c}_{i} = T_{i}_{c}^-1: the whole
+   convention lives in fdn.objective.poses (metric_snippet_poses).
 3. Eq. (13) on those distances and poses: fdn.objective.objective.objective (forward and
    backward photometric terms, CSDCL over every pair both directions, smoothness,
    the multi-scale sum). The oracle tests call the same function with ground
@@ -34,9 +32,10 @@ The loss compares un-augmented images; only the networks see the jittered ones.
 
 Oracles (``train.supervision``, the rungs of the ladder in benchmarks/absrel.py):
 ``"gt_pose"`` uses the ground-truth relative poses (poses.json) in place of
-PoseNet's, their translation still scaled to dx; ``"gt_distance"`` trains
-DistanceNet alone on the ground-truth distance (L1 on log distance at every
-scale, upsampled as above). ``"self"`` (default) is the paper's method.
+PoseNet's, their translation still scaled to dx (fdn.objective.poses.
+scaled_ground_truth_poses); ``"gt_distance"`` trains DistanceNet alone on the
+ground-truth distance (L1 on log distance at every scale, upsampled to the input,
+fdn.objective.objective.log_l1_to_ground_truth). ``"self"`` (default) is the paper's method.
 
 Ground-truth validation (``train.val_every`` steps / ``train.val_every_s``
 seconds): DistanceNet on a fixed subset of ``data.val_split`` (fdn.evaluation.validation,
@@ -83,8 +82,8 @@ from fdn.errors import UserError
 from fdn.evaluation.curve import LearningCurve
 from fdn.evaluation.validation import HeldOutFrames, HeldOutSnippets
 from fdn.geometry.camera_batch import depth_to_distance as _depth_to_distance  # noqa: F401 - tests/test_kitti.py
-from fdn.geometry.pose import invert_transform, scale_translation
 from fdn.nn.networks import pose_pairs, travel_direction
+from fdn.objective.poses import metric_snippet_poses, scaled_ground_truth_poses
 from fdn.nn.precision import autocast, to_float32
 from fdn.objective import losses, objective
 
@@ -291,7 +290,7 @@ class Trainer:
                 for s in sorted(out)}  # fmt: skip
 
         if self.cfg.train.supervision == "gt_distance":  # oracle: no poses, no photometric loss
-            total = _log_l1(dist, batch["distance"].to(dev), frames, (h, w))
+            total = objective.log_l1_to_ground_truth(dist, batch["distance"].to(dev), frames, (h, w))
             s0 = min(dist)
             self.last_outputs = {}
             return total, {"loss": total.detach(), "distance_mean": dist[s0][c].detach().mean()}
@@ -327,25 +326,13 @@ class Trainer:
             euler, trans = to_float32(self.pose_net(first, second))
         b = net_in.shape[0]
         euler, trans = euler.reshape(b, len(sources), 3), trans.reshape(b, len(sources), 3)
-        T_sc = objective.network_poses(euler, trans, dx, c, sources)  # dx is symmetric: |t| = dx either way
-        if order == "temporal":  # the past pair gave T_c_s (earlier -> later)
-            T_sc = {s: (invert_transform(T) if s < c else T) for s, T in T_sc.items()}
-        return objective.snippet_poses(T_sc, c), trans
+        return metric_snippet_poses(euler, trans, dx, c, sources, order), trans
 
     def ground_truth_poses(self, batch: dict[str, Any], dx: torch.Tensor) -> dict[tuple[int, int], torch.Tensor]:
         """The gt_pose oracle: ground-truth T_s_c with the translation scaled to dx (as PoseNet's), composed."""
         if not bool(torch.as_tensor(batch["has_pose"]).all()):
             raise UserError(f"train.supervision = 'gt_pose' needs poses.json: {self._describe_batch(batch)}")
-        n = batch["images"].shape[1]
-        c = n // 2
-        gt = objective.ground_truth_poses(batch["T_world_camera"].to(self.device))
-        T_sc = {}
-        for s in range(n):
-            if s != c:
-                T = gt[(s, c)].clone()
-                T[:, :3, 3] = scale_translation(T[:, :3, 3], dx[:, c, s])
-                T_sc[s] = T
-        return objective.snippet_poses(T_sc, c)
+        return scaled_ground_truth_poses(batch["T_world_camera"].to(self.device), dx, batch["images"].shape[1] // 2)
 
     # ------------------------------------------------------------------ ground-truth validation
     def _validation_sets(self) -> tuple[HeldOutFrames, HeldOutSnippets | None]:
@@ -624,25 +611,3 @@ def _mean_travel_direction(cameras: Sequence[Any]) -> np.ndarray | None:
     mean = np.mean(dirs, axis=0)
     norm = float(np.linalg.norm(mean))
     return mean / norm if norm > 0.9 else None
-
-
-def _log_l1(dist: dict[int, dict[int, torch.Tensor]], gt: torch.Tensor, frames: Sequence[int],
-            size: tuple[int, int]) -> torch.Tensor:  # fmt: skip
-    """The gt_distance oracle's loss: mean |log D - log D_gt| over pixels with ground truth.
-
-    dist {scale: {frame: [B,1,h,w]}} (upsampled bilinearly to ``size`` as the objective does);
-    gt [B, N, 1, H, W] (0 = none). Averaged over frames and scales.
-    """
-    terms = []
-    for s, maps in dist.items():
-        for f in frames:
-            d = maps[f]
-            if tuple(d.shape[-2:]) != tuple(size):
-                d = torch.nn.functional.interpolate(d, size=size, mode="bilinear", align_corners=False)
-            g = gt[:, f]
-            valid = g > 0
-            if valid.any():
-                terms.append((d.clamp_min(1e-6).log() - g.clamp_min(1e-6).log()).abs()[valid].mean())
-    if not terms:
-        raise UserError("train.supervision = 'gt_distance': the batch has no ground-truth distance")
-    return torch.stack(terms).mean()
