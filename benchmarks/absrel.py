@@ -50,6 +50,7 @@ from typing import Any
 
 from benchmarks.common import RESULTS, commit, machine, write_json
 from fdn.atomic import atomic_write_text
+from fdn.evaluation.report import PAPER_WOODSCAPE
 
 WORK = Path(__file__).resolve().parent / "work"
 
@@ -109,9 +110,6 @@ ABLATIONS = {
     "no_deformable": ["model.deformable=false"],
 }
 
-PAPER_TABLE_40 = {"abs_rel": 0.152, "sq_rel": 0.768, "rmse": 2.723, "rmse_log": 0.210, "a1": 0.812, "a2": 0.954, "a3": 0.974}
-_KEYS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
-_TITLES = ("Abs Rel", "Sq Rel", "RMSE", "RMSE log", "δ<1.25", "δ<1.25²", "δ<1.25³")
 
 
 def render(kind: str) -> Path:
@@ -254,7 +252,7 @@ def run_set(kind: str, runs_spec: dict[str, list[str]], args: argparse.Namespace
               "val_every": args.val_every, "val_every_s": args.val_every_s, "val_frames": val_frames,
               "overrides": overrides,
               "baselines_test": test_base, "baselines_val": val_base, "runs": runs,
-              "paper_woodscape_40": PAPER_TABLE_40,
+              "paper_woodscape_40": PAPER_WOODSCAPE["40"],
               "note": args.note}  # fmt: skip
     for name, flags in pending.items():
         runs[name] = train_and_evaluate(f"{kind}{suffix}_{name}", args.preset, dataset, args.budget,
@@ -263,14 +261,14 @@ def run_set(kind: str, runs_spec: dict[str, list[str]], args: argparse.Namespace
         print(f"{kind}: {name}: Abs Rel {runs[name]['metrics']['40']['abs_rel']:.3f} at 40 m, "
               f"scale {runs[name]['scale_ratio']:.3f}, {runs[name]['steps']} steps", flush=True)
     from fdn.evaluation.baselines import BASELINE_NAMES
-    from fdn.evaluation.metrics import comparison_markdown
+    from fdn.evaluation.report import comparison_markdown
 
     rows: dict[str, Any] = {name: r["metrics"]["40"] for name, r in runs.items()}
     extra = {name: {"steps": str(r["steps"]), "median(gt/pred)": f"{r['scale_ratio']:.3f}"} for name, r in runs.items()}
     for key, title in BASELINE_NAMES.items():
         rows[title] = test_base[key]["metrics"]["40"]
         extra[title] = {"median(gt/pred)": f"{test_base[key]['scale']['40']:.3f}"}
-    rows["Paper (WoodScape, 25 epochs of 39k frames)"] = PAPER_TABLE_40
+    rows["Paper (WoodScape, 25 epochs of 39k frames)"] = PAPER_WOODSCAPE["40"]
     text = comparison_markdown(rows, reference=BASELINE_NAMES["prior"], extra=extra)
     record["table_40"] = text
     written = write_json(RESULTS / f"{kind}{suffix}.json", record)
@@ -415,13 +413,6 @@ def parse_variants(specs: list[str], parser: argparse.ArgumentParser) -> dict[st
         variants[label] = flags
     return variants
 
-
-def table(rows: dict[str, dict[str, float] | None], cap: str = "40") -> str:
-    lines = [f"| Run (cap {cap} m) | " + " | ".join(_TITLES) + " |", "|---|" + "---|" * len(_TITLES)]
-    for name, m in rows.items():
-        cells = ["–"] * len(_KEYS) if m is None else [f"{m[k]:.3f}" for k in _KEYS]
-        lines.append(f"| {name} | " + " | ".join(cells) + " |")
-    return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
