@@ -15,6 +15,7 @@ from fdn.atomic import write_npy
 from fdn.checkpoint import check_output_dir
 from fdn.errors import UserError
 from fdn.inference import Predictor, iter_inputs
+from fdn.nn.precision import PRECISIONS, resolve_precision
 from fdn.sources.base import load_calibration
 
 __all__ = ["main"]
@@ -35,12 +36,18 @@ def main(argv: Sequence[str] | None = None, prog: str = "fdn predict") -> int:
     parser.add_argument("--panel", action="store_true", help="also write input | distance panels")
     parser.add_argument("--no-png", action="store_true", help="only the .npy distance maps")
     parser.add_argument("--device", default="auto", help="auto, cpu, cuda")
+    parser.add_argument("--precision", choices=PRECISIONS, default="float32",
+                        help="the network's precision (default float32; bfloat16 / auto: mixed, fdn.nn.precision)")
     args = parser.parse_args(list(argv) if argv is not None else None)
     if args.every < 1:
         raise UserError(f"--every must be >= 1, got {args.every}")
     out = check_output_dir(args.out)  # before loading anything
     camera = load_calibration(args.calib)
-    predictor = Predictor(args.checkpoint, camera, crop=args.crop, device=args.device)
+    predictor = Predictor(args.checkpoint, camera, crop=args.crop, device=args.device, precision=args.precision)
+    try:
+        resolve_precision(args.precision, predictor.device)
+    except ValueError as err:  # float16 on a CPU: one line naming the value
+        raise UserError(f"--precision: {str(err).split(': ', 1)[-1]}") from None
     count = 0
     for name, rgb in iter_inputs(args.input, args.every, args.max_frames):
         distance = predictor.predict(rgb, where=f"{args.input} ({name})")

@@ -97,3 +97,22 @@ def test_predict_rejects_a_calibration_of_another_size(tiny_checkpoint, front_js
     with pytest.raises(UserError, match="no such file"):
         main(["--checkpoint", str(ckpt), "--calib", str(front_json_path), "--input", str(tmp_path / "nope.png"),
               "--out", str(tmp_path / "o"), "--device", "cpu"])  # fmt: skip
+
+
+def test_predict_honours_precision(tiny_checkpoint, front_json_path, front_jpg_path, tmp_path):
+    """--precision reaches the network (the one inference path): bfloat16 differs from float32 by its rounding only."""
+    ckpt, _ = tiny_checkpoint
+    maps = {}
+    for precision in ("float32", "bfloat16"):
+        out = tmp_path / precision
+        assert main(["--checkpoint", str(ckpt), "--calib", str(front_json_path), "--input", str(front_jpg_path),
+                     "--out", str(out), "--device", "cpu", "--no-png", "--precision", precision]) == 0  # fmt: skip
+        maps[precision] = np.load(out / "front.npy")
+    full, half = maps["float32"], maps["bfloat16"]
+    assert half.dtype == np.float32 and np.array_equal(half == 0, full == 0)
+    assert not np.array_equal(half, full)
+    inside = full > 0
+    np.testing.assert_allclose(half[inside], full[inside], rtol=5e-2)
+    with pytest.raises(UserError, match="--precision"):
+        main(["--checkpoint", str(ckpt), "--calib", str(front_json_path), "--input", str(front_jpg_path),
+              "--out", str(tmp_path / "f16"), "--device", "cpu", "--precision", "float16"])
