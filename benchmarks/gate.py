@@ -67,7 +67,7 @@ def evaluate_weights(weights: Path, data: Path, split: str = "test", baselines: 
     """Metrics of ``weights`` on ``split`` (caps 80 / 40 m, no median scaling, no pictures).
 
     ``baselines``: also the image-blind per-pixel prior's Abs Rel at 40 m ("prior_40_abs_rel");
-    ``precision``: the network's (fdn.inference.predict_frame).
+    ``precision``: the network's (fdn.inference.DistancePredictor).
     """
     from fdn.evaluation.evaluate import evaluate
 
