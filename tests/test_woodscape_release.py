@@ -160,6 +160,59 @@ def test_pairs_warp_with_their_own_calibration_and_ground_truth(release: Path) -
     assert _warp_error(swapped) > 3 * _warp_error(a)
 
 
+def _expected_pair_sample(ws: WoodScapeRelease, s, cfg: DataConfig, seed: int, epoch: int, index: int) -> dict:
+    """The sample of pair ``s`` computed from the reader and fdn.data.preprocessing directly: what
+    ReleasePairDataset produced before it became a ClipDataset (its own __getitem__, step by step)."""
+    from fdn.data.preprocessing import (color_jitter, displacement_matrix, network_camera, preprocess_image,
+                                        resample_nearest, sample_jitter_params, scaled_crop)  # fmt: skip
+
+    cam = ws.camera(s)
+    crop = scaled_crop(cfg, cam.width, cam.height)
+    images = torch.stack([preprocess_image(ws.rgb(s, previous), crop, cfg.width, cfg.height) for previous in (True, False)])
+    rng = np.random.default_rng([seed, epoch, index])
+    images_aug = color_jitter(images, sample_jitter_params(rng, cfg)) if rng.random() < cfg.augmentation_probability else images
+    prev, cur = ws.vehicle(s)
+    speeds = np.array([prev["ego_speed"], cur["ego_speed"]])
+    dx = displacement_matrix(speeds, [prev["timestamp"], cur["timestamp"]])
+    maps = []
+    for previous in (True, False):
+        d = resample_nearest(ws.distance(s, previous)[crop.y0 : crop.y0 + crop.height, crop.x0 : crop.x0 + crop.width],
+                             cfg.width, cfg.height)  # fmt: skip
+        maps.append(torch.from_numpy(np.where(np.isfinite(d) & (d > 0), d, 0.0).astype(np.float32))[None])
+    T = np.stack([ws.T_world_camera(s, True), ws.T_world_camera(s, False)])
+    return {
+        "images": images, "images_aug": images_aug, "dx": dx, "dx_consecutive": dx[0, 1].reshape(1),
+        "speed_kmh": torch.as_tensor(speeds, dtype=torch.float32), "camera": network_camera(cam, crop, cfg.width, cfg.height),
+        "camera_name": s.camera, "sample": s.id, "sequence": str(ws.image_path(s)),
+        "frames": torch.as_tensor([s.number, s.number]), "index": index, "distance": torch.stack(maps),
+        "has_distance": True, "T_gt": torch.as_tensor(np.einsum("aij,bjk->abik", np.linalg.inv(T), T), dtype=torch.float32),
+        "T_world_camera": torch.as_tensor(T, dtype=torch.float64), "has_pose": True,
+    }  # fmt: skip
+
+
+@pytest.mark.slow
+def test_pair_samples_are_the_readers_values_bit_for_bit(release: Path) -> None:
+    """A pair through the one snippet __getitem__ (fdn.data.clips) is what the pair dataset produced
+    before: same keys in the same order, equal tensors of the same dtype, the same jitter draws."""
+    cfg = _data_cfg(crop=[8, 6, 96, 72], width=64, height=32, color_augmentation=True, augmentation_probability=0.7,
+                    max_snippets=5)  # fmt: skip
+    ds = ReleasePairDataset(release, cfg, split="all", augment=True, seed=11)
+    ds.set_epoch(3)
+    ws = WoodScapeRelease(release)
+    assert len(ds) == 5 and [p[0] for p in ds.pairs] == [ws.samples[i] for i in (0, 4, 8, 11, 15)]  # thinned evenly
+    jittered = 0
+    for i in range(len(ds)):
+        got, want = ds[i], _expected_pair_sample(ws, ds.pairs[i][0], cfg, seed=11, epoch=3, index=i)
+        assert list(got) == list(want)
+        for key, value in want.items():
+            if isinstance(value, torch.Tensor):
+                assert got[key].dtype == value.dtype and torch.equal(got[key], value), (i, key)
+            else:
+                assert got[key] == value, (i, key)
+        jittered += not torch.equal(got["images_aug"], got["images"])
+    assert 0 < jittered < len(ds)  # both branches of the jitter draw are covered
+
+
 @pytest.mark.slow
 def test_batches_mix_cameras_and_train_on_pairs(release: Path, tmp_path: Path) -> None:
     from fdn.training.train import Trainer

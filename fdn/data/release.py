@@ -28,24 +28,14 @@ The sample dict is :class:`fdn.data.snippets.SnippetDataset`'s (images [2, 3, h,
 from __future__ import annotations
 
 import os
+from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
-from torch.utils.data import Dataset
 
 from fdn.config import Config, ConfigError, DataConfig
-from fdn.data.preprocessing import (
-    DataError,
-    color_jitter,
-    displacement_matrix,
-    evenly_thinned,
-    network_camera,
-    preprocess_image,
-    resample_nearest,
-    sample_jitter_params,
-    scaled_crop,
-)
+from fdn.data.clips import Clip, ClipDataset
+from fdn.data.preprocessing import CropBox, network_camera, scaled_crop
 from fdn.sources.woodscape_release import ReleaseSample, WoodScapeRelease
 
 __all__ = ["RELEASE_FORMAT", "ReleasePairDataset"]
@@ -53,14 +43,46 @@ __all__ = ["RELEASE_FORMAT", "ReleasePairDataset"]
 RELEASE_FORMAT = "woodscape-release"
 
 
-class ReleasePairDataset(Dataset):
-    """(previous, current) pairs of a WoodScape release as N = 2 training snippets.
+class _ReleasePair(Clip):
+    """One sample of the release as a clip of two frames: 0 = previous_images/ (t-1), 1 = rgb_images/ (t)."""
+
+    def __init__(self, release: WoodScapeRelease, s: ReleaseSample, camera: Any, crop: CropBox) -> None:
+        self.release, self.sample = release, s
+        self.path = release.image_path(s)
+        self.frames = [0, 1]
+        self.ids = [s.number, s.number]
+        prev, cur = release.vehicle(s)
+        self.speed_kmh = np.array([prev["ego_speed"], cur["ego_speed"]], dtype=np.float64)
+        self.timestamp_us = np.array([prev["timestamp"], cur["timestamp"]], dtype=np.float64)
+        self.camera, self.crop = camera, crop
+        self.extra = {"camera_name": s.camera, "sample": s.id}
+
+    def windows(self, n: int, stride: int) -> list[list[int]]:
+        return [[0, 1]]  # the pair itself (n = 2, checked by ReleasePairDataset; no stride within a pair)
+
+    def describe(self, pos: list[int]) -> str:
+        return f"{self.release.previous_path(self.sample)} -> {self.release.image_path(self.sample)}"
+
+    def rgb(self, frame: int) -> np.ndarray:
+        return self.release.rgb(self.sample, previous=frame == 0)
+
+    def raw_distance(self, frame: int) -> np.ndarray | None:
+        # a rendered release has every file (a missing one is an error); a real one has none
+        return self.release.distance(self.sample, frame == 0) if self.release.has_ground_truth else None
+
+    def pose(self, frame: int) -> np.ndarray | None:
+        return self.release.T_world_camera(self.sample, frame == 0) if self.release.has_ground_truth else None
+
+
+class ReleasePairDataset(ClipDataset):
+    """(previous, current) pairs of a WoodScape release as N = 2 training snippets (fdn.data.clips).
 
     ``root`` is data.root; ``split`` a split file or "all"; samples of
     ``cfg.cameras`` only when that is set. Pairs with a speed under
     ``cfg.static_speed_kmh`` are dropped (``num_static_dropped``). ``augment``,
     ``seed``, ``set_epoch``, ``load_distance`` and ``load_pose`` behave as in SnippetDataset
-    (ground truth exists only in a rendered release).
+    (ground truth exists only in a rendered release). ``pairs``: (sample, speeds [2] km/h,
+    time stamps [2] us) of each snippet; ``cameras``: the distinct network cameras.
     """
 
     def __init__(
@@ -78,36 +100,18 @@ class ReleasePairDataset(Dataset):
                 f"data.snippet_length = {cfg.snippet_length}, but a WoodScape release holds pairs "
                 "(previous_images/, rgb_images/): set data.snippet_length = 2"
             )
-        if cfg.frame_stride != 1:
-            raise ConfigError(f"data.frame_stride = {cfg.frame_stride}: a WoodScape release pair has no stride; set 1")
-        self.cfg = cfg
-        self.release = WoodScapeRelease(root, split, cameras=tuple(cfg.cameras))
-        self.release.validate()  # calibrations, image sizes, vehicle data: before any work starts
-        self.root = self.release.root
-        self.augment = bool(augment and cfg.color_augmentation)
-        self.seed = int(seed)
-        self.epoch = 0
-        self.load_distance = bool(load_distance) and self.release.has_ground_truth
-        self.load_pose = bool(load_pose) and self.release.has_ground_truth
-        self._net_cams: dict[int, Any] = {}  # id(recorded camera) -> network camera
-        self._crops: dict[int, Any] = {}
-        self.pairs: list[tuple[ReleaseSample, np.ndarray, np.ndarray]] = []  # sample, speeds [2], stamps [2]
-        self.num_static_dropped = 0
-        for s in self.release.samples:
-            prev, cur = self.release.vehicle(s)
-            speeds = np.array([prev["ego_speed"], cur["ego_speed"]], dtype=np.float64)
-            stamps = np.array([prev["timestamp"], cur["timestamp"]], dtype=np.float64)
-            self._network_camera(s)  # every calibration is read (and checked) before training starts
-            if np.any(speeds < cfg.static_speed_kmh):
-                self.num_static_dropped += 1
-                continue
-            self.pairs.append((s, speeds, stamps))
-        self.pairs = evenly_thinned(self.pairs, cfg.max_snippets)
-        if not self.pairs:
-            raise DataError(
-                f"{self.root}: no moving pairs among {len(self.release)} samples "
-                f"({self.num_static_dropped} dropped as static, < {cfg.static_speed_kmh} km/h)"
-            )
+        self.release = WoodScapeRelease(root, split=split, cameras=tuple(cfg.cameras))
+        self.release.validate()  # image sizes vs calibrations, vehicle data: before any work starts
+        self.root: Path = self.release.root
+        self._net_cams: dict[int, tuple[Any, CropBox]] = {}  # id(recorded camera) -> (network camera, crop)
+        # every calibration is read (and checked) before training starts, static pairs' too
+        clips = [_ReleasePair(self.release, s, *self._network_camera(s, cfg)) for s in self.release.samples]
+        has_gt = self.release.has_ground_truth
+        self._index_clips(clips, cfg, augment, seed, bool(load_distance) and has_gt, bool(load_pose) and has_gt, 2, 1)
+
+    def _nothing_moves(self, n: int) -> str:
+        return (f"{self.root}: no moving pairs among {len(self.release)} samples "
+                f"({self.num_static_dropped} dropped as static, < {self.cfg.static_speed_kmh} km/h)")  # fmt: skip
 
     @classmethod
     def from_config(
@@ -128,77 +132,20 @@ class ReleasePairDataset(Dataset):
         return cls(cfg.data.root, cfg.data, split=split, augment=augment, seed=cfg.train.seed,
                    load_distance=load_distance, load_pose=load_pose)  # fmt: skip
 
-    # ------------------------------------------------------------------ cameras
-    def _network_camera(self, s: ReleaseSample) -> Any:
+    def _network_camera(self, s: ReleaseSample, cfg: DataConfig) -> tuple[Any, CropBox]:
         cam = self.release.camera(s)
         key = id(cam)  # the release shares one object per distinct calibration file content
         if key not in self._net_cams:
-            crop = scaled_crop(self.cfg, cam.width, cam.height, where=f"{self.release.calibration_path(s)}: data.crop")
-            self._crops[key] = crop
-            self._net_cams[key] = network_camera(cam, crop, self.cfg.width, self.cfg.height)
-        return self._net_cams[key], self._crops[key]
+            crop = scaled_crop(cfg, cam.width, cam.height, where=f"{self.release.calibration_path(s)}: data.crop")
+            self._net_cams[key] = (network_camera(cam, crop, cfg.width, cfg.height), crop)
+        return self._net_cams[key]
 
     @property
     def cameras(self) -> list[Any]:
         """The distinct network cameras of the dataset."""
-        return list(self._net_cams.values())
+        return [cam for cam, _ in self._net_cams.values()]
 
-    # ------------------------------------------------------------------ Dataset
-    def set_epoch(self, epoch: int) -> None:
-        self.epoch = int(epoch)
-
-    def __len__(self) -> int:
-        return len(self.pairs)
-
-    def describe(self, index: int) -> str:
-        s = self.pairs[index][0]
-        return f"{self.release.previous_path(s)} -> {self.release.image_path(s)}"
-
-    def _ground_truth(self, s: ReleaseSample, crop: Any) -> torch.Tensor | None:
-        cfg = self.cfg
-        maps = []
-        for previous in (True, False):
-            d = self.release.distance(s, previous)[crop.y0 : crop.y0 + crop.height, crop.x0 : crop.x0 + crop.width]
-            d = resample_nearest(d, cfg.width, cfg.height)
-            maps.append(torch.from_numpy(np.where(np.isfinite(d) & (d > 0), d, 0.0).astype(np.float32))[None])
-        return torch.stack(maps)
-
-    def __getitem__(self, index: int) -> dict[str, Any]:
-        cfg = self.cfg
-        s, speeds, stamps = self.pairs[index]
-        camera, crop = self._network_camera(s)
-        images = torch.stack([preprocess_image(self.release.rgb(s, previous), crop, cfg.width, cfg.height)
-                              for previous in (True, False)])  # fmt: skip
-        images_aug = images
-        if self.augment:
-            rng = np.random.default_rng([self.seed, self.epoch, index])
-            if rng.random() < cfg.augmentation_probability:
-                images_aug = color_jitter(images, sample_jitter_params(rng, cfg))
-        dx = displacement_matrix(speeds, stamps)
-        sample: dict[str, Any] = {
-            "images": images,
-            "images_aug": images_aug,
-            "dx": dx,
-            "dx_consecutive": dx[0, 1].reshape(1),
-            "speed_kmh": torch.as_tensor(speeds, dtype=torch.float32),
-            "camera": camera,
-            "camera_name": s.camera,
-            "sample": s.id,
-            "sequence": str(self.release.image_path(s)),
-            "frames": torch.as_tensor([s.number, s.number], dtype=torch.int64),
-            "index": index,
-        }
-        gt = self._ground_truth(s, crop) if self.load_distance else None
-        sample["distance"] = gt if gt is not None else torch.zeros(2, 1, cfg.height, cfg.width)
-        sample["has_distance"] = gt is not None
-        if self.load_pose:
-            T = np.stack([self.release.T_world_camera(s, True), self.release.T_world_camera(s, False)])
-            # T_gt[a, b] = T_{a}_{b} = inv(T_world_a) @ T_world_b: camera b -> camera a.
-            sample["T_gt"] = torch.as_tensor(np.einsum("aij,bjk->abik", np.linalg.inv(T), T), dtype=torch.float32)
-            sample["T_world_camera"] = torch.as_tensor(T, dtype=torch.float64)
-            sample["has_pose"] = True
-        else:
-            sample["T_gt"] = torch.eye(4).expand(2, 2, 4, 4).clone()
-            sample["T_world_camera"] = torch.eye(4, dtype=torch.float64).expand(2, 4, 4).clone()
-            sample["has_pose"] = False
-        return sample
+    @property
+    def pairs(self) -> list[tuple[ReleaseSample, np.ndarray, np.ndarray]]:
+        """(sample, speeds [2] km/h, time stamps [2] us) of each snippet, in index order."""
+        return [(c.sample, c.speed_kmh, c.timestamp_us) for c in (self.sequences[si] for si, _ in self.snippets)]

@@ -11,7 +11,8 @@ the network size; the camera goes through exactly the same two steps with
 ``camera.cropped(...).resized(...)``, so projection and unprojection at the
 network resolution are exact (pixel-centre convention of CONVENTIONS.md).
 
-A sample is a dict:
+A sample is a dict (built by fdn.data.clips.ClipDataset, the one ``__getitem__`` of the
+sequence snippets and of the release pairs, fdn.data.release):
 
 =================  ==========================  ===========================================
 key                shape / type                meaning
@@ -59,17 +60,8 @@ import torch
 from torch.utils.data import Dataset
 
 from fdn.config import Config, DataConfig
-from fdn.data.preprocessing import (
-    DataError,
-    color_jitter,
-    displacement_matrix,
-    evenly_thinned,
-    network_camera,
-    preprocess_image,
-    resample_nearest,
-    sample_jitter_params,
-    scaled_crop,
-)
+from fdn.data.clips import Clip, ClipDataset
+from fdn.data.preprocessing import DataError, network_camera, scaled_crop
 from fdn.data.release import ReleasePairDataset
 from fdn.geometry.camera_batch import batch_camera, camera_key, same_camera
 from fdn.sources.base import FormatError, reject_release
@@ -132,8 +124,8 @@ def open_sequence(path: str | os.PathLike[str], fmt: str = "auto") -> SequenceSo
     return open_source(path, fmt, kinds=("sequence",), default="sequence")  # type: ignore[return-value]
 
 
-class _Sequence:
-    """One opened sequence folder plus what the datasets need from it, read once."""
+class _Sequence(Clip):
+    """One opened sequence folder plus what the datasets need from it, read once (one long clip)."""
 
     def __init__(self, path: Path, cfg: DataConfig, camera_cache: dict[str, Any]):
         self.path = path
@@ -158,15 +150,12 @@ class _Sequence:
                 raise DataError(f"{path}: frame {f}: vehicle data needs 'ego_speed' and 'timestamp' ({exc})") from exc
         self.speed_kmh = np.asarray(speeds, dtype=np.float64)
         self.timestamp_us = np.asarray(stamps, dtype=np.float64)
+        self.ids = self.frames
 
-    def image(self, frame: int, width: int, height: int) -> torch.Tensor:
-        return preprocess_image(np.asarray(self.folder.rgb(frame)), self.crop, width, height)
+    def rgb(self, frame: int) -> np.ndarray:
+        return self.folder.rgb(frame)
 
-    def _cropped(self, array: np.ndarray) -> np.ndarray:
-        c = self.crop
-        return array[c.y0 : c.y0 + c.height, c.x0 : c.x0 + c.width]
-
-    def _raw_distance(self, frame: int) -> np.ndarray | None:
+    def raw_distance(self, frame: int) -> np.ndarray | None:
         """Recorded distance ground truth [H, W] float32 (uncropped), or None."""
         d = self._read_optional(self.folder.distance, frame)
         if d is None:
@@ -174,21 +163,9 @@ class _Sequence:
         d = np.asarray(d, dtype=np.float32)
         return d[..., 0] if d.ndim == 3 else d
 
-    @staticmethod
-    def _clean(d: np.ndarray) -> np.ndarray:
-        """0 wherever there is no finite positive measurement (CONVENTIONS.md)."""
-        return np.where(np.isfinite(d) & (d > 0), d, 0.0).astype(np.float32)
-
-    def distance(self, frame: int, width: int, height: int) -> torch.Tensor | None:
-        d = self._raw_distance(frame)
-        if d is None:
-            return None
-        d = self._clean(resample_nearest(self._cropped(d), width, height))
-        return torch.from_numpy(np.ascontiguousarray(d))[None]
-
     def distance_full(self, frame: int) -> np.ndarray | None:
         """Ground truth at the recorded resolution, cropped (for evaluation at GT resolution)."""
-        d = self._raw_distance(frame)
+        d = self.raw_distance(frame)
         return None if d is None else self._clean(self._cropped(d))
 
     def depth_full(self, frame: int) -> np.ndarray | None:
@@ -200,7 +177,7 @@ class _Sequence:
         if hasattr(self.folder, "depth"):
             d = self._read_optional(self.folder.depth, frame)
         else:
-            dist = self._raw_distance(frame)
+            dist = self.raw_distance(frame)
             if dist is None:
                 return None
             rays, valid = self.folder.camera.pixel_rays("cpu", torch.float64)
@@ -221,7 +198,7 @@ class _Sequence:
             return None
 
 
-class SnippetDataset(Dataset):
+class SnippetDataset(ClipDataset):
     """N-frame training snippets over sequence folders (see the module docstring for a sample).
 
     ``augment`` turns on the colour jitter (``data.color_augmentation`` must be on too).
@@ -245,31 +222,9 @@ class SnippetDataset(Dataset):
     ):
         if not sequences:
             raise DataError("data: no sequence folders given")
-        self.cfg = cfg
-        self.load_pose = load_pose
-        self.augment = bool(augment and cfg.color_augmentation)
-        self.seed = int(seed)
-        self.epoch = 0
-        self.load_distance = load_distance
         cams: dict[str, Any] = {}
-        self.sequences = [_Sequence(Path(s), cfg, cams) for s in sequences]
-        n, stride = cfg.snippet_length, cfg.frame_stride
-        span = (n - 1) * stride
-        self.snippets: list[tuple[int, list[int]]] = []
-        self.num_static_dropped = 0
-        for si, seq in enumerate(self.sequences):
-            for start in range(0, len(seq.frames) - span):
-                pos = list(range(start, start + span + 1, stride))
-                if np.any(seq.speed_kmh[pos] < cfg.static_speed_kmh):
-                    self.num_static_dropped += 1
-                    continue
-                self.snippets.append((si, pos))
-        self.snippets = evenly_thinned(self.snippets, cfg.max_snippets)
-        if not self.snippets:
-            raise DataError(
-                f"data: no moving {n}-frame snippets in {len(self.sequences)} sequence(s) "
-                f"({self.num_static_dropped} dropped as static, < {cfg.static_speed_kmh} km/h)"
-            )
+        clips = [_Sequence(Path(s), cfg, cams) for s in sequences]
+        self._index_clips(clips, cfg, augment, seed, load_distance, load_pose, cfg.snippet_length, cfg.frame_stride)
 
     @classmethod
     def from_config(
@@ -292,62 +247,6 @@ class SnippetDataset(Dataset):
     @property
     def cameras(self) -> list[Any]:
         return [s.camera for s in self.sequences]
-
-    def set_epoch(self, epoch: int) -> None:
-        self.epoch = int(epoch)
-
-    def __len__(self) -> int:
-        return len(self.snippets)
-
-    def describe(self, index: int) -> str:
-        si, pos = self.snippets[index]
-        seq = self.sequences[si]
-        return f"{seq.path} frames {[seq.frames[p] for p in pos]}"
-
-    def __getitem__(self, index: int) -> dict[str, Any]:
-        cfg = self.cfg
-        si, pos = self.snippets[index]
-        seq = self.sequences[si]
-        frames = [seq.frames[p] for p in pos]
-        images = torch.stack([seq.image(f, cfg.width, cfg.height) for f in frames])
-        images_aug = images
-        if self.augment:
-            rng = np.random.default_rng([self.seed, self.epoch, index])
-            if rng.random() < cfg.augmentation_probability:
-                images_aug = color_jitter(images, sample_jitter_params(rng, cfg))
-        n = len(frames)
-        dx = displacement_matrix(seq.speed_kmh[pos], seq.timestamp_us[pos])
-        sample: dict[str, Any] = {
-            "images": images,
-            "images_aug": images_aug,
-            "dx": dx,
-            "dx_consecutive": torch.stack([dx[i, i + 1] for i in range(n - 1)]),
-            "speed_kmh": torch.as_tensor(seq.speed_kmh[pos], dtype=torch.float32),
-            "camera": seq.camera,
-            "sequence": str(seq.path),
-            "frames": torch.as_tensor(frames, dtype=torch.int64),
-            "index": index,
-        }
-        dists = [seq.distance(f, cfg.width, cfg.height) for f in frames] if self.load_distance else [None]
-        if all(d is not None for d in dists):
-            sample["distance"] = torch.stack(dists)
-            sample["has_distance"] = True
-        else:
-            sample["distance"] = torch.zeros(n, 1, cfg.height, cfg.width)
-            sample["has_distance"] = False
-        poses = [seq.pose(f) for f in frames] if self.load_pose else [None]
-        if all(p is not None for p in poses):
-            T = np.stack(poses)  # T_world_camera [N, 4, 4]
-            # T_gt[a, b] = T_{a}_{b} = inv(T_world_a) @ T_world_b: camera b -> camera a.
-            rel = np.einsum("aij,bjk->abik", np.linalg.inv(T), T)
-            sample["T_gt"] = torch.as_tensor(rel, dtype=torch.float32)
-            sample["T_world_camera"] = torch.as_tensor(T, dtype=torch.float64)
-            sample["has_pose"] = True
-        else:
-            sample["T_gt"] = torch.eye(4).expand(n, n, 4, 4).clone()
-            sample["T_world_camera"] = torch.eye(4, dtype=torch.float64).expand(n, 4, 4).clone()
-            sample["has_pose"] = False
-        return sample
 
 
 class FrameDataset(Dataset):
