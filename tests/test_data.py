@@ -18,7 +18,6 @@ import torch
 
 from fdn.config import load_config
 from fdn.data.preprocessing import (
-    evenly_thinned,
     DataError,
     color_jitter,
     resample_nearest,
@@ -27,6 +26,7 @@ from fdn.data.preprocessing import (
 )
 from fdn.data.snippets import SnippetDataset, collate_snippets
 from fdn.geometry.camera import FisheyeCamera
+from fdn.data.subsets import evenly_spaced_items
 from fdn.objective.poses import ground_truth_poses, snippet_poses
 from fdn.training.train import Trainer
 
@@ -309,7 +309,7 @@ def test_ground_truth_poses_match_the_objective_composition(tmp_path, small_cali
         np.testing.assert_allclose(composed[key].numpy(), T.numpy(), atol=1e-10, err_msg=str(key))
 
 
-def test_evenly_thinned_keeps_the_ends_and_spreads_the_rest():
-    assert evenly_thinned(list(range(10)), 4) == [0, 3, 6, 9]
-    assert evenly_thinned(list(range(10)), 0) == list(range(10))
-    assert evenly_thinned(list(range(3)), 5) == [0, 1, 2]
+def test_evenly_spaced_items_keep_the_ends_and_spread_the_rest():
+    assert evenly_spaced_items(list(range(10)), 4) == [0, 3, 6, 9]
+    assert evenly_spaced_items(list(range(10)), 0) == list(range(10))
+    assert evenly_spaced_items(list(range(3)), 5) == [0, 1, 2]

@@ -365,7 +365,8 @@ def test_eval_on_a_rendered_release(release: Path, tmp_path: Path, monkeypatch) 
     cfg = load_config("woodscape", ["data.crop=[]", "data.width=128", "data.height=96", "model.deformable=false"])
     save_model_checkpoint(tmp_path / "ckpt.pt", cfg, build_networks(cfg)[0])
     # a constant prediction: the metrics follow by hand from the rendered distance files
-    monkeypatch.setattr(er, "predict_frame", lambda net, image, camera, cfg, quantity: torch.full(image.shape[1:], 7.0))
+    monkeypatch.setattr(er, "network_predict",
+                        lambda predictor, quantity: lambda frames: [torch.full(f.image.shape[1:], 7.0) for f in frames])
     assert eval_main(["--checkpoint", str(tmp_path / "ckpt.pt"), "--data", str(release), "--split", "val",
                       "--out", str(tmp_path / "eval")]) == 0  # fmt: skip
     result = json.loads((tmp_path / "eval" / "metrics.json").read_text())

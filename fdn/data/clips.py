@@ -27,11 +27,11 @@ from fdn.data.preprocessing import (
     DataError,
     color_jitter,
     displacement_matrix,
-    evenly_thinned,
     preprocess_image,
     resample_nearest,
     sample_jitter_params,
 )
+from fdn.data.subsets import evenly_spaced_items
 
 __all__ = ["Clip", "ClipDataset"]
 
@@ -127,7 +127,7 @@ class ClipDataset(Dataset):
                     self.num_static_dropped += 1
                     continue
                 self.snippets.append((si, pos))
-        self.snippets = evenly_thinned(self.snippets, cfg.max_snippets)
+        self.snippets = evenly_spaced_items(self.snippets, cfg.max_snippets)
         if not self.snippets:
             raise DataError(self._nothing_moves(n))
 

@@ -33,7 +33,6 @@ __all__ = [
     "sample_jitter_params",
     "color_jitter",
     "displacement_matrix",
-    "evenly_thinned",
 ]
 
 
@@ -203,10 +202,3 @@ def displacement_matrix(speeds_kmh: Sequence[float], timestamps_us: Sequence[flo
     dx = vehicle_displacement(v[:, None], v[None, :], t[:, None], t[None, :])
     return torch.as_tensor(dx, dtype=torch.float64).to(torch.float32)
 
-
-def evenly_thinned(items: list, limit: int) -> list:
-    """At most ``limit`` of ``items`` (0 = all), evenly spread over the list (data.max_snippets)."""
-    if not limit or len(items) <= limit:
-        return items
-    keep = np.linspace(0, len(items) - 1, limit).round().astype(int)
-    return [items[i] for i in keep]
