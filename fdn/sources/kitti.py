@@ -57,6 +57,7 @@ __all__ = [
     "parse_timestamp_us",
     "read_timestamps",
     "read_calib_cam_to_cam",
+    "read_calib_fields",
     "read_oxts",
     "read_depth_png",
     "is_kitti_drive",
@@ -124,6 +125,31 @@ def _numbers(path: Path, key: str, text: str, count: int, lineno: int) -> np.nda
     return values
 
 
+def read_calib_fields(path: str | os.PathLike, fields: dict[str, int]) -> dict[str, np.ndarray]:
+    """``KEY: numbers`` lines of a KITTI calibration file -> {key: float64 [count]} for ``fields`` {key: count}.
+
+    Other keys are ignored; a missing, repeated or malformed field is a CalibrationError
+    naming the file, the line and the key.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise MissingDataError(f"{path}: calibration file not found")
+    found: dict[str, np.ndarray] = {}
+    for lineno, line in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1):
+        if ":" not in line:
+            continue
+        key, value = line.split(":", 1)
+        key = key.strip()
+        if key in fields:
+            if key in found:
+                raise CalibrationError(f"{path}: line {lineno}: field '{key}' given twice")
+            found[key] = _numbers(path, key, value, fields[key], lineno)
+    for key in fields:
+        if key not in found:
+            raise CalibrationError(f"{path}: missing field '{key}'")
+    return found
+
+
 def read_calib_cam_to_cam(path: str | os.PathLike, camera: str = "02") -> PinholeCamera:
     """calib_cam_to_cam.txt -> the rectified PinholeCamera of camera ``camera`` (``"02"``: left colour).
 
@@ -131,23 +157,7 @@ def read_calib_cam_to_cam(path: str | os.PathLike, camera: str = "02") -> Pinhol
     CalibrationError naming the file, the line and the key for a missing or malformed
     field, a skewed or non-canonical K (P[2, :3] must be (0, 0, 1)).
     """
-    path = Path(path)
-    if not path.is_file():
-        raise MissingDataError(f"{path}: calibration file not found")
-    keys = {f"P_rect_{camera}": 12, f"S_rect_{camera}": 2}
-    found: dict[str, np.ndarray] = {}
-    for lineno, line in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1):
-        if ":" not in line:
-            continue
-        key, value = line.split(":", 1)
-        key = key.strip()
-        if key in keys:
-            if key in found:
-                raise CalibrationError(f"{path}: line {lineno}: field '{key}' given twice")
-            found[key] = _numbers(path, key, value, keys[key], lineno)
-    for key in keys:
-        if key not in found:
-            raise CalibrationError(f"{path}: missing field '{key}'")
+    found = read_calib_fields(path, {f"P_rect_{camera}": 12, f"S_rect_{camera}": 2})
     P = found[f"P_rect_{camera}"].reshape(3, 4)
     size = found[f"S_rect_{camera}"]
     key_p, key_s = f"P_rect_{camera}", f"S_rect_{camera}"

@@ -28,16 +28,14 @@ import cv2
 import numpy as np
 
 from fdn.errors import UserError
-from fdn.geometry.camera import CalibrationError
 from fdn.sources.base import FormatError, MissingDataError
-from fdn.sources.kitti import read_calib_cam_to_cam, read_depth_png
+from fdn.sources.kitti import read_calib_cam_to_cam, read_calib_fields, read_depth_png
 
 __all__ = [
     "KITTI_SPLITS",
     "KittiTestItem",
     "KittiEigenSplit",
     "read_test_files",
-    "read_calib_fields",
     "read_velodyne",
     "velodyne_depth_map",
 ]
@@ -86,30 +84,6 @@ def read_test_files(path: str | os.PathLike) -> list[KittiTestItem]:
     if not items:
         raise FormatError(f"{path}: no test files listed")
     return items
-
-
-def read_calib_fields(path: str | os.PathLike, fields: dict[str, int]) -> dict[str, np.ndarray]:
-    """``KEY: numbers`` lines of a KITTI calibration file -> {key: float64 [count]} for ``fields``."""
-    path = Path(path)
-    if not path.is_file():
-        raise MissingDataError(f"{path}: calibration file not found")
-    found: dict[str, np.ndarray] = {}
-    for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
-        key, sep, value = line.partition(":")
-        key = key.strip()
-        if not sep or key not in fields:
-            continue
-        try:
-            values = np.array([float(v) for v in value.split()], dtype=np.float64)
-        except ValueError:
-            raise CalibrationError(f"{path}: line {n}: field '{key}' is not a list of numbers") from None
-        if values.size != fields[key] or not np.isfinite(values).all():
-            raise CalibrationError(f"{path}: line {n}: field '{key}' needs {fields[key]} finite numbers, got {values.size}")
-        found[key] = values
-    for key in fields:
-        if key not in found:
-            raise CalibrationError(f"{path}: missing field '{key}'")
-    return found
 
 
 def read_velodyne(path: str | os.PathLike) -> np.ndarray:
