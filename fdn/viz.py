@@ -289,18 +289,37 @@ def distance_colorbar(height: int, min_distance: float, max_distance: float, wid
     out[:, :bar_w] = bar
     if ticks is None:
         ticks = [m * 10**e for e in range(-1, 4) for m in (1, 2, 5) if min_distance <= m * 10**e <= max_distance]
+    far_first = sorted(ticks, reverse=True)
+    _draw_ticks(out, bar_w, [(int(round((hi - math.log(t)) / (hi - lo) * (height - 1))), f"{t:g} m") for t in far_first])
+    return out
+
+
+def _draw_ticks(out: np.ndarray, bar_w: int, ticks: Sequence[tuple[int, str]]) -> None:
+    """Tick marks and labels right of a colour bar, from the top; labels that would overlap are skipped."""
+    height = out.shape[0]
     scale = max(0.3, min(0.5, height / 300.0))
     last_y = -1000
-    for t in sorted(ticks, reverse=True):  # far first, from the top; skip labels that would overlap
-        y = int(round((hi - math.log(t)) / (hi - lo) * (height - 1)))
+    for y, text in sorted(ticks):
         if y - last_y < 12:
             continue
         last_y = y
         cv2.line(out, (bar_w, y), (bar_w + 4, y), (255, 255, 255), 1)
-        text = f"{t:g} m"
         (_, th), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
         yy = min(max(y + th // 2, th), height - 1)
         cv2.putText(out, text, (bar_w + 6, yy), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 1, cv2.LINE_AA)
+
+
+def error_colorbar(height: int, max_relative_error: float = 0.5, width: int = 70, cmap: str = "magma") -> np.ndarray:
+    """A vertical colour bar [height, width, 3] uint8 for :func:`colorize_error`: Abs Rel 0 (bottom) to the maximum (top)."""
+    if not max_relative_error > 0:
+        raise ValueError(f"fdn.viz.error_colorbar: need max_relative_error > 0, got {max_relative_error}")
+    height = max(int(height), 24)
+    v = np.linspace(1.0, 0.0, height)  # top = large error
+    bar_w = max(8, width // 4)
+    out = np.zeros((height, width, 3), np.uint8)
+    out[:, :bar_w] = apply_colormap(np.repeat(v[:, None], bar_w, axis=1), cmap)
+    ticks = _nice_ticks(0.0, max_relative_error, 5)
+    _draw_ticks(out, bar_w, [(int(round((1.0 - t / max_relative_error) * (height - 1))), f"{t:.2g}") for t in ticks])
     return out
 
 
@@ -309,6 +328,42 @@ def with_colorbar(panel: np.ndarray, min_distance: float, max_distance: float, c
     panel = to_uint8_rgb(panel)
     bar = distance_colorbar(panel.shape[0], min_distance, max_distance, cmap=cmap)
     return np.concatenate([panel, np.zeros((panel.shape[0], 2, 3), np.uint8), bar], axis=1)
+
+
+def _enlarged(image: np.ndarray, min_width: int, nearest: bool) -> np.ndarray:
+    """``image`` scaled up by a whole factor until it is at least ``min_width`` wide (never down)."""
+    factor = max(1, -(-min_width // image.shape[1]))
+    if factor == 1:
+        return image
+    interpolation = cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR
+    return cv2.resize(image, (image.shape[1] * factor, image.shape[0] * factor), interpolation=interpolation)
+
+
+def error_panel(rgb: Any, pred: Any, gt: Any, valid: Any = None, max_distance: float = 40.0, cap: float = 40.0,
+                max_relative_error: float = 0.5, min_width: int = 384) -> np.ndarray:  # fmt: skip
+    """The picture of one evaluated frame: input | prediction over ground truth | Abs Rel per pixel, with colour bars.
+
+    rgb [H, W, 3] (or anything :func:`to_uint8_rgb` takes), pred and gt [H, W] metres at
+    the same size; ``valid`` [H, W] the scored pixels (others black in the error map),
+    the error shown where gt is in (0, cap]. Each panel is enlarged by a whole factor
+    to at least ``min_width`` pixels wide (nearest for the maps, so pixels stay pixels).
+    Row 1: input | prediction | distance bar; row 2: ground truth | Abs Rel | error bar.
+    """
+    p = np.asarray(_numpy(pred), dtype=np.float64)
+    g = np.asarray(_numpy(gt), dtype=np.float64)
+    scored = np.isfinite(g) & (g > 0) & (g <= cap)
+    if valid is not None:
+        scored &= np.asarray(_numpy(valid), dtype=bool)
+    err = colorize_error(np.where(scored, np.clip(p, 1e-3, cap), 0.0), np.where(scored, g, 0.0), max_relative_error)
+    image = _enlarged(to_uint8_rgb(rgb), min_width, nearest=False)
+    maps = [_enlarged(m, min_width, nearest=True) for m in (colorize_distance(p, max_distance, 0.5),
+                                                            colorize_distance(g, max_distance, 0.5), err)]  # fmt: skip
+    top = side_by_side([image, maps[0]], ["input", "prediction"])
+    bottom = side_by_side([maps[1], maps[2]], ["ground truth", f"Abs Rel (<= {cap:g} m)"])
+    gap = np.zeros((top.shape[0], 2, 3), np.uint8)
+    top = np.concatenate([top, gap, distance_colorbar(top.shape[0], 0.5, max_distance)], axis=1)
+    bottom = np.concatenate([bottom, gap[: bottom.shape[0]], error_colorbar(bottom.shape[0], max_relative_error)], axis=1)
+    return stack_rows([top, bottom])
 
 
 def _nice_ticks(lo: float, hi: float, n: int = 5) -> list[float]:

@@ -202,7 +202,7 @@ def test_comparison_table_marks_rows_against_the_prior():
 
 
 def test_error_breakdown_pools_pixels_per_distance_band_and_image_band():
-    from fdn.evaluation.metrics import error_breakdown
+    from fdn.evaluation.bands import error_breakdown
 
     gt = np.array([[2.0, 8.0], [15.0, 30.0], [0.0, 50.0]])  # 0: no surface; 50 > cap 40
     pred = np.array([[3.0, 8.0], [13.0, 60.0], [5.0, 5.0]])  # 60 is clamped to the cap

@@ -139,3 +139,10 @@ def test_fdn_eval_reports_the_baselines_and_the_curve(dataset, tmp_path):
     # metrics.md (in the eval folder) links the curve; a report elsewhere (the demo) asks for the table without it
     assert "![learning curve](curve.png)" in text
     assert "curve.png" not in metrics_markdown(res, curve=False)
+    # the error bands, for the model and the baselines, with a verdict per band
+    bands = res["bands"]
+    assert bands["cap"] == 40.0 and sum(b["pixels"] for b in bands["by_theta"]) == sum(b["pixels"] for b in bands["by_distance"]) > 0
+    assert res["baselines"]["prior"]["bands"]["by_theta"][0]["pixels"] == bands["by_theta"][0]["pixels"]
+    assert "Error by band at 40 m" in text and "| θ 0-30° |" in text and "Beats the prior" in text
+    pictures = sorted((tmp_path / "eval" / "pictures").glob("*.png"))
+    assert len(pictures) == 1

@@ -146,7 +146,7 @@ def evaluate_baselines(cfg: Config, data: str | Path | None = None, split: str =
                        max_frames: int = 0) -> dict[str, Any]:  # fmt: skip
     """Fit the baselines on ``train_split`` and score them on ``split`` as ``fdn eval`` scores a model.
 
-    Returns {"constant": {"metrics": {cap: ...}, "scale": {...}}, "prior": {...}, "fit": describe(...)}.
+    Returns {"constant": {"metrics": {cap: ...}, "scale": {...}, "bands": {...}}, "prior": {...}, "fit": describe(...)}.
     The comparison is fdn.evaluation.validation.HeldOutFrames (same crop, upsampling, pixel
     selection and metrics as fdn.evaluation.evaluate; tests/test_validation.py checks it).
     """
@@ -156,7 +156,7 @@ def evaluate_baselines(cfg: Config, data: str | Path | None = None, split: str =
     out: dict[str, Any] = {"fit": describe(fitted)}
     for name in BASELINE_NAMES:
         res = frames.evaluate(fitted.net(name))
-        out[name] = {"metrics": res["metrics"], "scale": res["scale"], "frames": res["frames"]}
+        out[name] = {"metrics": res["metrics"], "scale": res["scale"], "bands": res["bands"], "frames": res["frames"]}
     return out
 
 

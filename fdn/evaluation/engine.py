@@ -13,7 +13,8 @@ ground truth at its own resolution, the pixels to score); :func:`run` predicts
 them in batches through one ``predict`` function (:func:`network_predict` wraps a
 fdn.inference.DistancePredictor), resamples each prediction as the
 :class:`Protocol` says and adds it to an accumulator (fdn.evaluation.metrics.
-MetricAccumulator, or the protocol's own, e.g. KITTI's per-image scorer) and to the
+MetricAccumulator, or the protocol's own, e.g. KITTI's per-image scorer), to the error
+bands (fdn.evaluation.bands: distance, image rows, incidence angle) and to the
 accumulator of the frame's group (the release's cameras). ``on_frame`` sees each
 frame with its prediction (pictures, saved predictions).
 """
@@ -29,11 +30,12 @@ import numpy as np
 import torch
 
 from fdn.data.preprocessing import CropBox, network_camera
+from fdn.evaluation.bands import BandAccumulator, theta_degrees
 from fdn.evaluation.metrics import MetricAccumulator
 from fdn.inference import DistancePredictor, upsample
 
-__all__ = ["Accumulator", "EvalFrame", "EvaluationRun", "Protocol", "caps_json", "field_of_view", "network_predict",
-           "per_image_json", "run"]
+__all__ = ["Accumulator", "EvalFrame", "EvaluationRun", "Protocol", "caps_json", "crop_theta", "field_of_view",
+           "network_predict", "per_image_json", "run"]
 
 
 @dataclass
@@ -45,8 +47,9 @@ class EvalFrame:
     output); gt: [H, W] ground truth (distance or depth, as the
     protocol compares; 0 or non-finite = none) at its own resolution; valid: [H, W]
     bool pixels that may be scored (field of view, Eigen crop; None = all); group:
-    the per-group table it also counts in (None = none); meta: what the caller's
-    hooks need (the source's item).
+    the per-group table it also counts in (None = none); theta: [H, W] angle of
+    incidence in degrees (fdn.evaluation.bands; None: no incidence bands for this
+    frame); meta: what the caller's hooks need (the source's item).
     """
 
     name: str
@@ -55,6 +58,7 @@ class EvalFrame:
     gt: np.ndarray
     valid: np.ndarray | None = None
     group: str | None = None
+    theta: np.ndarray | None = None
     meta: Any = None
 
 
@@ -67,7 +71,9 @@ class Protocol:
     centres to the ground truth's size, fdn.inference.upsample), "inverse" (its
     inverse resized with OpenCV and inverted back, as monodepth2 resizes
     disparities) or "none" (the ground truth is already at the network size).
-    caps, median_scaling: fdn.evaluation.metrics.MetricAccumulator's.
+    caps, median_scaling: fdn.evaluation.metrics.MetricAccumulator's. band_cap: the cap
+    of the error bands (fdn.evaluation.bands; None: no bands). Bands are of the metric
+    (unscaled) prediction, so a median-scaled protocol has none.
     """
 
     name: str
@@ -75,12 +81,17 @@ class Protocol:
     resample: str = "bilinear"
     caps: tuple[float, ...] = (80.0, 40.0, 30.0)
     median_scaling: bool = False
+    band_cap: float | None = 40.0
 
     def __post_init__(self) -> None:
         if self.quantity not in ("distance", "depth"):
             raise ValueError(f"Protocol {self.name}: quantity must be 'distance' or 'depth', got {self.quantity!r}")
         if self.resample not in ("bilinear", "inverse", "none"):
             raise ValueError(f"Protocol {self.name}: resample must be 'bilinear', 'inverse' or 'none', got {self.resample!r}")
+
+    @property
+    def has_bands(self) -> bool:
+        return self.band_cap is not None and not self.median_scaling
 
     def compared(self, pred: torch.Tensor | np.ndarray, shape: tuple[int, int]) -> np.ndarray:
         """A prediction [h, w] at the resolution it is scored at, ``shape`` = the ground truth's."""
@@ -104,9 +115,10 @@ class Accumulator(_Interface):
 
 @dataclass
 class EvaluationRun:
-    """What :func:`run` returns: the accumulator, one per group, the scale ratios and the count of frames."""
+    """What :func:`run` returns: the accumulator, one per group, the error bands, the scale ratios, the frames."""
 
     accumulator: Any
+    bands: BandAccumulator | None = None
     groups: dict[str, Any] = field(default_factory=dict)
     ratios: list[float] = field(default_factory=list)
     frames: int = 0
@@ -143,7 +155,7 @@ def run(
     compared)`` is called after each frame is scored.
     """
     make = accumulator or (lambda: MetricAccumulator(caps=protocol.caps, median_scaling=protocol.median_scaling))
-    result = EvaluationRun(make())
+    result = EvaluationRun(make(), BandAccumulator(protocol.band_cap) if protocol.has_bands else None)
     top = max(protocol.caps)
 
     def score(batch: list[EvalFrame]) -> None:
@@ -153,6 +165,8 @@ def run(
             except ValueError as err:
                 raise ValueError(f"{frame.name}: {err}") from None
             record = result.accumulator.add(compared, frame.gt, valid=frame.valid, name=frame.name)
+            if result.bands is not None:
+                result.bands.add(compared, frame.gt, frame.valid, frame.theta)
             if frame.group is not None:
                 result.groups.setdefault(frame.group, make()).add(compared, frame.gt, valid=frame.valid, name=frame.name)
             entry = record.get(top) if isinstance(record, dict) else None
@@ -180,6 +194,11 @@ def _shape(frame: EvalFrame) -> tuple[int, ...] | None:
 def field_of_view(camera: Any, crop: CropBox) -> np.ndarray:
     """[crop.height, crop.width] bool: the pixels of the crop (at the recorded resolution) inside the field of view."""
     return network_camera(camera, crop, crop.width, crop.height).pixel_rays("cpu")[1].numpy()
+
+
+def crop_theta(camera: Any, crop: CropBox) -> np.ndarray:
+    """[crop.height, crop.width] angle of incidence (degrees) of the crop's pixels at the recorded resolution."""
+    return theta_degrees(network_camera(camera, crop, crop.width, crop.height))
 
 
 def caps_json(acc: MetricAccumulator) -> dict[str, dict[str, Any]]:

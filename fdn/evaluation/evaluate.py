@@ -56,7 +56,9 @@ from fdn.data.snippets import FrameDataset, sequences_for_split
 from fdn.errors import UserError
 from fdn.evaluation.baselines import baselines_if_available
 from fdn.evaluation.curve import draw_run_curve
-from fdn.evaluation.engine import EvalFrame, Protocol, caps_json, field_of_view, network_predict, per_image_json, run
+from fdn.evaluation.bands import theta_degrees
+from fdn.evaluation.engine import (EvalFrame, Protocol, caps_json, crop_theta, field_of_view, network_predict,
+                                   per_image_json, run)  # fmt: skip
 from fdn.evaluation.metrics import eigen_crop_mask
 from fdn.evaluation.report import PAPER_WOODSCAPE, metrics_markdown
 from fdn.data.subsets import evenly_spaced
@@ -69,7 +71,7 @@ __all__ = ["evaluate"]
 def _sequence_frames(frames: FrameDataset, order: Sequence[int], quantity: str, compare_at: str, eigen_crop: bool,
                      width: int, height: int) -> Iterator[EvalFrame]:  # fmt: skip
     """The frames of ``order`` with ground truth, as the protocol compares them (module docstring)."""
-    fov: dict[tuple[int, str], np.ndarray] = {}
+    fov: dict[tuple[int, str], tuple[np.ndarray, np.ndarray]] = {}  # (field of view, theta) per sequence
     for k, idx in enumerate(order):
         item = frames[idx]
         si, frame = frames.items[idx]
@@ -80,17 +82,17 @@ def _sequence_frames(frames: FrameDataset, order: Sequence[int], quantity: str, 
         if compare_at == "gt":
             gt = depth_full if depth_full is not None else item["distance_full"]
             if (si, "gt") not in fov:
-                fov[si, "gt"] = field_of_view(seq.folder.camera, seq.crop)
-            valid = fov[si, "gt"]
+                fov[si, "gt"] = field_of_view(seq.folder.camera, seq.crop), crop_theta(seq.folder.camera, seq.crop)
+            valid, theta = fov[si, "gt"]
         else:
             gt = resample_nearest(depth_full, width, height) if depth_full is not None else item["distance"][0].numpy()
             if (si, "net") not in fov:
-                fov[si, "net"] = item["camera"].pixel_rays("cpu")[1].numpy()
-            valid = fov[si, "net"]
+                fov[si, "net"] = item["camera"].pixel_rays("cpu")[1].numpy(), theta_degrees(item["camera"])
+            valid, theta = fov[si, "net"]
         if eigen_crop:
             valid = valid & eigen_crop_mask(*gt.shape)
-        yield EvalFrame(f"{seq.path.name}/{frame:06d}", item["image"], item["camera"], gt, valid,
-                        meta=(k, item, f"{seq.path.name}_{frame:06d}", depth_full))  # fmt: skip
+        yield EvalFrame(f"{seq.path.name}/{frame:06d}", item["image"], item["camera"], gt, valid, theta=theta,
+                        meta=(k, item, seq, frame))  # fmt: skip
 
 
 def evaluate(
@@ -146,21 +148,18 @@ def evaluate(
     vmax = min(float(max(caps)), cfg.model.max_distance)
 
     def on_frame(frame: EvalFrame, pred: Any, compared: np.ndarray) -> None:
-        k, item, stem, depth_full = frame.meta
+        k, item, seq, index = frame.meta
+        stem = f"{seq.path.name}_{index:06d}"
         if out is not None and save_predictions:
             write_npy(out / "predictions" / f"{stem}.npy", compared.astype(np.float32))
         if out is not None and k in picture_ids:
-            img = viz.to_uint8_rgb(item["image"])
-            gt_net = (resample_nearest(depth_full, cfg.data.width, cfg.data.height) if depth_full is not None
-                      else item["distance"][0].numpy())  # fmt: skip
-            pred_net = pred.numpy()
-            panel = viz.side_by_side(
-                [img, viz.colorize_distance(pred_net, vmax, 0.5), viz.colorize_distance(gt_net, vmax, 0.5),
-                 viz.colorize_error(np.where(gt_net > 0, pred_net, 0), gt_net)],
-                ["input", "prediction", "ground truth", "rel. error"],
-            )  # fmt: skip
-            # the distance panels' scale in metres (log, 0.5 m .. vmax)
-            viz.save_png(out / "pictures" / f"{stem}.png", viz.with_colorbar(panel, 0.5, vmax))
+            if compare_at == "gt":  # the recorded crop, at the ground truth's resolution
+                c = seq.crop
+                rgb = seq.folder.rgb(index)[c.y0 : c.y0 + c.height, c.x0 : c.x0 + c.width]
+            else:
+                rgb = viz.to_uint8_rgb(item["image"])
+            panel = viz.error_panel(rgb, compared, frame.gt, frame.valid, vmax, cap=protocol.band_cap or max(caps))
+            viz.save_png(out / "pictures" / f"{stem}.png", panel)
 
     tally = run(network_predict(predictor, quantity),
                 _sequence_frames(frames, order, quantity, compare_at, eigen_crop, cfg.data.width, cfg.data.height),
@@ -183,6 +182,7 @@ def evaluate(
         "metrics": {cap: entry["mean"] for cap, entry in caps_entries.items()},
         "caps": caps_entries,
         "scale_ratio": tally.scale_ratio,  # None without a value (strict JSON has no NaN)
+        "bands": tally.bands.results() if tally.bands is not None else None,
         "per_image": per_image_json(tally.accumulator),
         "paper_woodscape": PAPER_WOODSCAPE,
     }

@@ -27,7 +27,6 @@ __all__ = [
     "MetricAccumulator",
     "distance_metrics",
     "eigen_crop_mask",
-    "error_breakdown",
     "evaluation_mask",
     "median_scale",
     "median_scaled",
@@ -163,55 +162,6 @@ def median_scaled(pred: Any, gt: Any, cap: float = 80.0, min_distance: float = 1
     applied before ``distance_metrics`` clamps the prediction.
     """
     return pred * median_scale(pred, gt, cap, min_distance, valid)
-
-
-def error_breakdown(
-    preds: Sequence[Any],
-    gts: Sequence[Any],
-    valids: Sequence[Any],
-    cap: float = 40.0,
-    edges: Sequence[float] = (0.0, 5.0, 10.0, 20.0, 40.0),
-    row_bands: int = 3,
-    min_distance: float = 1e-3,
-) -> dict[str, list[dict[str, Any]]]:
-    """Where the error is: Abs Rel and d<1.25 pooled over the pixels of each ground-truth
-    distance band and of each horizontal image band (top to bottom).
-
-    preds, gts, valids: per image, [H, W] each (prediction at the ground truth's
-    resolution). Pixels as :func:`distance_metrics` selects them (gt in
-    (min_distance, cap], valid), predictions clamped to [min_distance, cap]. Bands are
-    [edges[i], edges[i+1]) (the last one closed); ``fraction`` is the band's share of
-    all evaluated pixels. Pooled, not a mean of per-image means: a band is a set of pixels.
-    Returns {"by_distance": [{"range": [lo, hi], "pixels", "fraction", "abs_rel", "a1"}, ...],
-    "by_rows": [{"rows": [r0, r1], ...}, ...]} (r0, r1 fractions of the height).
-    """
-    n_d = len(edges) - 1
-    sums = np.zeros((n_d, 3))  # pixels, sum |g - p| / g, count of max ratio < 1.25
-    rows = np.zeros((row_bands, 3))
-    for pred, gt, valid in zip(preds, gts, valids):
-        g = _to_numpy("gt", gt)
-        p = _match("pred", _to_numpy("pred", pred), g.shape)
-        mask = evaluation_mask(g, cap, min_distance, valid)
-        pc = np.clip(p, min_distance, cap)
-        rel = np.where(mask, np.abs(g - pc) / np.where(mask, g, 1.0), 0.0)
-        good = mask & (np.maximum(g / np.where(mask, pc, 1.0), pc / np.where(mask, g, 1.0)) < 1.25)
-        band = np.clip(np.searchsorted(np.asarray(edges, float), g, side="right") - 1, 0, n_d - 1)
-        for k in range(n_d):  # a handful of bands, vectorised over pixels
-            sel = mask & (band == k)
-            sums[k] += (sel.sum(), rel[sel].sum(), good[sel].sum())
-        row_of = (np.arange(g.shape[0]) * row_bands // g.shape[0])[:, None].repeat(g.shape[1], 1)
-        for k in range(row_bands):
-            sel = mask & (row_of == k)
-            rows[k] += (sel.sum(), rel[sel].sum(), good[sel].sum())
-    total = max(sums[:, 0].sum(), 1.0)
-
-    def entry(key: str, span: list[float], t: np.ndarray) -> dict[str, Any]:
-        n = int(t[0])
-        return {key: span, "pixels": n, "fraction": n / total, "abs_rel": t[1] / n if n else None,
-                "a1": t[2] / n if n else None}  # fmt: skip
-
-    return {"by_distance": [entry("range", [float(edges[k]), float(edges[k + 1])], sums[k]) for k in range(n_d)],
-            "by_rows": [entry("rows", [k / row_bands, (k + 1) / row_bands], rows[k]) for k in range(row_bands)]}
 
 
 def eigen_crop_mask(height: int, width: int) -> np.ndarray:

@@ -22,7 +22,8 @@ from fdn.config import Config
 from fdn.data.preprocessing import scaled_crop
 from fdn.data.subsets import evenly_spaced_items
 from fdn.errors import UserError
-from fdn.evaluation.engine import EvalFrame, Protocol, caps_json, field_of_view, network_predict, per_image_json, run
+from fdn.evaluation.engine import (EvalFrame, Protocol, caps_json, crop_theta, field_of_view, network_predict,
+                                   per_image_json, run)  # fmt: skip
 from fdn.evaluation.report import PAPER_WOODSCAPE, metrics_markdown
 from fdn.inference import DistancePredictor, prepare
 from fdn.sources.woodscape_release import ReleaseSample, WoodScapeRelease
@@ -38,7 +39,7 @@ def _release_frames(release: WoodScapeRelease, samples: Sequence[ReleaseSample],
         image, net_camera = prepare(release.rgb(s), cam, crop, cfg.data.width, cfg.data.height)
         gt = release.distance(s)[crop.y0 : crop.y0 + crop.height, crop.x0 : crop.x0 + crop.width]
         gt = np.where(np.isfinite(gt) & (gt > 0), gt, 0.0)
-        yield EvalFrame(s.id, image, net_camera, gt, field_of_view(cam, crop), group=s.camera)
+        yield EvalFrame(s.id, image, net_camera, gt, field_of_view(cam, crop), group=s.camera, theta=crop_theta(cam, crop))
 
 
 def evaluate_release(
@@ -82,6 +83,7 @@ def evaluate_release(
         "caps": caps_entries,
         "per_camera": {name: {cap: e["mean"] for cap, e in caps_json(a).items()} for name, a in sorted(tally.groups.items())},
         "scale_ratio": tally.scale_ratio if tally.ratios else float("nan"),
+        "bands": tally.bands.results() if tally.bands is not None else None,
         "per_image": per_image_json(tally.accumulator),
         "paper_woodscape": PAPER_WOODSCAPE,
     }

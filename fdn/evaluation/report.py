@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from typing import Any, Iterable
 
+from fdn.evaluation.bands import band_verdicts
 from fdn.evaluation.baselines import BASELINE_NAMES
 from fdn.evaluation.kitti_eigen import MAX_DEPTH, MIN_DEPTH
 from fdn.evaluation.metrics import METRIC_NAMES, MetricAccumulator
@@ -25,6 +26,7 @@ __all__ = [
     "PAPER_KITTI",
     "PAPER_WOODSCAPE",
     "accumulator_markdown",
+    "bands_markdown",
     "baseline_rows",
     "comparison_markdown",
     "kitti_markdown",
@@ -95,9 +97,48 @@ def metrics_markdown(results: dict[str, Any], title: str = "This checkpoint", cu
         prior = base["prior"]["metrics"]["40"]["abs_rel"]
         extra += (f"\nAt 40 m this checkpoint {'beats' if m40['abs_rel'] < prior else 'does not beat'} the "
                   f"image-blind per-pixel prior (Abs Rel {m40['abs_rel']:.3f} vs {prior:.3f}).\n")
+    if results.get("bands"):
+        extra += "\n" + bands_markdown(results["bands"], base, title)
     if curve and results.get("curve_png"):
         extra += f"\n![learning curve]({results['curve_png']})\n"
     return "\n".join(lines) + "\n" + extra
+
+
+def _band_label(kind: str, span: list[float]) -> str:
+    lo, hi = span
+    if kind == "by_distance":
+        return f"{lo:g}-{hi:g} m"
+    if kind == "by_rows":
+        names = {(0.0, 1 / 3): "top third", (1 / 3, 2 / 3): "middle third", (2 / 3, 1.0): "bottom third"}
+        return "rows " + next((n for (a, b), n in names.items() if abs(a - lo) < 1e-9 and abs(b - hi) < 1e-9),
+                              f"{lo:.2f}-{hi:.2f}")  # fmt: skip
+    return f"θ {lo:g}-{hi:g}°"
+
+
+def bands_markdown(bands: dict[str, Any], baselines: dict[str, Any] | None = None, title: str = "This checkpoint") -> str:
+    """The error per band (fdn.evaluation.bands): pooled Abs Rel and d<1.25 of the model and of each baseline,
+    with the verdict "beats the prior" per band (bands without pixels are left out)."""
+    names = [key for key in BASELINE_NAMES if baselines and baselines.get(key, {}).get("bands")]
+    head = ["Band", "Pixels", f"{title} Abs Rel", "δ<1.25", *(f"{BASELINE_NAMES[k]} Abs Rel" for k in names)]
+    verdicts = band_verdicts(bands, baselines["prior"]["bands"]) if "prior" in names else None
+    if verdicts is not None:
+        head.append("Beats the prior")
+    lines = [f"Error by band at {bands['cap']:g} m (pooled over the band's pixels):", "",
+             "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]  # fmt: skip
+    spans = {"by_distance": "range", "by_rows": "rows", "by_theta": "theta_deg"}
+    for kind, key in spans.items():
+        for k, b in enumerate(bands.get(kind, [])):
+            if not b["pixels"]:
+                continue
+            cells = [_band_label(kind, b[key]), f"{100 * b['fraction']:.0f}%", f"{b['abs_rel']:.3f}", f"{b['a1']:.3f}"]
+            for name in names:
+                ref = baselines[name]["bands"][kind][k]
+                cells.append("–" if ref["abs_rel"] is None else f"{ref['abs_rel']:.3f}")
+            if verdicts is not None:
+                v = verdicts[kind][k]
+                cells.append("–" if v is None else ("yes" if v else "no"))
+            lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def kitti_markdown(results: dict[str, Any], title: str = "This checkpoint") -> str:

@@ -33,8 +33,8 @@ from fdn.config import Config
 from fdn.data.snippets import FrameDataset, SnippetDataset, collate_snippets, sequences_for_split
 from fdn.data.subsets import evenly_spaced
 from fdn.errors import UserError
-from fdn.evaluation.engine import EvalFrame, Protocol, field_of_view, network_predict, run
-from fdn.evaluation.metrics import error_breakdown
+from fdn.evaluation.bands import error_breakdown
+from fdn.evaluation.engine import EvalFrame, Protocol, crop_theta, field_of_view, network_predict, run
 from fdn.inference import DistancePredictor, upsample
 
 __all__ = [
@@ -107,8 +107,8 @@ class HeldOutFrames:
         self.cfg, self.split, self.caps = cfg, split, tuple(float(c) for c in caps)
         frames = FrameDataset(sequences_for_split(data_cfg, split), data_cfg)
         order = evenly_spaced(len(frames), max_frames)
-        images, self.gt, self.valid, self.names, self.cameras = [], [], [], [], []
-        fov: dict[int, np.ndarray] = {}
+        images, self.gt, self.valid, self.theta, self.names, self.cameras = [], [], [], [], [], []
+        fov: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         for idx in order:
             si, frame = frames.items[idx]
             seq = frames.sequences[si]
@@ -116,10 +116,11 @@ class HeldOutFrames:
             if gt is None:
                 continue
             if si not in fov:  # field of view of the cropped recording's camera (as fdn.evaluation.evaluate)
-                fov[si] = field_of_view(seq.folder.camera, seq.crop)
+                fov[si] = field_of_view(seq.folder.camera, seq.crop), crop_theta(seq.folder.camera, seq.crop)
             images.append(seq.image(frame, data_cfg.width, data_cfg.height))
             self.gt.append(gt)
-            self.valid.append(fov[si])
+            self.valid.append(fov[si][0])
+            self.theta.append(fov[si][1])
             self.names.append(f"{seq.path.name}/{frame:06d}")
             self.cameras.append(seq.camera)
         if not images:
@@ -130,8 +131,8 @@ class HeldOutFrames:
         return len(self.gt)
 
     def _frames(self) -> list[EvalFrame]:
-        return [EvalFrame(name, image, camera, gt, valid)
-                for name, image, camera, gt, valid in zip(self.names, self.images, self.cameras, self.gt, self.valid)]
+        return [EvalFrame(name, image, camera, gt, valid, theta=theta) for name, image, camera, gt, valid, theta
+                in zip(self.names, self.images, self.cameras, self.gt, self.valid, self.theta)]  # fmt: skip
 
     def _predictor(self, net: torch.nn.Module) -> DistancePredictor:
         return DistancePredictor(net, self.cfg.model.output)
@@ -149,7 +150,8 @@ class HeldOutFrames:
         return [upsample(p, gt.shape) for p, gt in zip(self.predict(net, batch_size), self.gt)]
 
     def evaluate(self, net: torch.nn.Module, batch_size: int = 8) -> dict[str, Any]:
-        """{"metrics": {cap: mean-over-images metrics}, "scale": {cap: median of per-image median(gt/pred)}, "frames"}.
+        """{"metrics": {cap: mean-over-images metrics}, "scale": {cap: median of per-image median(gt/pred)},
+        "bands" (fdn.evaluation.bands at 40 m), "frames"}.
 
         The loop of fdn.evaluation.engine with ``fdn eval``'s fisheye protocol.
         """
@@ -157,11 +159,12 @@ class HeldOutFrames:
                     Protocol("held-out frames", caps=self.caps), batch_size=batch_size)  # fmt: skip
         res = tally.accumulator.results()
         return {"metrics": {f"{c:g}": res[c]["mean"] for c in self.caps},
-                "scale": {f"{c:g}": res[c]["scale_median"] for c in self.caps}, "frames": len(self)}  # fmt: skip
+                "scale": {f"{c:g}": res[c]["scale_median"] for c in self.caps},
+                "bands": tally.bands.results() if tally.bands is not None else None, "frames": len(self)}  # fmt: skip
 
     def breakdown(self, net: torch.nn.Module, cap: float = 40.0, batch_size: int = 8, **bands: Any) -> dict[str, Any]:
-        """fdn.evaluation.metrics.error_breakdown of ``net`` on these frames: Abs Rel per distance band and image band."""
-        return error_breakdown(self.predict_upsampled(net, batch_size), self.gt, self.valid, cap, **bands)
+        """fdn.evaluation.bands.error_breakdown of ``net`` on these frames: Abs Rel per distance, image and theta band."""
+        return error_breakdown(self.predict_upsampled(net, batch_size), self.gt, self.valid, cap, thetas=self.theta, **bands)
 
 
 class HeldOutSnippets:

@@ -376,7 +376,8 @@ class Trainer:
                     "network_size": [self.cfg.data.width, self.cfg.data.height]}  # fmt: skip
             self.curve = LearningCurve(self.out_dir / "curve.json", meta=meta,
                                        resume_step=self.step if self._resumed else None)  # fmt: skip
-        point = self.curve.add(self.step, train_s, metrics=res["metrics"], scale=res["scale"], pose=pose)
+        point = self.curve.add(self.step, train_s, metrics=res["metrics"], scale=res["scale"], pose=pose,
+                               bands=res["bands"])  # fmt: skip
         writer = self._tb()
         for cap, m in res["metrics"].items():
             if m is not None:

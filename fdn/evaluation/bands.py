@@ -1,0 +1,141 @@
+"""Where the error is: Abs Rel and d<1.25 per band of distance, of image rows and of incidence angle.
+
+A fisheye model can beat an image-blind map on average and lose to it where fisheye is
+hard: far away, and at large angles of incidence theta near the rim of the image, where
+the resolution per degree is lowest and the deformable layers are meant to help. The
+bands say where:
+
+* ``by_distance``: ground-truth distance in [edges[i], edges[i+1]) metres (the last band
+  closed at the cap), default 0-5, 5-10, 10-20, 20-40 m;
+* ``by_rows``: horizontal thirds of the compared image, top to bottom;
+* ``by_theta``: the pixel's angle of incidence in [edges[i], edges[i+1]) degrees,
+  default 0-30, 30-60, 60-90 and 90-180 (beyond the hemisphere: fisheye only). Frames
+  without a theta map (None) do not count in these bands.
+
+Every band is pooled over its pixels (a band is a set of pixels, not a mean of
+per-image means), with pixels selected as fdn.evaluation.metrics selects them
+(ground truth in (min_distance, cap], ``valid``) and predictions clamped to
+[min_distance, cap]. ``fraction`` is a band's share of the evaluated pixels.
+:func:`band_verdicts` says, per band, whether a model beats a reference (the prior).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import numpy as np
+
+from fdn.evaluation.metrics import _match, _to_numpy, evaluation_mask
+
+__all__ = ["DISTANCE_EDGES", "THETA_EDGES", "BandAccumulator", "band_verdicts", "error_breakdown", "theta_degrees"]
+
+#: Default distance bands (metres) and incidence-angle bands (degrees).
+DISTANCE_EDGES: tuple[float, ...] = (0.0, 5.0, 10.0, 20.0, 40.0)
+THETA_EDGES: tuple[float, ...] = (0.0, 30.0, 60.0, 90.0, 180.0)
+_KINDS = (("by_distance", "range"), ("by_rows", "rows"), ("by_theta", "theta_deg"))
+
+
+def theta_degrees(camera: Any) -> np.ndarray:
+    """Angle of incidence [H, W] (degrees, float64) of every pixel centre of ``camera``; NaN outside the model."""
+    import torch
+
+    rays, valid = camera.pixel_rays("cpu", dtype=torch.float64)
+    z = np.clip(rays[..., 2].numpy(), -1.0, 1.0)
+    return np.where(valid.numpy().astype(bool), np.degrees(np.arccos(z)), np.nan)
+
+
+class BandAccumulator:
+    """Pooled Abs Rel and d<1.25 per band, over many images (module docstring).
+
+    ``add(pred, gt, valid=None, theta=None)``: [H, W] each, the prediction at the ground
+    truth's resolution, theta in degrees. ``results()``: {"cap", "by_distance":
+    [{"range": [lo, hi], "pixels", "fraction", "abs_rel", "a1"}], "by_rows": [{"rows":
+    [r0, r1], ...}], "by_theta": [{"theta_deg": [lo, hi], ...}]} (abs_rel / a1 None for an
+    empty band).
+    """
+
+    def __init__(self, cap: float = 40.0, distance_edges: Sequence[float] = DISTANCE_EDGES, row_bands: int = 3,
+                 theta_edges: Sequence[float] = THETA_EDGES, min_distance: float = 1e-3) -> None:  # fmt: skip
+        for name, edges in (("distance_edges", distance_edges), ("theta_edges", theta_edges)):
+            if len(edges) < 2 or any(b <= a for a, b in zip(edges, edges[1:])):
+                raise ValueError(f"fdn.evaluation.bands: {name} must rise strictly, got {tuple(edges)}")
+        if row_bands < 1:
+            raise ValueError(f"fdn.evaluation.bands: row_bands must be >= 1, got {row_bands}")
+        self.cap, self.min_distance, self.row_bands = float(cap), float(min_distance), int(row_bands)
+        self.distance_edges = np.asarray(distance_edges, float)
+        self.theta_edges = np.asarray(theta_edges, float)
+        # per band: pixels, sum of |g - p| / g, count of max ratio < 1.25
+        self._sums = {"by_distance": np.zeros((len(distance_edges) - 1, 3)), "by_rows": np.zeros((row_bands, 3)),
+                      "by_theta": np.zeros((len(theta_edges) - 1, 3))}  # fmt: skip
+
+    @staticmethod
+    def _band_of(values: np.ndarray, edges: np.ndarray) -> np.ndarray:
+        return np.clip(np.searchsorted(edges, values, side="right") - 1, 0, len(edges) - 2)
+
+    def _pool(self, kind: str, band: np.ndarray, mask: np.ndarray, rel: np.ndarray, good: np.ndarray) -> None:
+        for k in range(self._sums[kind].shape[0]):  # a handful of bands, vectorised over pixels
+            sel = mask & (band == k)
+            self._sums[kind][k] += (sel.sum(), rel[sel].sum(), good[sel].sum())
+
+    def add(self, pred: Any, gt: Any, valid: Any = None, theta: Any = None) -> None:
+        g = _to_numpy("gt", gt)
+        p = _match("pred", _to_numpy("pred", pred), g.shape)
+        mask = evaluation_mask(g, self.cap, self.min_distance, valid)
+        pc = np.clip(p, self.min_distance, self.cap)
+        rel = np.where(mask, np.abs(g - pc) / np.where(mask, g, 1.0), 0.0)
+        good = mask & (np.maximum(g / np.where(mask, pc, 1.0), pc / np.where(mask, g, 1.0)) < 1.25)
+        self._pool("by_distance", self._band_of(g, self.distance_edges), mask, rel, good)
+        rows = (np.arange(g.shape[0]) * self.row_bands // g.shape[0])[:, None].repeat(g.shape[1], 1)
+        self._pool("by_rows", rows, mask, rel, good)
+        if theta is not None:
+            t = _match("theta", _to_numpy("theta", theta), g.shape)
+            known = np.isfinite(t)
+            self._pool("by_theta", self._band_of(np.where(known, t, 0.0), self.theta_edges), mask & known, rel, good)
+
+    def results(self) -> dict[str, Any]:
+        total = max(self._sums["by_distance"][:, 0].sum(), 1.0)
+        spans = {
+            "by_distance": [[float(a), float(b)] for a, b in zip(self.distance_edges, self.distance_edges[1:])],
+            "by_rows": [[k / self.row_bands, (k + 1) / self.row_bands] for k in range(self.row_bands)],
+            "by_theta": [[float(a), float(b)] for a, b in zip(self.theta_edges, self.theta_edges[1:])],
+        }
+        out: dict[str, Any] = {"cap": self.cap}
+        for kind, key in _KINDS:
+            out[kind] = []
+            for span, t in zip(spans[kind], self._sums[kind]):
+                n = int(t[0])
+                out[kind].append({key: span, "pixels": n, "fraction": n / total, "abs_rel": t[1] / n if n else None,
+                                  "a1": t[2] / n if n else None})  # fmt: skip
+        return out
+
+
+def band_verdicts(model: dict[str, Any], reference: dict[str, Any]) -> dict[str, list[bool | None]]:
+    """Per band: does ``model`` have a lower Abs Rel than ``reference`` (both :meth:`BandAccumulator.results`)?
+
+    None where either band is empty. Returns {"by_distance": [...], "by_rows": [...], "by_theta": [...]}.
+    """
+    out: dict[str, list[bool | None]] = {}
+    for kind, _ in _KINDS:
+        pairs = zip(model.get(kind, []), reference.get(kind, []))
+        out[kind] = [None if m["abs_rel"] is None or r["abs_rel"] is None else bool(m["abs_rel"] < r["abs_rel"])
+                     for m, r in pairs]  # fmt: skip
+    return out
+
+
+def error_breakdown(
+    preds: Sequence[Any],
+    gts: Sequence[Any],
+    valids: Sequence[Any],
+    cap: float = 40.0,
+    edges: Sequence[float] = DISTANCE_EDGES,
+    row_bands: int = 3,
+    min_distance: float = 1e-3,
+    thetas: Sequence[Any] | None = None,
+    theta_edges: Sequence[float] = THETA_EDGES,
+) -> dict[str, Any]:
+    """:class:`BandAccumulator` over whole lists: per image [H, W] predictions (at the ground
+    truth's resolution), ground truths, valid masks and (optionally) theta maps in degrees."""
+    acc = BandAccumulator(cap, edges, row_bands, theta_edges, min_distance)
+    for k, (pred, gt, valid) in enumerate(zip(preds, gts, valids)):
+        acc.add(pred, gt, valid, None if thetas is None else thetas[k])
+    return acc.results()
