@@ -61,6 +61,8 @@ def upsample(pred: torch.Tensor | np.ndarray, shape: tuple[int, int]) -> np.ndar
     How every protocol brings a prediction to the ground truth's (or the crop's) resolution.
     """
     t = torch.as_tensor(pred, dtype=torch.float32)
+    if tuple(t.shape) == tuple(shape):  # bilinear at scale 1 samples every pixel centre exactly: a copy
+        return t.numpy().copy()
     return F.interpolate(t[None, None], size=tuple(shape), mode="bilinear", align_corners=False)[0, 0].numpy()
 
 

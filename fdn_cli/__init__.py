@@ -22,6 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("fdn_cli.synth", "render synthetic fisheye sequences and datasets (Mitsuba 3)"),
     "train": ("fdn_cli.train", "train FisheyeDistanceNet (self-supervised, scale-aware)"),
     "eval": ("fdn_cli.eval", "evaluate a checkpoint against ground-truth distance"),
+    "score": ("fdn_cli.score", "score predictions of any model against exact ground truth (a frozen suite)"),
     "predict": ("fdn_cli.predict", "run a checkpoint on images, folders or videos"),
     "doctor": ("fdn_cli.doctor", "preflight a data folder: layout, calibrations, vehicle data, image sizes"),
     "export": ("fdn_cli.export", "export a checkpoint's distance network to ONNX (with a JSON sidecar)"),

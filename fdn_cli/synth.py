@@ -4,6 +4,7 @@
                      [--shading path|albedo] [--calib FILE] [--fps 30] --out DIR
     fdn synth dataset --config FILE --out DIR [--shard I/N]
     fdn synth verify DIR [--config FILE]
+    fdn synth suite --version 1 --out DIR [--shard I/N]   (the frozen test suites, synth/suite.py)
 
 Bad input (preset, size, numbers, calibration, output path) is reported in one
 line without a traceback; the exit status is 2. SIGTERM stops a render the way
@@ -22,6 +23,7 @@ from pathlib import Path
 from fdn.errors import UserError
 from synth.dataset import dataset_command, resolve_shard, verify_command
 from synth.release import main_release
+from synth.suite import render_suite
 from synth.sequence import MAX_FPS, MAX_WORLD_DURATION_S, MIN_FPS, SequenceError, parse_size, render_sequence
 
 __all__ = ["main"]
@@ -63,7 +65,7 @@ def _size(text: str) -> tuple[int, int]:
 
 def _parser(prog: str) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=prog, description="Render synthetic fisheye sequences (WoodScape schema) with Mitsuba 3.")
-    sub = p.add_subparsers(dest="command", required=True, metavar="{render,dataset,verify}")
+    sub = p.add_subparsers(dest="command", required=True, metavar="{render,dataset,verify,suite}")
     r = sub.add_parser("render", help="render one sequence folder (resumable)")
     r.add_argument("--preset", required=True, help="scene preset: city, residential, suburban, or a preset TOML file")
     r.add_argument("--seed", type=int, default=0, help="scene seed (also seeds the sampler)")
@@ -93,6 +95,11 @@ def _parser(prog: str) -> argparse.ArgumentParser:
     d.add_argument("--shard", default=None, metavar="I/N",
                    help="render shard I of N (0 <= I < N) so that N processes fill one folder; default: "
                         "$FDN_SHARD, else a Slurm job array's index, else everything")
+    s = sub.add_parser("suite", help="render a frozen, versioned test suite with suite.json (ground-truth SHA-256)")
+    s.add_argument("--version", type=_positive_int, required=True, help="suite version (synth/suite.py: SUITES)")
+    s.add_argument("--out", required=True)
+    s.add_argument("--no-progress", action="store_true")
+    s.add_argument("--shard", default=None, metavar="I/N", help="render shard I of N (as fdn synth dataset)")
     v = sub.add_parser("verify", help="list missing or incomplete frames of a dataset folder (exit 1 if any)")
     v.add_argument("dir", help="dataset folder")
     v.add_argument("--config", default=None, help="dataset TOML to check against (default: DIR/manifest.json)")
@@ -125,6 +132,18 @@ def main(argv: list[str] | None = None, prog: str = "fdn synth") -> int:
             signal.signal(signal.SIGTERM, previous)
 
 
+def _suite(args: argparse.Namespace) -> int:
+    shard = resolve_shard(args.shard)
+    record = render_suite(args.version, args.out, progress=not args.no_progress, shard=None if shard is None else shard[0])
+    if record is None:
+        print(f"{args.out}: other shards' sequences are not complete yet; the shard that completes the suite writes "
+              "suite.json")  # fmt: skip
+    else:
+        print(f"{Path(args.out) / 'suite.json'}: suite v{record['version']}, {len(record['ground_truth'])} ground-truth "
+              f"files hashed; score a model on it with fdn score --data {args.out} --predictions DIR")  # fmt: skip
+    return 0
+
+
 def _run(args: argparse.Namespace, prog: str) -> int:
     try:
         if args.command == "render":
@@ -150,6 +169,9 @@ def _run(args: argparse.Namespace, prog: str) -> int:
         elif args.command == "verify":
 
             return verify_command(args.dir, args.config)
+        elif args.command == "suite":
+
+            return _suite(args)
         elif args.layout == "woodscape-release":
 
             if resolve_shard(args.shard) is not None:

@@ -227,3 +227,25 @@ def random_directions(rng: np.random.Generator, n: int, theta_min: float = 0.0, 
 def directions():
     """Factory: random_directions(rng, n, theta_min=0, theta_max=pi)."""
     return random_directions
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory, front_json_path):
+    """A 160x120 dataset in the WoodScape schema: train_a and test_a, test_b (4 frames each, random distance
+    with 20% holes) with a manifest: what fdn eval, validation and fdn score are checked on."""
+    from fdn.geometry.camera import FisheyeCamera
+    from test_data import write_sequence
+
+    W, H = 160, 120
+    root = tmp_path_factory.mktemp("val")
+    calib = FisheyeCamera.from_woodscape(front_json_path).resized(W, H).to_woodscape()
+    rng = np.random.default_rng(0)
+    for name in ("train_a", "test_a", "test_b"):
+        seq = write_sequence(root / "ds" / name, calib, [20.0, 25.0, 20.0, 30.0], seed=len(name) + ord(name[-1]))
+        for f in range(4):
+            d = rng.uniform(1.0, 90.0, (H, W)).astype(np.float32)
+            d[rng.random((H, W)) < 0.2] = 0.0
+            np.save(seq / "distance" / f"{f:06d}.npy", d)
+    (root / "ds" / "manifest.json").write_text(json.dumps({"splits": {"train": ["train_a"],
+                                                                       "test": ["test_a", "test_b"]}}))  # fmt: skip
+    return root / "ds"

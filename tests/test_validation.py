@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import math
 
 import numpy as np
@@ -19,11 +18,8 @@ from fdn.evaluation.metrics import distance_metrics
 from fdn.data.subsets import evenly_spaced
 from fdn.evaluation.validation import (HeldOutFrames, HeldOutSnippets, pose_errors, rotation_error_deg,
                                        translation_angle_deg)  # fmt: skip
-from fdn.geometry.camera import FisheyeCamera
 from fdn.training.train import build_networks, save_model_checkpoint
-from test_data import write_sequence
 
-W, H = 160, 120
 
 
 def test_rotation_and_translation_errors_against_scipy():
@@ -54,22 +50,6 @@ def test_pose_errors_of_a_known_perturbation():
 def test_evenly_spaced():
     assert evenly_spaced(5, 0) == [0, 1, 2, 3, 4] and evenly_spaced(5, 9) == [0, 1, 2, 3, 4]
     assert evenly_spaced(11, 3) == [0, 5, 10]
-
-
-@pytest.fixture(scope="module")
-def dataset(tmp_path_factory, front_json_path):
-    root = tmp_path_factory.mktemp("val")
-    calib = FisheyeCamera.from_woodscape(front_json_path).resized(W, H).to_woodscape()
-    rng = np.random.default_rng(0)
-    for name in ("train_a", "test_a", "test_b"):
-        seq = write_sequence(root / "ds" / name, calib, [20.0, 25.0, 20.0, 30.0], seed=len(name) + ord(name[-1]))
-        for f in range(4):
-            d = rng.uniform(1.0, 90.0, (H, W)).astype(np.float32)
-            d[rng.random((H, W)) < 0.2] = 0.0
-            np.save(seq / "distance" / f"{f:06d}.npy", d)
-    (root / "ds" / "manifest.json").write_text(json.dumps({"splits": {"train": ["train_a"],
-                                                                       "test": ["test_a", "test_b"]}}))  # fmt: skip
-    return root / "ds"
 
 
 def test_held_out_frames_reproduce_fdn_eval(dataset, tmp_path):

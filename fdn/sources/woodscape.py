@@ -145,13 +145,22 @@ class SequenceFolder:
             raise MissingDataError(f"{p}: file not found")
         return p
 
+    def rgb_path(self, i: int) -> Path:
+        """The image file of frame i (MissingDataError for an unknown frame)."""
+        p = self._rgb.get(int(i))
+        if p is None:
+            raise MissingDataError(f"{self.path}: no frame {i}")
+        return p
+
+    def distance_path(self, i: int) -> Path:
+        """The ground-truth distance file of frame i (MissingDataError when it does not exist)."""
+        return self._find("distance", i, ".npy")
+
     def rgb(self, i: int) -> np.ndarray:
         """uint8 [H, W, 3] RGB of frame i."""
         import cv2
 
-        p = self._rgb.get(int(i))
-        if p is None:
-            raise MissingDataError(f"{self.path}: no frame {i}")
+        p = self.rgb_path(i)
         img = cv2.imread(str(p), cv2.IMREAD_COLOR)
         if img is None:
             raise FormatError(f"{p}: not a readable image")
@@ -168,7 +177,7 @@ class SequenceFolder:
 
     def distance(self, i: int) -> np.ndarray:
         """float32 [H, W] metres of frame i, 0 = no surface (MissingDataError if absent)."""
-        p = self._find("distance", i, ".npy")
+        p = self.distance_path(i)
         try:
             d = np.load(p, allow_pickle=False)
         except (ValueError, OSError) as e:
