@@ -18,7 +18,8 @@ Two kinds, shared code in ``common`` (commit, machine, atomic records, timing, F
 - **experiments**, what the method achieves against ground truth (trained models;
   ``make absrel``): ``absrel`` (the Abs Rel benchmark, the oracle ladder, sweeps, the
   ablation over seeds, ``--check``), ``resolution`` (why the method depends on the input
-  resolution) and ``gate`` (the regression gate of the published model, published.json).
+  resolution), ``gate`` (the regression gate of the published model, published.json) and
+  ``suite`` (the frozen suite's results table, suite_v1.json, through ``fdn score``).
   Writing the published model is not a benchmark's: ``fdn publish`` (fdn_cli/publish.py).
 
 The API, which the tests import (change it with them):
@@ -34,6 +35,7 @@ The API, which the tests import (change it with them):
 - ``resolution``: flow_bands, landscape, gradient_shares, truth_or_prediction, breakdown;
 - ``gate``: RECORD, TOLERANCE, GATE_DATASET, GATE_KEYS, render_gate, evaluate_weights,
   drift, check.
+- ``suite``: WORK, predict_published, write_baselines, spread, rerender_check.
 
 The tests also reach two internal helpers, ``bench_train._env`` and ``resolution._snippets``.
 """

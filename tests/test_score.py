@@ -200,3 +200,15 @@ def test_a_suite_renders_reproducibly_and_score_checks_its_hashes(tmp_path):
         score(root, preds)
     flagged = score(root, preds, allow_suite_mismatch=True)
     assert flagged["suite"]["verified"] is False and flagged["suite"]["mismatch"] == [f"{rel}: SHA-256 differs from suite.json"]
+
+
+def test_the_suite_records_spread_over_scenes_is_a_t_interval():
+    from benchmarks.suite import spread
+
+    per_image = [{"name": f"s{k}/{f:06d}", "metrics": {"40": {"abs_rel": v}}}
+                 for k, v in enumerate([0.1, 0.2, 0.3]) for f in range(2)]  # fmt: skip
+    per_image.append({"name": "s3/000000", "metrics": {"40": None}})  # a frame without pixels at 40 m: not counted
+    out = spread(per_image)
+    assert out["scenes"] == 3 and out["per_scene"] == {"s0": 0.1, "s1": 0.2, "s2": 0.3}
+    assert out["mean"] == pytest.approx(0.2) and out["std"] == pytest.approx(0.1)
+    assert out["ci95"] == pytest.approx([0.2 - 4.303 * 0.1 / 3**0.5, 0.2 + 4.303 * 0.1 / 3**0.5])  # t(0.975, 2 dof)
