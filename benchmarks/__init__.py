@@ -19,7 +19,8 @@ Two kinds, shared code in ``common`` (commit, machine, atomic records, timing, F
   ``make absrel``): ``absrel`` (the Abs Rel benchmark, the oracle ladder, sweeps, the
   ablation over seeds, ``--check``), ``resolution`` (why the method depends on the input
   resolution), ``gate`` (the regression gate of the published model, published.json) and
-  ``suite`` (the frozen suite's results table, suite_v1.json, through ``fdn score``).
+  ``suite`` (the frozen suite's results table, suite_v1.json, through ``fdn score``);
+  ``camera_fit`` records the conversion fit between camera models (camera_fit.json).
   Writing the published model is not a benchmark's: ``fdn publish`` (fdn_cli/publish.py).
 
 The API, which the tests import (change it with them):
@@ -36,6 +37,7 @@ The API, which the tests import (change it with them):
 - ``gate``: RECORD, TOLERANCE, GATE_DATASET, GATE_KEYS, render_gate, evaluate_weights,
   drift, check.
 - ``suite``: WORK, predict_published, write_baselines, spread, rerender_check.
+- ``camera_fit``: main (the Kannala-Brandt fit of the front camera, camera_fit.json).
 
 The tests also reach two internal helpers, ``bench_train._env`` and ``resolution._snippets``.
 """

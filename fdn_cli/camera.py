@@ -19,7 +19,7 @@ import numpy as np
 from fdn.errors import UserError
 from fdn.geometry.camera_info import describe
 from fdn.paths import default_calibration, default_image
-from fdn.sources.base import load_calibration
+from fdn.sources.calibration import load_camera
 from fdn.viz import draw_theta_isolines, save_png
 
 __all__ = ["check_output_path", "main"]
@@ -47,7 +47,9 @@ def check_output_path(path: Path, option: str = "--out") -> None:
 def main(argv: list[str], prog: str = "fdn camera") -> int:
     """``fdn camera``: print the field of view of a calibration and write its isolines picture."""
     parser = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
-    parser.add_argument("--calib", type=Path, default=None, help="WoodScape calibration JSON (default: the front camera)")
+    parser.add_argument("--calib", type=Path, default=None,
+                        help="calibration: WoodScape JSON (any intrinsic.model), OpenCV fisheye YAML / JSON or KITTI-360 "
+                             "YAML (default: the front camera)")
     parser.add_argument("--image", type=Path, default=None, help="image to draw on (default: the real front image when the default calibration is used)")
     parser.add_argument("--step", type=float, default=15.0, help="isoline step in degrees (default 15)")
     parser.add_argument("--out", type=Path, default=Path("camera_isolines.png"), help="picture to write")
@@ -56,7 +58,7 @@ def main(argv: list[str], prog: str = "fdn camera") -> int:
         parser.error(f"--step must be a number of degrees in (0, 180], got {args.step}")
     check_output_path(args.out)
     calib = args.calib or default_calibration()
-    camera = load_calibration(calib)  # a folder, non-UTF-8, bad fields: CalibrationError naming the file
+    camera = load_camera(calib)  # a folder, non-UTF-8, bad fields: CalibrationError naming the file
     image_path = args.image if args.image is not None else (default_image() if args.calib is None else None)
     if image_path is not None:
         bgr = cv2.imread(str(image_path), cv2.IMREAD_COLOR)

@@ -16,7 +16,7 @@ from fdn.checkpoint import check_output_dir
 from fdn.errors import UserError
 from fdn.inference import Predictor, iter_inputs
 from fdn.nn.precision import PRECISIONS, resolve_precision
-from fdn.sources.base import load_calibration
+from fdn.sources.calibration import load_camera
 
 __all__ = ["main"]
 
@@ -42,7 +42,7 @@ def main(argv: Sequence[str] | None = None, prog: str = "fdn predict") -> int:
     if args.every < 1:
         raise UserError(f"--every must be >= 1, got {args.every}")
     out = check_output_dir(args.out)  # before loading anything
-    camera = load_calibration(args.calib)
+    camera = load_camera(args.calib)
     predictor = Predictor(args.checkpoint, camera, crop=args.crop, device=args.device, precision=args.precision)
     try:
         resolve_precision(args.precision, predictor.device)

@@ -29,6 +29,7 @@ from fdn.nn import _ext
 __all__ = [
     "CalibrationError",
     "CameraModel",
+    "Extrinsic",
     "FisheyeCamera",
     "PinholeCamera",
     "depth_to_distance",
@@ -224,7 +225,62 @@ def check_field_of_view(camera: "FisheyeCamera") -> "FisheyeCamera":
     raise CalibrationError(f"{src}: field {field}: no usable field of view: {found}")
 
 
-class FisheyeCamera(CameraModel):
+class Extrinsic:
+    """The camera -> vehicle pose of a calibration (WoodScape's ``extrinsic``): a unit quaternion, scalar-last
+    (x, y, z, w), and a translation in metres; optional (a camera without it has no ``T_vehicle_camera``)."""
+
+    source: str
+    _quaternion: list[float] | None = None
+    _translation: list[float] | None = None
+
+    def _set_extrinsic(self, quaternion: Any, translation: Any, src: str) -> None:
+        self._quaternion = None if quaternion is None else [float(q) for q in quaternion]
+        self._translation = None if translation is None else [float(t) for t in translation]
+        if (self._quaternion is None) != (self._translation is None):
+            raise CalibrationError(f"{src}: extrinsic needs both 'quaternion' and 'translation'")
+        if self._quaternion is not None:
+            if len(self._quaternion) != 4 or not all(map(math.isfinite, self._quaternion)):
+                raise CalibrationError(f"{src}: field 'extrinsic.quaternion' must be 4 finite numbers")
+            if abs(np.linalg.norm(self._quaternion) - 1.0) > 1e-3:
+                raise CalibrationError(
+                    f"{src}: field 'extrinsic.quaternion' is not a unit quaternion "
+                    f"(norm {np.linalg.norm(self._quaternion):.6f})"
+                )
+            if len(self._translation) != 3 or not all(map(math.isfinite, self._translation)):
+                raise CalibrationError(f"{src}: field 'extrinsic.translation' must be 3 finite numbers")
+
+    @property
+    def has_extrinsic(self) -> bool:
+        return self._quaternion is not None
+
+    @property
+    def quaternion(self) -> tuple[float, float, float, float]:
+        """Extrinsic rotation camera -> vehicle, scalar-last (x, y, z, w)."""
+        self._require_extrinsic()
+        return tuple(self._quaternion)  # type: ignore[return-value]
+
+    @property
+    def translation(self) -> tuple[float, float, float]:
+        self._require_extrinsic()
+        return tuple(self._translation)  # type: ignore[return-value]
+
+    @property
+    def T_vehicle_camera(self) -> np.ndarray:
+        """4x4 float64 pose mapping camera points into the vehicle frame (ISO 8855)."""
+        self._require_extrinsic()
+        from scipy.spatial.transform import Rotation
+
+        T = np.eye(4)
+        T[:3, :3] = Rotation.from_quat(self._quaternion).as_matrix()
+        T[:3, 3] = self._translation
+        return T
+
+    def _require_extrinsic(self) -> None:
+        if self._quaternion is None:
+            raise CalibrationError(f"{self.source}: missing field 'extrinsic' (camera -> vehicle pose)")
+
+
+class FisheyeCamera(Extrinsic, CameraModel):
     """WoodScape "radial_poly" fisheye camera (paper Eqs. 1-5).
 
     Projection of X = (x, y, z): chi = sqrt(x^2 + y^2), theta = atan2(chi, z)
@@ -281,20 +337,7 @@ class FisheyeCamera(CameraModel):
             )
         self.cx_offset, self.cy_offset, self.aspect_ratio = float(cx_offset), float(cy_offset), float(aspect_ratio)
         self.name = str(name)
-        self._quaternion = None if quaternion is None else [float(q) for q in quaternion]
-        self._translation = None if translation is None else [float(t) for t in translation]
-        if (self._quaternion is None) != (self._translation is None):
-            raise CalibrationError(f"{src}: extrinsic needs both 'quaternion' and 'translation'")
-        if self._quaternion is not None:
-            if len(self._quaternion) != 4 or not all(map(math.isfinite, self._quaternion)):
-                raise CalibrationError(f"{src}: field 'extrinsic.quaternion' must be 4 finite numbers")
-            if abs(np.linalg.norm(self._quaternion) - 1.0) > 1e-3:
-                raise CalibrationError(
-                    f"{src}: field 'extrinsic.quaternion' is not a unit quaternion "
-                    f"(norm {np.linalg.norm(self._quaternion):.6f})"
-                )
-            if len(self._translation) != 3 or not all(map(math.isfinite, self._translation)):
-                raise CalibrationError(f"{src}: field 'extrinsic.translation' must be 3 finite numbers")
+        self._set_extrinsic(quaternion, translation, src)
 
         self.theta_limit = self._monotonic_limit()
         self.rho_limit = self.rho_numpy(self.theta_limit)
@@ -408,36 +451,6 @@ class FisheyeCamera(CameraModel):
     @property
     def cy(self) -> float:
         return self.height / 2 + self.cy_offset - 0.5
-
-    @property
-    def has_extrinsic(self) -> bool:
-        return self._quaternion is not None
-
-    @property
-    def quaternion(self) -> tuple[float, float, float, float]:
-        """Extrinsic rotation camera -> vehicle, scalar-last (x, y, z, w)."""
-        self._require_extrinsic()
-        return tuple(self._quaternion)  # type: ignore[return-value]
-
-    @property
-    def translation(self) -> tuple[float, float, float]:
-        self._require_extrinsic()
-        return tuple(self._translation)  # type: ignore[return-value]
-
-    @property
-    def T_vehicle_camera(self) -> np.ndarray:
-        """4x4 float64 pose mapping camera points into the vehicle frame (ISO 8855)."""
-        self._require_extrinsic()
-        from scipy.spatial.transform import Rotation
-
-        T = np.eye(4)
-        T[:3, :3] = Rotation.from_quat(self._quaternion).as_matrix()
-        T[:3, 3] = self._translation
-        return T
-
-    def _require_extrinsic(self) -> None:
-        if self._quaternion is None:
-            raise CalibrationError(f"{self.source}: missing field 'extrinsic' (camera -> vehicle pose)")
 
     # -- the polynomial -------------------------------------------------------
     def rho_numpy(self, theta: np.ndarray | float) -> np.ndarray:

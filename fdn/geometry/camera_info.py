@@ -1,20 +1,23 @@
-"""Field-of-view figures of a fisheye camera: what ``fdn camera``, ``fdn doctor`` and the demo print."""
+"""Field-of-view figures of a fisheye camera (any model): what ``fdn camera``, ``fdn doctor`` and the demo print."""
 
 from __future__ import annotations
 
 import math
 
-from fdn.geometry.camera import FisheyeCamera
+from typing import Any
 
 __all__ = ["describe"]
 
 
-def describe(camera: FisheyeCamera) -> dict[str, float]:
-    """Field-of-view figures of a fisheye camera (degrees and pixels)."""
+def describe(camera: Any) -> dict[str, Any]:
+    """Field-of-view figures of a fisheye camera (degrees and pixels): WoodScape's polynomial
+    (fdn.geometry.camera.FisheyeCamera) or a central model (fdn.geometry.central); radii are
+    pixels along the image's x axis."""
     fov = camera.fov_degrees()
     theta = camera.pixel_theta()
     rho_90 = float(camera.rho_numpy(math.pi / 2))
     return {
+        "model": getattr(camera, "MODEL", "radial_poly"),
         "width": camera.width,
         "height": camera.height,
         "fov_horizontal_deg": fov["horizontal"],

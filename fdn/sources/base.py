@@ -19,7 +19,8 @@ from typing import Any
 import numpy as np
 
 from fdn.errors import UserError
-from fdn.geometry.camera import CalibrationError, FisheyeCamera
+from fdn.geometry.camera import CalibrationError, CameraModel, FisheyeCamera
+from fdn.geometry.central import CENTRAL_MODELS, CentralCamera
 
 __all__ = [
     "FormatError",
@@ -60,8 +61,13 @@ def read_json(path: str | os.PathLike) -> Any:
         raise FormatError(f"{path}: invalid JSON at line {e.lineno} column {e.colno}: {e.msg}") from None
 
 
-def load_calibration(path: str | os.PathLike) -> FisheyeCamera:
-    """WoodScape calibration JSON -> FisheyeCamera (CalibrationError names file and field)."""
+def load_calibration(path: str | os.PathLike) -> CameraModel:
+    """WoodScape-layout calibration JSON -> its camera (CalibrationError names file and field).
+
+    ``intrinsic.model`` "radial_poly" (or absent): WoodScape's polynomial, FisheyeCamera;
+    "kannala_brandt", "unified", "eucm", "double_sphere": fdn.geometry.central. Other
+    formats (OpenCV, KITTI-360): fdn.sources.calibration.load_camera.
+    """
     path = Path(path)
     if path.is_dir():
         raise CalibrationError(f"{path}: is a folder, expected a calibration JSON file")
@@ -73,7 +79,11 @@ def load_calibration(path: str | os.PathLike) -> FisheyeCamera:
         raise CalibrationError(str(e)) from None
     if not isinstance(data, dict):
         raise CalibrationError(f"{path}: expected a JSON object with 'intrinsic' and 'extrinsic'")
+    intrinsic = data.get("intrinsic")
+    model = intrinsic.get("model", "radial_poly") if isinstance(intrinsic, dict) else "radial_poly"
     try:
+        if model in CENTRAL_MODELS:
+            return CentralCamera.from_dict(data, source=path)
         return FisheyeCamera.from_woodscape(path)
     except CalibrationError:
         raise

@@ -40,6 +40,7 @@ import numpy as np
 
 from fdn.errors import UserError
 from fdn.geometry.camera import CalibrationError, FisheyeCamera
+from fdn.geometry.central import CentralCamera
 from fdn.geometry.camera_info import describe
 from fdn.sources.base import image_size, load_calibration, read_json
 from fdn.sources.dataset import DatasetFolder
@@ -141,7 +142,7 @@ class _Checker:
         self._folder_start = len(self.report.problems)
 
     # -- calibration
-    def calibration(self, path: Path) -> FisheyeCamera | None:
+    def calibration(self, path: Path) -> Any:
         try:
             text = path.read_text(encoding="utf-8")
         except FileNotFoundError:
@@ -216,7 +217,7 @@ def _snippets(static: Sequence[bool], n: int) -> tuple[int, int]:
 def _camera_cells(cam: Any) -> list[str]:
     if cam is None:
         return ["?", "?", "?", "?"]
-    if isinstance(cam, FisheyeCamera):
+    if isinstance(cam, (FisheyeCamera, CentralCamera)):  # any fisheye model
         info = describe(cam)
         return [f"{cam.width}x{cam.height}", f"{info['fov_horizontal_deg']:.0f}x{info['fov_vertical_deg']:.0f}",
                 f"{info['image_circle_90deg_radius_px']:.0f}", f"{info['theta_max_deg']:.0f}"]  # fmt: skip
