@@ -52,7 +52,7 @@ from fdn.errors import UserError
 from fdn.geometry.camera import CalibrationError
 from fdn.paths import default_calibration
 from fdn.schema import ConfigError
-from fdn.sources.base import load_calibration
+from fdn.sources.calibration import load_camera
 from fdn.sources.woodscape import MAX_FRAME_INTERVAL_US, MIN_FRAME_INTERVAL_US
 from synth import scene
 from synth.io import write_json, write_npy, write_ply, write_png
@@ -264,7 +264,7 @@ def _check_float(value: Any, name: str, lo: float, hi: float, hi_open: bool = Fa
 def _load_camera(calib: str | os.PathLike | None, size: tuple[int, int]):
 
     path = Path(calib) if calib is not None else default_calibration_path()
-    camera = load_calibration(path)  # a missing file, a folder, non-UTF-8, bad fields: one line naming it
+    camera = load_camera(path)  # any model (fdn.sources.calibration); a missing file, bad fields: one line naming it
     if not camera.has_extrinsic:
         raise CalibrationError(f"{path}: missing field 'extrinsic' (needed to place the camera on the vehicle)")
     return path, camera.resized(*size)

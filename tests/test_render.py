@@ -24,6 +24,30 @@ def front() -> FisheyeCamera:
     return FisheyeCamera.from_woodscape(default_calibration_path())
 
 
+def _central(kind: type, params: tuple, front: FisheyeCamera, corner_theta_deg: float = 100.0):
+    """A central model on the front camera's image and extrinsic, its focal length set so the
+    farthest corner sees ``corner_theta_deg``."""
+    unit = kind(front.width, front.height, 1.0, 1.0, front.cx, front.cy, params)
+    f = front.image_radius / float(unit.radius_of_theta(math.radians(corner_theta_deg)))
+    return kind(front.width, front.height, f, f, front.cx, front.cy, params, quaternion=front.quaternion,
+                translation=front.translation, name=kind.MODEL)  # fmt: skip
+
+
+@pytest.fixture(scope="module", params=["radial_poly", "kannala_brandt", "unified", "eucm", "double_sphere"])
+def any_camera(request, front):
+    """Every camera model the renderer must image exactly: WoodScape's polynomial and the central models."""
+    from fdn.geometry.central import DoubleSphereCamera, ExtendedUnifiedCamera, UnifiedCamera, fit_kannala_brandt
+
+    if request.param == "radial_poly":
+        return front
+    if request.param == "kannala_brandt":
+        return fit_kannala_brandt(front)[0]
+    kind, params, corner = {"unified": (UnifiedCamera, {"xi": 0.9}, 100.0),
+                            "eucm": (ExtendedUnifiedCamera, (0.6, 1.1), 100.0),
+                            "double_sphere": (DoubleSphereCamera, (-0.1, 0.55), 100.0)}[request.param]  # fmt: skip
+    return _central(kind, params, front, corner)
+
+
 def _texture(seed: int = 0, n: int = 64) -> np.ndarray:
     """Smooth random tileable sRGB texture in [0.1, 0.9] (low-pass in Fourier space: periodic)."""
     rng = np.random.default_rng(seed)
@@ -81,9 +105,9 @@ def _rays(renderer: Renderer, time_s: float = 0.0):
     return o, d.reshape(-1, 3).astype(np.float64), valid.reshape(-1)
 
 
-def test_plane_distance_closed_form(front):
-    """Ground and a tilted wall: distance == closed-form ray-plane t (rel <= 1e-5); sky == 0."""
-    cam = front.resized(160, 120)
+def test_plane_distance_closed_form(any_camera):
+    """Ground and a tilted wall: distance == closed-form ray-plane t (rel <= 1e-5); sky == 0 (every camera model)."""
+    cam = any_camera.resized(160, 120)
     ground = (np.array([-300.0, -300.0, 0.0]), np.array([600.0, 0, 0]), np.array([0, 600.0, 0]))
     wall = (np.array([18.0, -20.0, -1.0]), np.array([-6.0, 40.0, 0.0]), np.array([3.0, 1.0, 9.0]))
     world = _world([_quad("ground", *ground, 4.0, category="road"), _quad("wall", *wall, 3.0)])
@@ -132,9 +156,9 @@ def test_sphere_distance_closed_form(front):
     assert np.all(dist[~hit & valid] == 0)
 
 
-def test_markers_land_on_projection(front):
-    """Centroid of each small marker's pixels == camera.project(X) within 0.5 px, up to the FOV edge."""
-    cam = front.resized(320, 240)
+def test_markers_land_on_projection(any_camera):
+    """Centroid of each small marker's pixels == camera.project(X) within 0.5 px, up to the FOV edge (every model)."""
+    cam = any_camera.resized(320, 240)
     T_wc = _world([]).ego.T_world_camera(0.0, cam.T_vehicle_camera)
     W, H = cam.width, cam.height
     # target pixels from the centre out to 7 px inside the corners (theta up to ~theta_max)

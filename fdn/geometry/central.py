@@ -149,6 +149,11 @@ class CentralCamera(Extrinsic, CameraModel):
         r = torch.hypot(mx, my)
         return torch.where(ok, r, torch.full_like(r, math.nan)).numpy()
 
+    @property
+    def aspect_ratio(self) -> float:
+        """fy / fx: how much taller than wide a pixel's footprint is (WoodScape's aspect_ratio)."""
+        return self.fy / self.fx
+
     def rho_numpy(self, theta: np.ndarray | float) -> np.ndarray:
         """Image radius in pixels (x axis) of the incidence angle theta: fx |(mx, my)| (NaN outside the domain)."""
         return self.fx * self.radius_of_theta(theta)
