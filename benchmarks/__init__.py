@@ -20,7 +20,8 @@ Two kinds, shared code in ``common`` (commit, machine, atomic records, timing, F
   ablation over seeds, ``--check``), ``resolution`` (why the method depends on the input
   resolution), ``gate`` (the regression gate of the published model, published.json) and
   ``suite`` (the frozen suite's results table, suite_v1.json, through ``fdn score``);
-  ``camera_fit`` records the conversion fit between camera models (camera_fit.json).
+  ``camera_fit`` records the conversion fit between camera models (camera_fit.json) and
+  ``camera_models`` the learning gate through each of them (camera_models.json).
   Writing the published model is not a benchmark's: ``fdn publish`` (fdn_cli/publish.py).
 
 The API, which the tests import (change it with them):
@@ -37,7 +38,9 @@ The API, which the tests import (change it with them):
 - ``gate``: RECORD, TOLERANCE, GATE_DATASET, GATE_KEYS, render_gate, evaluate_weights,
   drift, check.
 - ``suite``: WORK, predict_published, write_baselines, spread, rerender_check.
-- ``camera_fit``: main (the Kannala-Brandt fit of the front camera, camera_fit.json).
+- ``camera_fit``: main (the Kannala-Brandt fit of the front camera, camera_fit.json);
+- ``camera_models``: cameras, gate (the learning gate through every camera model, camera_models.json);
+- ``gate`` also holds LEARNING_GATE_SET, LEARNING_GATE_STEPS (tests/test_learning_gate.py's set).
 
 The tests also reach two internal helpers, ``bench_train._env`` and ``resolution._snippets``.
 """

@@ -56,6 +56,26 @@ suburban = [103]
 """
 GATE_KEYS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1")
 
+#: The learning gate's set (tests/test_learning_gate.py, benchmarks/camera_models.py): three training scenes and a
+#: held-out one (another seed), at the benchmark's rendering settings.
+LEARNING_GATE_SET = """name = "learning_gate"
+frames = 16
+size = "320x240"
+fps = 15
+shading = "path"
+spp = 8
+
+[splits.train]
+city = [1]
+residential = [2]
+suburban = [3]
+
+[splits.test]
+city = [101]
+"""
+#: Its training steps.
+LEARNING_GATE_STEPS = 120
+
 
 def render_gate(folder: Path) -> Path:
     """Render (or resume) the gate set into ``folder``; returns the dataset folder."""

@@ -11,14 +11,13 @@ stage must run through the model and produce finite, complete outputs.
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from fdn.geometry.camera import FisheyeCamera
-from fdn.geometry.central import DoubleSphereCamera, fit_kannala_brandt
+from fdn.geometry.central import DoubleSphereCamera, fit_kannala_brandt, on_image_of
 from fdn.sources.base import load_calibration
 from fdn_cli import main as fdn
 
@@ -26,10 +25,7 @@ from fdn_cli import main as fdn
 def _calibration(model: str, front: FisheyeCamera):
     if model == "kannala_brandt":
         return fit_kannala_brandt(front)[0]
-    unit = DoubleSphereCamera(front.width, front.height, 1.0, 1.0, front.cx, front.cy, (-0.1, 0.55))
-    f = front.image_radius / float(unit.radius_of_theta(math.radians(100.0)))
-    return DoubleSphereCamera(front.width, front.height, f, f, front.cx, front.cy, (-0.1, 0.55),
-                              quaternion=front.quaternion, translation=front.translation, name="FV double sphere")
+    return on_image_of(DoubleSphereCamera, (-0.1, 0.55), front, 100.0, name="FV double sphere")
 
 
 @pytest.mark.slow

@@ -33,29 +33,14 @@ from pathlib import Path
 import pytest
 from filelock import FileLock
 
+from benchmarks.gate import LEARNING_GATE_SET, LEARNING_GATE_STEPS
 from fdn.checkpoint import load_distance_net
 from fdn.config import load_config
 from fdn.evaluation.baselines import fit_baselines
 from fdn.evaluation.validation import HeldOutFrames
 from fdn.training.train import Trainer
 
-#: Three training scenes and a held-out one (another seed), at the benchmark's rendering settings.
-SMALL_SET = """name = "learning_gate"
-frames = 16
-size = "320x240"
-fps = 15
-shading = "path"
-spp = 8
-
-[splits.train]
-city = [1]
-residential = [2]
-suburban = [3]
-
-[splits.test]
-city = [101]
-"""
-STEPS = 120
+SMALL_SET, STEPS = LEARNING_GATE_SET, LEARNING_GATE_STEPS  # benchmarks/gate.py: one definition (also camera_models)
 LOW, HIGH = (128, 64), (256, 128)  # network sizes
 #: 256x128 may score this much above 128x64 at equal steps (measured 0.055 above; the scale
 #: failure put it 0.29 above)

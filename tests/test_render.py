@@ -24,19 +24,10 @@ def front() -> FisheyeCamera:
     return FisheyeCamera.from_woodscape(default_calibration_path())
 
 
-def _central(kind: type, params: tuple, front: FisheyeCamera, corner_theta_deg: float = 100.0):
-    """A central model on the front camera's image and extrinsic, its focal length set so the
-    farthest corner sees ``corner_theta_deg``."""
-    unit = kind(front.width, front.height, 1.0, 1.0, front.cx, front.cy, params)
-    f = front.image_radius / float(unit.radius_of_theta(math.radians(corner_theta_deg)))
-    return kind(front.width, front.height, f, f, front.cx, front.cy, params, quaternion=front.quaternion,
-                translation=front.translation, name=kind.MODEL)  # fmt: skip
-
-
 @pytest.fixture(scope="module", params=["radial_poly", "kannala_brandt", "unified", "eucm", "double_sphere"])
 def any_camera(request, front):
     """Every camera model the renderer must image exactly: WoodScape's polynomial and the central models."""
-    from fdn.geometry.central import DoubleSphereCamera, ExtendedUnifiedCamera, UnifiedCamera, fit_kannala_brandt
+    from fdn.geometry.central import DoubleSphereCamera, ExtendedUnifiedCamera, UnifiedCamera, fit_kannala_brandt, on_image_of
 
     if request.param == "radial_poly":
         return front
@@ -45,7 +36,7 @@ def any_camera(request, front):
     kind, params, corner = {"unified": (UnifiedCamera, {"xi": 0.9}, 100.0),
                             "eucm": (ExtendedUnifiedCamera, (0.6, 1.1), 100.0),
                             "double_sphere": (DoubleSphereCamera, (-0.1, 0.55), 100.0)}[request.param]  # fmt: skip
-    return _central(kind, params, front, corner)
+    return on_image_of(kind, params, front, corner)
 
 
 def _texture(seed: int = 0, n: int = 64) -> np.ndarray:

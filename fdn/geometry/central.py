@@ -41,7 +41,7 @@ from torch import Tensor
 from fdn.geometry.camera import CalibrationError, CameraModel, Extrinsic, _field, _number, _source_name
 
 __all__ = ["CENTRAL_MODELS", "CentralCamera", "DoubleSphereCamera", "ExtendedUnifiedCamera", "KannalaBrandtCamera",
-           "UnifiedCamera", "fit_kannala_brandt"]
+           "UnifiedCamera", "fit_kannala_brandt", "on_image_of"]
 
 _TINY = 1e-30
 _SCAN = 4097  # samples of [0, pi] when theta_max is searched
@@ -465,3 +465,16 @@ def fit_kannala_brandt(camera: Any, samples: int = 4096) -> tuple[KannalaBrandtC
     return kb, {"radius_error_px": radius_error, "ray_angle_max_deg": float(angle.max()),
                 "ray_angle_median_deg": float(np.median(angle)), "reprojection_max_px": float(reprojection.max()),
                 "pixels_compared": int(both.sum()), "pixels_valid_in_fit": int(ok.sum())}  # fmt: skip
+
+
+def on_image_of(kind: type[CentralCamera], params: Mapping[str, float] | Sequence[float], camera: Any,
+                corner_theta_deg: float = 100.0, name: str = "") -> CentralCamera:  # fmt: skip
+    """A ``kind`` camera on ``camera``'s image (size, principal point) and extrinsic, its focal length
+    (fx = fy) set so that the image's farthest corner sees ``corner_theta_deg``: the same rig with
+    another lens model (what the tests and benchmarks render through)."""
+    cx, cy = camera.cx, camera.cy
+    unit = kind(camera.width, camera.height, 1.0, 1.0, cx, cy, params)
+    corner = math.hypot(max(cx + 0.5, camera.width - 0.5 - cx), max(cy + 0.5, camera.height - 0.5 - cy))
+    f = corner / float(unit.radius_of_theta(math.radians(corner_theta_deg)))
+    extrinsic = {"quaternion": camera.quaternion, "translation": camera.translation} if camera.has_extrinsic else {}
+    return kind(camera.width, camera.height, f, f, cx, cy, params, name=name or kind.MODEL, **extrinsic)
