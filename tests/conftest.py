@@ -249,3 +249,19 @@ def dataset(tmp_path_factory, front_json_path):
     (root / "ds" / "manifest.json").write_text(json.dumps({"splits": {"train": ["train_a"],
                                                                        "test": ["test_a", "test_b"]}}))  # fmt: skip
     return root / "ds"
+
+
+@pytest.fixture(scope="session")
+def gate_work(tmp_path_factory) -> Path:
+    """One folder per test session (shared by the xdist workers, under a lock) where the published
+    model's gate set (benchmarks/gate.py) is rendered once: the gate and the scorer's check use it."""
+    from filelock import FileLock
+
+    from benchmarks import gate
+
+    base = tmp_path_factory.getbasetemp()
+    shared = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+    work = shared / "gate_set"
+    with FileLock(str(work) + ".lock"):
+        gate.render_gate(work)  # resumable: the second caller finds it complete
+    return work

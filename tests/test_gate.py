@@ -39,16 +39,16 @@ def test_gate_publish_points_to_the_fdn_command(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_published_weights_reproduce_the_recorded_gate_abs_rel(tmp_path):
+def test_published_weights_reproduce_the_recorded_gate_abs_rel(gate_work):
     """The regression gate: render the fixed set, evaluate the committed weights, compare with the record."""
     record = json.loads(gate.RECORD.read_text())
-    problems = gate.check(tmp_path)
+    problems = gate.check(gate_work)
     assert problems == [], "; ".join(problems)
     # and the record means something: the published model beats the image-blind prior on the benchmark's test set
     assert record["benchmark_test"]["metrics"]["40"]["abs_rel"] < record["benchmark_test"]["prior_40_abs_rel"]
     # mixed precision must not change the answer (issue 8): bfloat16 evaluation of the same frames
     # (already rendered: render_gate resumes) within 0.005 Abs Rel of float32 at 40 m
-    bf16 = gate.evaluate_weights(PUBLISHED, gate.render_gate(tmp_path), precision="bfloat16")
+    bf16 = gate.evaluate_weights(PUBLISHED, gate.render_gate(gate_work), precision="bfloat16")
     f32 = record["gate"]["metrics"]["40"]["abs_rel"]
     assert bf16["frames"] == record["gate"]["frames"]
     assert abs(bf16["metrics"]["40"]["abs_rel"] - f32) <= 0.005

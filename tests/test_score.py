@@ -212,3 +212,32 @@ def test_the_suite_records_spread_over_scenes_is_a_t_interval():
     assert out["scenes"] == 3 and out["per_scene"] == {"s0": 0.1, "s1": 0.2, "s2": 0.3}
     assert out["mean"] == pytest.approx(0.2) and out["std"] == pytest.approx(0.1)
     assert out["ci95"] == pytest.approx([0.2 - 4.303 * 0.1 / 3**0.5, 0.2 + 4.303 * 0.1 / 3**0.5])  # t(0.975, 2 dof)
+
+
+@pytest.mark.slow
+def test_fdn_score_of_the_published_models_predictions_is_fdn_eval(gate_work, tmp_path):
+    """issue 19's check on the shipped model: fdn predict's full frames (distance, and z-depth converted
+    from them) scored by fdn score give fdn eval's numbers on the gate set to 1e-6."""
+    from benchmarks import gate
+    from fdn.checkpoint import PUBLISHED, load_distance_net
+    from fdn.sources.calibration import load_camera
+
+    data = gate.render_gate(gate_work)  # rendered once per session (tests/conftest.py)
+    res = evaluate(PUBLISHED, data, "test", None, pictures=0, device="cpu", baselines=False)
+    _, cfg, _ = load_distance_net(PUBLISHED)
+    crop = None
+    for seq in sorted((data / "test").iterdir()):
+        cam = load_camera(seq / "calibration.json")
+        c = scaled_crop(cfg.data, cam.width, cam.height)
+        crop = f"{c.x0},{c.y0},{c.width},{c.height}"
+        predictor = Predictor(PUBLISHED, cam, device="cpu")
+        cos = cam.pixel_rays("cpu", dtype=torch.float64)[0][..., 2].numpy()
+        for image in sorted((seq / "rgb").glob("*.png")):
+            distance = predictor.predict(np.ascontiguousarray(cv2.imread(str(image))[:, :, ::-1]))
+            for kind, value in (("distance", distance), ("depth", (distance * cos).astype(np.float32))):
+                (tmp_path / kind / seq.name).mkdir(parents=True, exist_ok=True)
+                np.save(tmp_path / kind / seq.name / f"{image.stem}.npy", value)
+    for kind in ("distance", "depth"):
+        got = score(data, tmp_path / kind, kind=kind, crop=crop, baselines=False)
+        assert got["complete"] and got["frames"] == res["frames"]
+        _close(got, res)
