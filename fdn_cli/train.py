@@ -1,6 +1,7 @@
 """``fdn train``: the command line of fdn.training (one process, or one rank under torchrun).
 
-``fdn train --config FILE|preset [key=value ...] [--data DIR] [--out DIR] [--resume]``;
+``fdn train --config FILE|preset [key=value ...] [--data DIR] [--out DIR] [--resume | --overwrite]``
+(fdn.training.run_dir: a new run needs an empty folder, one trainer per folder);
 under ``torchrun`` (WORLD_SIZE > 1) every rank runs
 :class:`fdn.training.distributed.DistributedTrainer` instead of
 :class:`fdn.training.train.Trainer`. Here, above both, so that neither of them has to
@@ -13,6 +14,8 @@ import argparse
 import copy
 import os
 import sys
+from contextlib import nullcontext
+from pathlib import Path
 from typing import Sequence
 
 import torch
@@ -21,6 +24,7 @@ from fdn.checkpoint import architecture_changes, check_output_dir, checkpoint_co
 from fdn.config import apply_overrides, load_config
 from fdn.errors import UserError
 from fdn.training.distributed import DistributedTrainer
+from fdn.training.run_dir import RunLock, check_run_dir, clear_run
 from fdn.training.train import NonFiniteLossError, Trainer, TrainingInterrupted
 
 __all__ = ["main"]
@@ -36,13 +40,25 @@ def main(argv: Sequence[str] | None = None, prog: str = "fdn train") -> int:
                         help="config overrides, e.g. data.dataset=DIR train.batch_size=4 loss.csdcl=false")
     parser.add_argument("--data", help="shorthand for data.dataset=DIR")
     parser.add_argument("--out", default="runs/train", help="output folder (checkpoints, TensorBoard, config)")
-    parser.add_argument("--resume", action="store_true",
-                        help="continue from OUT/checkpoints/last.pt (its configuration, plus any overrides)")
+    run = parser.add_mutually_exclusive_group()
+    run.add_argument("--resume", action="store_true",
+                     help="continue from OUT/checkpoints/last.pt (its configuration, plus any overrides)")
+    run.add_argument("--overwrite", action="store_true",
+                     help="replace the run in OUT (its checkpoints, TensorBoard, curve and config) with a new one")
     args = parser.parse_args(list(argv) if argv is not None else None)
     overrides = list(args.overrides)
     if args.data:
         overrides.append(f"data.dataset={args.data}")
     out = check_output_dir(args.out)
+    rank = int(os.environ.get("RANK", "0"))
+    # rank 0 holds the lock for the whole group (torchrun's ranks share --out); taken before the
+    # folder is checked, so a second `fdn train` is told who is training there, not what is there
+    with RunLock(out) if rank == 0 else nullcontext():
+        check_run_dir(out, resume=args.resume, overwrite=args.overwrite)
+        return _train(args, overrides, out, rank, prog)
+
+
+def _train(args: argparse.Namespace, overrides: list[str], out: Path, rank: int, prog: str) -> int:
     if args.resume:
         ckpt = out / "checkpoints" / "last.pt"
         saved = checkpoint_config(load_checkpoint(ckpt), ckpt)
@@ -54,10 +70,13 @@ def main(argv: Sequence[str] | None = None, prog: str = "fdn train") -> int:
     else:
         cfg = load_config(args.config, overrides)
         trainer = _trainer_class()(cfg, out)
-    rank = int(os.environ.get("RANK", "0"))  # under torchrun only rank 0 reports progress
-    if rank == 0:
+    if rank == 0:  # under torchrun only rank 0 reports progress
         print(f"{prog}: {len(trainer.dataset)} snippets ({trainer.dataset.num_static_dropped} static dropped), "
               f"{trainer.steps_per_epoch} steps/epoch, device {trainer.device}, out {out}")  # fmt: skip
+    if args.overwrite and rank == 0:  # only once the new run's configuration and data have loaded
+        removed = clear_run(out)
+        if removed:
+            print(f"{prog}: --overwrite: removed the previous run's {', '.join(removed)} from {out}")
     try:
         summary = trainer.train()
     except NonFiniteLossError as err:

@@ -235,3 +235,104 @@ def test_the_loss_never_reads_the_ground_truth(tiny_sequence, tmp_path):
         batch[key] = torch.full_like(batch[key], float("nan"))
     poisoned, _ = trainer.compute_losses(batch)
     assert torch.isfinite(clean) and torch.equal(clean, poisoned)
+
+
+# ----------------------------------------------------------------------------- the run folder (issue 22)
+
+_HOLD_LOCK = """
+import sys, time
+from fdn.training.run_dir import RunLock
+with RunLock(sys.argv[1]):
+    print("locked", flush=True)
+    time.sleep(60)
+"""
+
+
+def test_out_folder_holding_a_run_or_foreign_files_is_refused(tiny_sequence, tmp_path, capsys):
+    from fdn_cli import main as fdn
+
+    args = ["train", "--config", "smoke", *_small(tiny_sequence, "train.max_steps=1")]
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.toml").write_text("# a previous run\n")
+    for argv, needles in (
+        ([*args, "--out", str(run)], ["holds a training run (config.toml)", "--resume", "--overwrite"]),
+        ([*args, "--resume", "--out", str(run)], ["no checkpoints/last.pt"]),
+    ):
+        assert fdn(argv) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and all(n in err for n in needles) and str(run) in err, err
+    foreign = tmp_path / "photos"
+    foreign.mkdir()
+    (foreign / "holiday.jpg").write_bytes(b"x")
+    for extra in ([], ["--overwrite"]):
+        assert fdn([*args, *extra, "--out", str(foreign)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and "not empty and holds no training run (holiday.jpg)" in err, err
+    assert sorted(p.name for p in foreign.iterdir()) == [".fdn-train.lock", "holiday.jpg"]
+    # --overwrite replaces the run's own files, keeps the user's, and trains
+    (run / "tensorboard").mkdir()
+    (run / "tensorboard" / "events.out.tfevents.old").write_bytes(b"old")
+    (run / "eval").mkdir()
+    assert fdn([*args, "--overwrite", "--out", str(run)]) == 0
+    assert not (run / "tensorboard" / "events.out.tfevents.old").exists() and (run / "eval").is_dir()
+    assert load_checkpoint(run / "checkpoints" / "last.pt")["step"] == 1
+    assert "# a previous run" not in (run / "config.toml").read_text()
+
+
+def test_a_second_trainer_on_the_same_folder_is_refused_naming_the_pid(tiny_sequence, tmp_path, capsys):
+    import subprocess
+    import sys
+
+    from fdn_cli import main as fdn
+
+    out = tmp_path / "run"
+    out.mkdir()
+    holder = subprocess.Popen([sys.executable, "-c", _HOLD_LOCK, str(out)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        for extra in ([], ["--resume"], ["--overwrite"]):
+            code = fdn(["train", "--config", "smoke", *_small(tiny_sequence), *extra, "--out", str(out)])
+            err = capsys.readouterr().err.strip()
+            assert code == 2 and len(err.splitlines()) == 1, err
+            assert f"pid {holder.pid}" in err and "another training run" in err and str(out) in err, err
+    finally:
+        holder.kill()
+        holder.wait()
+    # the kernel released the killed holder's lock: the folder trains (the lock file is no run)
+    assert fdn(["train", "--config", "smoke", *_small(tiny_sequence, "train.max_steps=1"), "--out", str(out)]) == 0
+
+
+def test_the_lock_is_held_while_training_and_by_rank_0_alone(tiny_sequence, tmp_path, monkeypatch):
+    import fcntl
+
+    from fdn.training.distributed import Context, DistributedTrainer
+    from fdn.training.run_dir import LOCK_NAME
+
+    trainer = Trainer(load_config("smoke", _small(tiny_sequence, "train.max_steps=1")), tmp_path / "run")
+    real_step = trainer.train_step
+    seen: list[bool] = []
+
+    def step_and_probe(batch):
+        # another open file description of the lock file: blocked while this trainer holds it
+        with open(tmp_path / "run" / LOCK_NAME, "rb") as f:
+            try:
+                fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+                seen.append(False)
+            except BlockingIOError:
+                seen.append(True)
+        return real_step(batch)
+
+    monkeypatch.setattr(trainer, "train_step", step_and_probe)
+    trainer.train()
+    assert seen == [True]
+    assert (tmp_path / "run" / LOCK_NAME).read_text().strip() == str(os.getpid())
+    # after train() the lock is free again
+    with open(tmp_path / "run" / LOCK_NAME, "rb") as f:
+        fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    # ranks other than 0 share the folder without locking it
+    rank1 = DistributedTrainer.__new__(DistributedTrainer)
+    rank1.ctx = Context(1, 2, 1, torch.device("cpu"), "gloo")
+    rank1.out_dir = tmp_path / "other"
+    with rank1._run_lock():
+        assert not (tmp_path / "other" / LOCK_NAME).exists()

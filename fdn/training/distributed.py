@@ -35,6 +35,7 @@ from __future__ import annotations
 import copy
 import datetime
 import os
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -196,6 +197,10 @@ class DistributedTrainer(Trainer):
     def _log(self, record: dict[str, float]) -> None:
         if self.ctx.is_main:
             super()._log(record)
+
+    def _run_lock(self) -> AbstractContextManager[Any]:
+        # one lock per run, not per process: rank 0 holds it for the group (the ranks share --out)
+        return super()._run_lock() if self.ctx.is_main else nullcontext()
 
     def save(self, path: Any = None) -> Any:
         # rank 0 writes (atomically), the others do nothing: no collective here, because the

@@ -55,6 +55,7 @@ import signal
 import sys
 import threading
 import time
+from contextlib import AbstractContextManager
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -83,6 +84,7 @@ from fdn.evaluation.curve import LearningCurve
 from fdn.evaluation.validation import HeldOutFrames, HeldOutSnippets
 from fdn.geometry.camera_batch import depth_to_distance as _depth_to_distance  # noqa: F401 - tests/test_kitti.py
 from fdn.nn.networks import pose_pairs, travel_direction
+from fdn.training.run_dir import RunLock
 from fdn.objective.poses import metric_snippet_poses, scaled_ground_truth_poses
 from fdn.nn.precision import autocast, to_float32
 from fdn.objective import losses, objective
@@ -488,8 +490,16 @@ class Trainer:
         SIGINT/SIGTERM: the step in progress completes, the checkpoint is written, then
         :class:`TrainingInterrupted` is raised (``--resume`` continues bit-identically).
         """
-        t = self.cfg.train
         self.out_dir.mkdir(parents=True, exist_ok=True)
+        with self._run_lock():  # no second trainer writes this folder's checkpoints meanwhile
+            return self._train()
+
+    def _run_lock(self) -> AbstractContextManager[Any]:
+        """The folder's exclusive training lock (fdn.training.run_dir.RunLock), held while training."""
+        return RunLock(self.out_dir)
+
+    def _train(self) -> dict[str, Any]:
+        t = self.cfg.train
         save_config(self.cfg, self.out_dir / "config.toml")
         t0 = time.monotonic()
         reason = self._stop_reason(t0)
