@@ -264,3 +264,25 @@ def test_front_camera_loads_as_before(front_json_path, front_camera):
 
     cam = load_camera(front_json_path)
     assert isinstance(cam, FisheyeCamera) and cam == front_camera
+
+
+def test_eucm_and_double_sphere_follow_usenkos_equations():
+    """Projection written out from Usenko et al. (2018), Eqs. (40) (EUCM) and (45)-(46) (double sphere), in numpy."""
+    rng = np.random.default_rng(7)
+    X = rng.normal(size=(500, 3)) * [1.0, 1.0, 0.5] + [0.0, 0.0, 0.8]
+    x, y, z = X.T
+    eu, ds = _cameras()["eucm"], _cameras()["double_sphere"]
+    a, b = eu.params["alpha"], eu.params["beta"]
+    d = np.sqrt(b * (x * x + y * y) + z * z)
+    den = a * d + (1 - a) * z
+    want = np.stack([eu.fx * x / den + eu.cx, eu.fy * y / den + eu.cy], -1)
+    uv, valid = eu.project(torch.from_numpy(X))
+    np.testing.assert_allclose(uv.numpy()[valid.numpy()], want[valid.numpy()], rtol=1e-12, atol=1e-9)
+    xi, a = ds.params["xi"], ds.params["alpha"]
+    d1 = np.sqrt(x * x + y * y + z * z)
+    d2 = np.sqrt(x * x + y * y + (xi * d1 + z) ** 2)
+    den = a * d2 + (1 - a) * (xi * d1 + z)
+    want = np.stack([ds.fx * x / den + ds.cx, ds.fy * y / den + ds.cy], -1)
+    uv, valid = ds.project(torch.from_numpy(X))
+    assert valid.float().mean() > 0.2
+    np.testing.assert_allclose(uv.numpy()[valid.numpy()], want[valid.numpy()], rtol=1e-12, atol=1e-9)
