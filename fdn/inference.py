@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Iterator, Sequence
 
 import cv2
 import numpy as np
@@ -190,6 +190,20 @@ def _read_rgb(path: Path) -> np.ndarray:
     return np.ascontiguousarray(img[:, :, ::-1])
 
 
+def _refuse_shared_stems(files: Sequence[Path]) -> None:
+    """One line naming both files when two inputs would write the same outputs (frame.png, frame.jpg).
+
+    The outputs are named by the input's stem (frame.npy, frame.png); renaming one of them
+    silently (frame_1.npy) would break the pairing by name that fdn score and users rely on.
+    """
+    seen: dict[str, Path] = {}
+    for p in files:
+        if p.stem in seen:
+            raise UserError(f"{seen[p.stem]} and {p}: both would be written as {p.stem}.npy / {p.stem}.png; "
+                            "rename one of them or move it to another folder")  # fmt: skip
+        seen[p.stem] = p
+
+
 def iter_inputs(path: str | os.PathLike[str], every: int = 1, max_frames: int = 0) -> Iterator[tuple[str, np.ndarray]]:
     """(name, RGB uint8 [H, W, 3]) for an image, every image of a folder (sorted) or a video's frames."""
     path = Path(path)
@@ -197,9 +211,10 @@ def iter_inputs(path: str | os.PathLike[str], every: int = 1, max_frames: int = 
         files = sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_EXTENSIONS and not p.name.startswith("."))
         if not files:
             raise UserError(f"{path}: no images ({', '.join(IMAGE_EXTENSIONS)})")
-        for k, p in enumerate(files[::every]):
-            if max_frames and k >= max_frames:
-                return
+        files = files[::every]
+        files = files[:max_frames] if max_frames > 0 else files
+        _refuse_shared_stems(files)
+        for p in files:
             yield p.stem, _read_rgb(p)
         return
     if not path.is_file():

@@ -41,6 +41,8 @@ def main(argv: Sequence[str] | None = None, prog: str = "fdn predict") -> int:
     args = parser.parse_args(list(argv) if argv is not None else None)
     if args.every < 1:
         raise UserError(f"--every must be >= 1, got {args.every}")
+    if args.max_frames < 0:
+        raise UserError(f"--max-frames must be >= 0 (0 = all), got {args.max_frames}")
     out = check_output_dir(args.out)  # before loading anything
     camera = load_camera(args.calib)
     predictor = Predictor(args.checkpoint, camera, crop=args.crop, device=args.device, precision=args.precision)

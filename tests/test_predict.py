@@ -116,3 +116,29 @@ def test_predict_honours_precision(tiny_checkpoint, front_json_path, front_jpg_p
     with pytest.raises(UserError, match="--precision"):
         main(["--checkpoint", str(ckpt), "--calib", str(front_json_path), "--input", str(front_jpg_path),
               "--out", str(tmp_path / "f16"), "--device", "cpu", "--precision", "float16"])
+
+
+def test_inputs_sharing_a_stem_are_refused_before_anything_is_written(tiny_checkpoint, front_json_path, tmp_path,
+                                                                      capsys):  # fmt: skip
+    """frame.png and frame.jpg would both be written as frame.npy / frame.png: one line naming both."""
+    import fdn_cli
+
+    ckpt, _ = tiny_checkpoint
+    folder = tmp_path / "images"
+    folder.mkdir()
+    image = np.zeros((966, 1280, 3), np.uint8)
+    for name in ("frame.png", "frame.jpg", "other.png"):
+        cv2.imwrite(str(folder / name), image)
+    out = tmp_path / "out"
+    argv = ["predict", "--checkpoint", str(ckpt), "--calib", str(front_json_path), "--input", str(folder),
+            "--out", str(out), "--device", "cpu"]  # fmt: skip
+    assert fdn_cli.main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    assert str(folder / "frame.jpg") in err and str(folder / "frame.png") in err and "frame.npy" in err, err
+    assert not list(out.iterdir())  # refused before the first map
+    # --every 2 keeps frame.jpg and other.png only: no clash, both written
+    assert fdn_cli.main([*argv, "--every", "2", "--no-png"]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["frame.npy", "other.npy"]
+    assert fdn_cli.main([*argv, "--max-frames=-1"]) == 2
+    assert "--max-frames must be >= 0" in capsys.readouterr().err
