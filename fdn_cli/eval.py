@@ -19,6 +19,7 @@ from fdn.checkpoint import check_output_dir
 from fdn.errors import UserError
 from fdn.evaluation.evaluate import evaluate
 from fdn.evaluation.kitti_eigen import evaluate_checkpoint
+from fdn.evaluation.metrics import check_caps
 from fdn.evaluation.release import evaluate_release
 from fdn.evaluation.report import kitti_markdown, metrics_markdown
 from fdn.nn.precision import PRECISIONS
@@ -56,6 +57,7 @@ def main(argv: Sequence[str] | None = None, prog: str = "fdn eval") -> int:
                         help="KITTI test split as released (--data RAW --split-file FILE [--benchmark DIR]); "
                              "see fdn/evaluation/kitti_eigen.py")  # fmt: skip
     args = parser.parse_args(argv)
+    _check_options(parser, args)
     check_output_dir(args.out)  # before the evaluation, not after it
     # the layout from fdn.sources.registry; a folder of none goes to evaluate(), whose readers name what is missing
     if detect_layout(args.data, default="") == "woodscape-release":  # a rendered release (pairs): fdn/evaluation/release.py
@@ -73,6 +75,17 @@ def main(argv: Sequence[str] | None = None, prog: str = "fdn eval") -> int:
     return 0
 
 
+def _check_options(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """Before any work: bad caps, a negative number of pictures or frames end in one usage line."""
+    try:
+        check_caps(args.caps)
+    except ValueError as err:
+        parser.error(f"--caps {err}")
+    for option, value in (("--pictures", args.pictures), ("--max-frames", args.max_frames)):
+        if value < 0:
+            parser.error(f"{option} must be >= 0, got {value}")
+
+
 def kitti_main(argv: Sequence[str] | None = None, prog: str = "fdn eval") -> int:
     """``fdn eval --kitti-split eigen|eigen_benchmark``: a KITTI test split as released (its own options)."""
     parser = argparse.ArgumentParser(prog=prog, description="Evaluate a checkpoint on a KITTI test split "
@@ -87,6 +100,8 @@ def kitti_main(argv: Sequence[str] | None = None, prog: str = "fdn eval") -> int
     parser.add_argument("--device", default="auto")
     parser.add_argument("--max-images", type=int, default=0, help="only the first N (0 = all)")
     args = parser.parse_args(list(argv) if argv is not None else None)
+    if args.max_images < 0:
+        parser.error(f"--max-images must be >= 0 (0 = all), got {args.max_images}")
     results = evaluate_checkpoint(args.checkpoint, args.raw, args.split, args.split_file, args.benchmark,
                                   args.device, args.max_images)  # fmt: skip
     text = kitti_markdown(results)

@@ -15,6 +15,7 @@ from typing import Sequence
 
 from fdn.checkpoint import check_output_dir
 from fdn.errors import UserError
+from fdn.evaluation.metrics import check_caps
 from fdn.evaluation.score import score, score_markdown
 
 __all__ = ["main"]
@@ -39,6 +40,10 @@ def main(argv: Sequence[str] | None = None, prog: str = "fdn score") -> int:
                         help="score a suite whose ground truth differs from suite.json (flagged in the result)")
     parser.add_argument("--no-baselines", action="store_true", help="skip the image-blind baselines")
     args = parser.parse_args(list(argv) if argv is not None else None)
+    try:  # before any work: a NaN cap or one below the minimum distance scores no pixel
+        check_caps(args.caps)
+    except ValueError as err:
+        parser.error(f"--caps {err}")
     if args.out is not None:
         check_output_dir(args.out)
     try:

@@ -131,3 +131,35 @@ def test_precision_bfloat16_is_close_to_float32_and_recorded(setup, tmp_path):
     with pytest.raises(UserError, match="--precision: precision 'float16' is for CUDA"):
         main(["--checkpoint", str(ckpt), "--data", str(root / "ds" / "seq_a"), "--out", str(tmp_path / "h"),
               "--device", "cpu", "--precision", "float16"])  # fmt: skip
+
+
+@pytest.mark.parametrize("command", ["eval", "score"])
+def test_bad_options_are_one_usage_line_before_any_work(command, tmp_path, capsys):
+    """NaN, negative or sub-millimetre caps, negative counts: refused before the checkpoint,
+    the data or the output folder is touched (nothing here exists)."""
+    import fdn_cli
+
+    out = tmp_path / "out"
+    base = (["eval", "--checkpoint", str(tmp_path / "none.pt")] if command == "eval"
+            else ["score", "--predictions", str(tmp_path / "preds")])  # fmt: skip
+    base += ["--data", str(tmp_path / "nodata"), "--out", str(out)]
+    cases = [(["--caps", "nan"], "--caps nan"), (["--caps=-5"], "--caps -5"), (["--caps", "40", "0.001"], "--caps 0.001"),
+             (["--caps", "inf"], "--caps inf"), (["--caps", "0.0005"], "--caps 0.0005")]  # fmt: skip
+    if command == "eval":
+        cases += [(["--pictures=-1"], "--pictures must be >= 0, got -1"),
+                  (["--max-frames=-1"], "--max-frames must be >= 0, got -1")]  # fmt: skip
+    for extra, needle in cases:
+        with pytest.raises(SystemExit) as stop:
+            fdn_cli.main([*base, *extra])
+        assert stop.value.code == 2
+        err = capsys.readouterr().err
+        last = err.strip().splitlines()[-1]
+        assert "Traceback" not in err and f"fdn {command}: error: " in last and needle in last, err
+        if "--caps" in needle:
+            assert "> 0.001 m" in last, last
+    if command == "eval":  # the KITTI split's own parser
+        with pytest.raises(SystemExit):
+            fdn_cli.main(["eval", "--kitti-split", "eigen", "--checkpoint", "x.pt", "--data", str(tmp_path),
+                          "--split-file", "f.txt", "--max-images=-1"])  # fmt: skip
+        assert "--max-images must be >= 0 (0 = all), got -1" in capsys.readouterr().err
+    assert not out.exists()

@@ -23,6 +23,8 @@ import numpy as np
 
 __all__ = [
     "METRIC_NAMES",
+    "MIN_DISTANCE",
+    "check_caps",
     "EmptySelectionError",
     "MetricAccumulator",
     "distance_metrics",
@@ -31,6 +33,27 @@ __all__ = [
     "median_scale",
     "median_scaled",
 ]
+
+#: Ground truth at or below this (metres) is never evaluated (0 = no surface, e.g. sky).
+MIN_DISTANCE = 1e-3
+
+
+def check_caps(caps: Sequence[float]) -> list[float]:
+    """The caps as floats, or ValueError naming the first bad one: finite and > MIN_DISTANCE.
+
+    A cap at or below the minimum distance selects no pixel, and NaN selects none either
+    (every comparison is false): both would evaluate for minutes and report nothing.
+    """
+    out = []
+    for cap in caps:
+        value = float(cap)
+        if not (math.isfinite(value) and value > MIN_DISTANCE):
+            raise ValueError(f"{cap!r} m: a cap must be a finite distance > {MIN_DISTANCE:g} m "
+                             "(the minimum distance evaluated)")  # fmt: skip
+        out.append(value)
+    if not out:
+        raise ValueError("no cap given")
+    return out
 
 #: Metric keys in the paper's column order.
 METRIC_NAMES: tuple[str, ...] = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
@@ -63,7 +86,7 @@ def _match(name: str, x: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
     raise ValueError(f"fdn.evaluation.metrics: {name} has shape {x.shape}, ground truth has {shape}")
 
 
-def evaluation_mask(gt: Any, cap: float, min_distance: float = 1e-3, valid: Any = None) -> np.ndarray:
+def evaluation_mask(gt: Any, cap: float, min_distance: float = MIN_DISTANCE, valid: Any = None) -> np.ndarray:
     """Bool mask of the evaluated pixels: gt finite, min_distance < gt <= cap, valid."""
     gt_np = _to_numpy("gt", gt)
     if not (cap > min_distance > 0):
@@ -125,7 +148,7 @@ def distance_metrics(
     pred: Any,
     gt: Any,
     cap: float,
-    min_distance: float = 1e-3,
+    min_distance: float = MIN_DISTANCE,
     valid: Any = None,
 ) -> dict[str, float]:
     """Eigen metrics of one prediction against ground truth (metres).
@@ -143,7 +166,7 @@ def distance_metrics(
     return _from_sums(_sums(p, g))
 
 
-def median_scale(pred: Any, gt: Any, cap: float = 80.0, min_distance: float = 1e-3, valid: Any = None) -> float:
+def median_scale(pred: Any, gt: Any, cap: float = 80.0, min_distance: float = MIN_DISTANCE, valid: Any = None) -> float:
     """median(gt / pred) over the evaluated pixels (raw, unclamped predictions).
 
     1 for a metrically correct prediction; k for pred = gt / k. Raises
@@ -155,7 +178,7 @@ def median_scale(pred: Any, gt: Any, cap: float = 80.0, min_distance: float = 1e
     return float(np.median(g / p))
 
 
-def median_scaled(pred: Any, gt: Any, cap: float = 80.0, min_distance: float = 1e-3, valid: Any = None) -> Any:
+def median_scaled(pred: Any, gt: Any, cap: float = 80.0, min_distance: float = MIN_DISTANCE, valid: Any = None) -> Any:
     """``pred * median_scale(pred, gt, ...)``, same type (numpy / torch) as ``pred``.
 
     The per-image median scaling of the pinhole/KITTI protocol (monodepth2),
@@ -191,7 +214,7 @@ class MetricAccumulator:
     def __init__(
         self,
         caps: Sequence[float] = (80.0, 40.0, 30.0),
-        min_distance: float = 1e-3,
+        min_distance: float = MIN_DISTANCE,
         median_scaling: bool = False,
     ) -> None:
         if len(caps) == 0:
