@@ -24,7 +24,8 @@ from fdn.errors import UserError
 from synth.dataset import dataset_command, resolve_shard, verify_command
 from synth.release import main_release
 from synth.suite import render_suite
-from synth.sequence import MAX_FPS, MAX_WORLD_DURATION_S, MIN_FPS, SequenceError, parse_size, render_sequence
+from synth.sequence import (MAX_FPS, MAX_SEED, MAX_WORLD_DURATION_S, MIN_FPS, SequenceError, check_seed, parse_size,
+                            render_sequence)
 
 __all__ = ["main"]
 
@@ -37,6 +38,14 @@ def _positive_int(text: str) -> int:
     if value < 1:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
     return value
+
+
+def _seed(text: str) -> int:
+    """argparse type: a scene seed, 0 <= seed <= MAX_SEED (beyond 32 bits a seed would alias a smaller one)."""
+    try:
+        return check_seed(int(text))
+    except (ValueError, SequenceError):
+        raise argparse.ArgumentTypeError(f"expected an integer in [0, {MAX_SEED}], got {text!r}") from None
 
 
 def _float_in(lo: float, hi: float, hi_open: bool = False):
@@ -68,7 +77,7 @@ def _parser(prog: str) -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True, metavar="{render,dataset,verify,suite}")
     r = sub.add_parser("render", help="render one sequence folder (resumable)")
     r.add_argument("--preset", required=True, help="scene preset: city, residential, suburban, or a preset TOML file")
-    r.add_argument("--seed", type=int, default=0, help="scene seed (also seeds the sampler)")
+    r.add_argument("--seed", type=_seed, default=0, help="scene seed (also seeds the sampler)")
     r.add_argument("--frames", type=_positive_int, default=60)
     r.add_argument("--size", type=_size, default=(640, 483), help="WIDTHxHEIGHT, default 640x483")
     r.add_argument("--fps", type=_float_in(MIN_FPS, MAX_FPS), default=30.0,

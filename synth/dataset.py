@@ -42,7 +42,7 @@ from fdn.errors import UserError
 from fdn.schema import Bool, Choice, ConfigError, Dict, Field, Float, Int, List, Str, check, config_error, read_toml, show
 from synth.io import write_json
 from synth.presets import PRESETS, load_preset
-from synth.sequence import SequenceError, frame_complete, parse_size, render_sequence
+from synth.sequence import MAX_SEED, SequenceError, frame_complete, parse_size, render_sequence
 
 __all__ = [
     "ConfigError",
@@ -78,7 +78,8 @@ DATASET_SCHEMA: dict[str, Field] = {
     "max_depth": Int(1, default=3),  # path length of the path tracer
     "denoise": Bool(default=True),
     # [splits.<split>] <preset> = [seeds]
-    "splits": Dict(Dict(List(Int(0), min_length=1, unique=True)), keys=SPLITS, min_length=1),
+    # seeds within 32 bits (synth.sequence.MAX_SEED): a larger one would render a smaller one's scene
+    "splits": Dict(Dict(List(Int(0, MAX_SEED), min_length=1, unique=True)), keys=SPLITS, min_length=1),
 }
 
 

@@ -61,6 +61,8 @@ from synth.render import DEFAULT_ALBEDO_SAMPLES, DEFAULT_SPP, Renderer, select_v
 __all__ = [
     "SequenceError",
     "check_timing",
+    "check_seed",
+    "MAX_SEED",
     "render_sequence",
     "default_calibration_path",
     "parse_size",
@@ -79,6 +81,9 @@ MIN_FPS = 1e6 / MAX_FRAME_INTERVAL_US
 MAX_FPS = 1e6 / MIN_FRAME_INTERVAL_US
 #: synth.scene.build_world covers at most 600 s of trajectory.
 MAX_WORLD_DURATION_S = 600.0
+# Seeds reach the sampler and the sub-pixel jitter as 32-bit words (synth.render._seed32):
+# a larger one would alias a smaller (2**32 renders seed 0's frames), so it is refused.
+MAX_SEED = 2**32 - 1
 
 
 class SequenceError(UserError):
@@ -238,6 +243,15 @@ class _FolderLock:
             self.fd = None
 
 
+def check_seed(seed: Any) -> int:
+    """``seed`` as an int, or SequenceError: an integer with 0 <= seed <= MAX_SEED (2**32 - 1)."""
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
+        raise SequenceError(f"seed must be an integer, got {seed!r}")
+    if not 0 <= int(seed) <= MAX_SEED:
+        raise SequenceError(f"seed must be in [0, {MAX_SEED}] (a 32-bit unsigned integer), got {seed}")
+    return int(seed)
+
+
 def check_timing(frames: int, fps: Any, start_time: Any) -> tuple[float, float]:
     """(fps, start_time) as floats, or SequenceError naming the value: both finite, fps in
     [MIN_FPS, MAX_FPS], 0 <= start_time and start_time + frames / fps <= MAX_WORLD_DURATION_S."""
@@ -313,6 +327,7 @@ def render_sequence(
     if frames < 1:
         raise SequenceError(f"frames must be >= 1, got {frames}")
     fps, start_time = check_timing(frames, fps, start_time)
+    seed = check_seed(seed)
     if shading not in ("path", "albedo"):
         raise SequenceError(f"shading must be 'path' or 'albedo', got {shading!r}")
     spp_resolved = int(DEFAULT_SPP if spp is None else spp)

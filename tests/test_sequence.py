@@ -361,3 +361,30 @@ def test_cli(tmp_path, capsys):
             main(["render", "--preset", "city", "--size", size, "--out", str(tmp_path / "y")])
         assert e.value.code == 2
         assert "size" in capsys.readouterr().err
+
+
+def test_seeds_beyond_32_bits_are_refused(tmp_path, capsys):
+    """2**32 would render seed 0's scene (the sampler takes 32-bit words): refused at the CLI,
+    by render_sequence and in a dataset config, before anything is written."""
+    from fdn_cli import main as fdn
+    from synth.dataset import ConfigError, load_config
+    from synth.sequence import MAX_SEED, SequenceError, check_seed, render_sequence
+
+    assert MAX_SEED == 2**32 - 1 and check_seed(0) == 0 and check_seed(MAX_SEED) == MAX_SEED
+    argv = ["synth", "render", "--preset", "city", "--frames", "1", "--size", "40x30", "--shading", "albedo",
+            "--no-progress", "--out", str(tmp_path / "seq")]  # fmt: skip
+    for seed in ("4294967296", "-1", "1.5"):
+        with pytest.raises(SystemExit) as stop:
+            fdn([*argv, "--seed", seed])
+        assert stop.value.code == 2
+        last = capsys.readouterr().err.strip().splitlines()[-1]
+        assert "--seed" in last and "4294967295" in last and seed in last, last
+    with pytest.raises(SequenceError, match=r"seed must be in \[0, 4294967295\].*4294967296"):
+        render_sequence(tmp_path / "lib", "city", seed=2**32, frames=1, size=(40, 30), shading="albedo", progress=False)
+    assert not (tmp_path / "seq").exists() and not (tmp_path / "lib").exists()
+    bad = tmp_path / "bad.toml"
+    bad.write_text('frames = 2\n[splits.train]\ncity = [1]\n[splits.test]\ncity = [4294967297]\n')
+    with pytest.raises(ConfigError, match=r"bad\.toml.*splits\.test\.city.*4294967295"):
+        load_config(bad)
+    bad.write_text('frames = 2\n[splits.train]\ncity = [1, 4294967295]\n')
+    assert load_config(bad)["splits"]["train"]["city"] == [1, 4294967295]
