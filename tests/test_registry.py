@@ -178,3 +178,26 @@ def test_series_reports_what_the_reader_raises_first() -> None:
     # frame 1 is unusable: 0 -> 2 is checked (100 ms, fine), 2 -> 3 goes backwards, 3 -> 4 is 59.95 s apart
     assert [m.split(":")[0] for m in sink.errors] == ["1.json", "3.json", "4.json"]
     assert "goes backwards" in sink.errors[1] and "not a neighbouring frame" in sink.errors[2]
+
+
+@pytest.mark.parametrize("entry, shown", [(123, "123"), (None, "None"), ("", "''"), (["a"], "['a']")])
+def test_a_manifest_entry_that_is_no_folder_name_is_one_line_everywhere(tmp_path, capsys, entry, shown) -> None:
+    """`"test": [123]`: eval, train and the doctor each stop with one line naming manifest.json,
+    the split and the entry (before: a list-wide message, and "" read the dataset as a sequence)."""
+    import fdn_cli
+
+    ds = tmp_path / "ds"
+    ds.mkdir()
+    (ds / "manifest.json").write_text(json.dumps({"splits": {"train": ["train/a"], "test": ["test/b", entry]}}))
+    field = f"{ds / 'manifest.json'}: field 'splits.test[1]' must be a folder name (a non-empty string), got {shown}"
+    with pytest.raises(FormatError) as info:
+        DatasetFolder(ds).sequences("train")
+    assert str(info.value) == field
+    for argv in (["eval", "--checkpoint", "published", "--data", str(ds), "--out", str(tmp_path / "e")],
+                 ["train", "--config", "smoke", "--data", str(ds), "--out", str(tmp_path / "t")]):  # fmt: skip
+        assert fdn_cli.main(argv) == 2
+        err = capsys.readouterr().err.strip()
+        assert err == f"fdn {argv[0]}: error: {field}", err
+    fdn_cli.main(["doctor", str(ds)])
+    out = capsys.readouterr()
+    assert f"error: {field}" in out.out + out.err and "Traceback" not in out.err

@@ -52,8 +52,14 @@ class DatasetFolder:
         if not isinstance(splits, dict):
             raise FormatError(f"{self.manifest}: field 'splits' missing or not an object")
         for name, folders in splits.items():
-            if not isinstance(folders, list) or not all(isinstance(f, str) for f in folders):
-                raise FormatError(f"{self.manifest}: field 'splits.{name}' must be a list of folder names")
+            if not isinstance(folders, list):
+                raise FormatError(f"{self.manifest}: field 'splits.{name}' must be a list of folder names, "
+                                  f"got {type(folders).__name__}")  # fmt: skip
+            for k, folder in enumerate(folders):
+                # "" would resolve to the dataset folder itself, read as if it were a sequence
+                if not isinstance(folder, str) or not folder:
+                    raise FormatError(f"{self.manifest}: field 'splits.{name}[{k}]' must be a folder name "
+                                      f"(a non-empty string), got {folder!r}")  # fmt: skip
         return splits
 
     def _resolve(self, folder: str) -> Path:
