@@ -163,3 +163,40 @@ def test_bad_options_are_one_usage_line_before_any_work(command, tmp_path, capsy
                           "--split-file", "f.txt", "--max-images=-1"])  # fmt: skip
         assert "--max-images must be >= 0 (0 = all), got -1" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_nan_inf_or_negative_ground_truth_is_one_line_naming_the_file(setup, tmp_path, capsys):
+    """A corrupt distance map (NaN, inf, negative) stops evaluation and gt_distance training in one line
+    naming the file and the pixel counts; 0 (no surface, what the renderer writes for the sky) stays valid."""
+    import shutil
+
+    import fdn_cli
+    from fdn.data.snippets import SnippetDataset
+    from fdn.sources.base import FormatError
+    from fdn.sources.woodscape import SequenceFolder
+
+    root, ckpt, _, _ = setup
+    seq = tmp_path / "seq"
+    shutil.copytree(root / "ds" / "seq_a", seq)
+    bad = seq / "distance" / "000001.npy"
+    d = np.load(bad)
+    assert (d == 0).any()  # the fixture's "no ground truth" pixels
+    d[0, :3] = np.nan
+    d[1, :2] = np.inf
+    d[2, 0] = -np.inf
+    d[3, 0] = -2.0
+    np.save(bad, d)
+    want = f"{bad}: ground-truth distance has 3 NaN, 3 infinite, 2 negative of {H * W} pixels"
+    assert SequenceFolder(seq).distance(0).min() == 0.0  # zeros read as they are
+    with pytest.raises(FormatError) as info:
+        SequenceFolder(seq).distance(1)
+    assert str(info.value).startswith(want)
+    assert fdn_cli.main(["eval", "--checkpoint", str(ckpt), "--data", str(seq), "--out", str(tmp_path / "e"),
+                         "--device", "cpu", "--pictures", "0"]) == 2  # fmt: skip
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith(f"fdn eval: error: {want}"), err
+    # gt_distance training reads it through the snippets (before: NaN cleaned to 0, silently)
+    cfg = load_config("smoke", [f"data.sequences={json.dumps([str(seq)])}", "data.static_speed_kmh=0"]).data
+    snippets = SnippetDataset([seq], cfg, load_distance=True)
+    with pytest.raises(FormatError, match=r"000001\.npy: ground-truth distance has 3 NaN"):
+        snippets[0]

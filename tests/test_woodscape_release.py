@@ -380,3 +380,20 @@ def test_eval_on_a_rendered_release(release: Path, tmp_path: Path, monkeypatch) 
     assert result["metrics"]["40"]["abs_rel"] == pytest.approx(np.mean(rel), rel=1e-6)
     assert sorted(result["per_camera"]) == sorted(CAMERAS)
     assert "Paper (WoodScape)" in (tmp_path / "eval" / "metrics.md").read_text()
+
+
+def test_corrupt_rendered_distance_names_the_file(release: Path, tmp_path: Path) -> None:
+    """The release's distance reader shares the sequence reader's check (fdn.sources.base.read_distance):
+    a negative value is one line naming the file and the count; the renderer's zeros stay valid."""
+    ws_dir = tmp_path / "ws"
+    shutil.copytree(release, ws_dir)
+    ws = WoodScapeRelease(ws_dir)
+    s = ws.samples[0]
+    p = ws_dir / "synthetic" / "ground_truth" / "distance" / "previous_images" / f"{s.id}.npy"
+    d = np.load(p)
+    assert (d == 0).any() and ws.distance(s, previous=True).shape == d.shape
+    d[:2, :] = -1.0
+    np.save(p, d)
+    with pytest.raises(FormatError, match=rf"{s.id}\.npy: ground-truth distance has {2 * d.shape[1]} negative of"):
+        ws.distance(s, previous=True)
+    ws.distance(s)  # the current image's map is untouched

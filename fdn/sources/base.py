@@ -2,8 +2,9 @@
 
 :class:`FormatError` (a malformed file) and :class:`MissingDataError` (a missing
 one, a FileNotFoundError) name the file and the field; :func:`read_json`,
-:func:`load_calibration`, :func:`image_size` and :func:`npy_shape` raise them
-(the last two read headers only, nothing is decoded). :func:`is_woodscape_release`
+:func:`load_calibration`, :func:`image_size`, :func:`npy_shape` (the last two read
+headers only, nothing is decoded) and :func:`read_distance` (ground-truth distance:
+0 = no surface, anything else finite and positive) raise them. :func:`is_woodscape_release`
 tells the WoodScape release's layout from a sequence folder, and :func:`reject_release`
 refuses a release where another layout was asked for: the sequence readers call it,
 so that a release is never read as a sequence.
@@ -29,6 +30,7 @@ __all__ = [
     "is_woodscape_release",
     "load_calibration",
     "npy_shape",
+    "read_distance",
     "read_json",
     "reject_release",
 ]
@@ -116,6 +118,32 @@ def npy_shape(path: str | os.PathLike) -> tuple[tuple[int, ...], np.dtype]:
     except (OSError, ValueError, SyntaxError) as e:
         raise FormatError(f"{path}: not a readable .npy array ({e})") from None
     return tuple(int(n) for n in shape), dtype
+
+
+def read_distance(path: str | os.PathLike) -> np.ndarray:
+    """float32 [H, W] ground-truth distance (metres, 0 = no surface) of a .npy file; FormatError otherwise.
+
+    A [H, W, 1] array is accepted. NaN, infinite or negative values are refused, counted
+    in one line: the renderer writes 0 where there is no surface, so any of those is a
+    corrupt or foreign file, and silently reading it as "no ground truth" there would
+    evaluate on a different set of pixels than the file claims.
+    """
+    try:
+        d = np.load(path, allow_pickle=False)
+    except (ValueError, OSError) as e:
+        raise FormatError(f"{path}: not a readable .npy array ({e})") from None
+    if d.ndim == 3 and d.shape[-1] == 1:
+        d = d[..., 0]
+    if d.ndim != 2 or d.dtype.kind != "f":
+        raise FormatError(f"{path}: expected a float [H, W] array, got {d.dtype} {d.shape}")
+    d = d.astype(np.float32, copy=False)
+    finite = np.isfinite(d)
+    if not finite.all() or (d < 0).any():  # one pass in the common case: every value valid
+        counts = {"NaN": int(np.isnan(d).sum()), "infinite": int(np.isinf(d).sum()), "negative": int((d < 0).sum())}
+        found = ", ".join(f"{n} {what}" for what, n in counts.items() if n)
+        raise FormatError(f"{path}: ground-truth distance has {found} of {d.size} pixels "
+                          "(0 marks no surface; every other value must be a finite distance > 0 m)")  # fmt: skip
+    return d
 
 
 def is_woodscape_release(path: str | os.PathLike) -> bool:

@@ -37,6 +37,7 @@ from fdn.sources.base import (
     image_size,
     load_calibration,
     npy_shape,
+    read_distance,
     read_json,
     reject_release,
 )
@@ -177,16 +178,7 @@ class SequenceFolder:
 
     def distance(self, i: int) -> np.ndarray:
         """float32 [H, W] metres of frame i, 0 = no surface (MissingDataError if absent)."""
-        p = self.distance_path(i)
-        try:
-            d = np.load(p, allow_pickle=False)
-        except (ValueError, OSError) as e:
-            raise FormatError(f"{p}: not a readable .npy array ({e})") from None
-        if d.ndim == 3 and d.shape[-1] == 1:
-            d = d[..., 0]
-        if d.ndim != 2 or d.dtype.kind != "f":
-            raise FormatError(f"{p}: expected a float [H, W] array, got {d.dtype} {d.shape}")
-        return d.astype(np.float32, copy=False)
+        return read_distance(self.distance_path(i))  # NaN / inf / negative: FormatError counting them
 
     def dynamic(self, i: int) -> np.ndarray:
         """bool [H, W] of frame i: a moving object is seen (MissingDataError if absent)."""

@@ -39,7 +39,7 @@ import numpy as np
 
 from fdn.atomic import atomic_write_text
 from fdn.geometry.camera import FisheyeCamera
-from fdn.sources.base import FormatError, MissingDataError, image_size, load_calibration, read_json
+from fdn.sources.base import FormatError, MissingDataError, image_size, load_calibration, read_distance, read_json
 from fdn.sources.vehicle import STRICT, displacement_m, vehicle_record
 
 __all__ = [
@@ -326,13 +326,7 @@ class WoodScapeRelease:
         p = self.root / _GT / "distance" / ("previous_images" if previous else "rgb_images") / f"{s.id}.npy"
         if not p.is_file():
             raise MissingDataError(f"{p}: file not found (ground truth exists for rendered releases only)")
-        try:
-            d = np.load(p, allow_pickle=False)
-        except (ValueError, OSError) as e:
-            raise FormatError(f"{p}: not a readable .npy array ({e})") from None
-        if d.ndim != 2 or d.dtype.kind != "f":
-            raise FormatError(f"{p}: expected a float [H, W] array, got {d.dtype} {d.shape}")
-        return d.astype(np.float32, copy=False)
+        return read_distance(p)  # NaN / inf / negative: FormatError counting them
 
     def T_world_camera(self, s: ReleaseSample, previous: bool = False) -> np.ndarray:
         """float64 [4, 4] camera -> world of the current (or previous) image (rendered releases)."""
