@@ -336,3 +336,27 @@ def test_the_lock_is_held_while_training_and_by_rank_0_alone(tiny_sequence, tmp_
     rank1.out_dir = tmp_path / "other"
     with rank1._run_lock():
         assert not (tmp_path / "other" / LOCK_NAME).exists()
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_a_data_error_in_a_loader_worker_is_the_same_one_line(tiny_sequence, tmp_path, capsys, workers):
+    """A corrupt ground-truth file read by a worker (train.num_workers > 0) gives the reader's own line,
+    as in one process (before: "Caught FormatError in DataLoader worker process 0" and its traceback)."""
+    import shutil
+
+    import numpy as np
+
+    from fdn_cli import main as fdn
+
+    seq = tmp_path / "seq"
+    shutil.copytree(tiny_sequence, seq)
+    for p in sorted((seq / "distance").glob("*.npy")):
+        d = np.load(p)
+        d[0, 0] = np.nan
+        np.save(p, d)
+    argv = ["train", "--config", "smoke", *_small(seq, "train.max_steps=1"), "train.supervision=gt_distance",
+            f"train.num_workers={workers}", "--out", str(tmp_path / "run")]  # fmt: skip
+    assert fdn(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    assert err.startswith(f"fdn train: error: {seq / 'distance'}") and "ground-truth distance has 1 NaN" in err, err

@@ -554,8 +554,11 @@ class Trainer:
         while reason is None and self.epoch < max_epochs:
             self.dataset.set_epoch(self.epoch)
             batches = self.epoch_batches(self.epoch)[self.step_in_epoch :]
-            loader = DataLoader(self.dataset, batch_sampler=batches, collate_fn=collate_snippets,
-                                num_workers=t.num_workers)  # fmt: skip
+            if t.num_workers > 0:  # a worker's UserError comes back as a value, re-raised here as itself
+                loader = DataLoader(_CarryUserErrors(self.dataset), batch_sampler=batches,
+                                    collate_fn=_collate_or_failure, num_workers=t.num_workers)  # fmt: skip
+            else:
+                loader = DataLoader(self.dataset, batch_sampler=batches, collate_fn=collate_snippets)
             bar = tqdm(total=self.steps_per_epoch, initial=self.step_in_epoch, desc=f"epoch {self.epoch}",
                        disable=not t.progress, leave=False, dynamic_ncols=True)  # fmt: skip
             batch_iter = iter(loader)
@@ -572,6 +575,8 @@ class Trainer:
                             raise
                         reason = f"interrupted by {signal.Signals(self._interrupted).name}"
                         break
+                    if isinstance(batch, _WorkerUserError):
+                        batch.reraise()
                     t0 = self._maybe_validate(t0)
                     if (t.time_budget_s > 0 and self.schedule.drop_step is None and self.cfg.optim.final_fraction > 0
                             and self.elapsed_s + time.monotonic() - t0 >= (1 - self.cfg.optim.final_fraction) * t.time_budget_s):
@@ -608,6 +613,49 @@ class Trainer:
             if reason is None and self.epoch >= max_epochs:
                 reason = f"finished {max_epochs} epochs"
         return reason if reason is not None else f"finished {max_epochs} epochs"
+
+
+class _WorkerUserError:
+    """A UserError raised in a data-loader worker, carried to the main process as a value.
+
+    torch re-raises a worker's exception with the worker's whole traceback in its message
+    ("Caught FormatError in DataLoader worker process 0. Original Traceback ..."); carried
+    as (class, message), the main process raises the reader's own one-line error.
+    """
+
+    def __init__(self, exc: UserError) -> None:
+        self.cls, self.message = type(exc), str(exc)
+
+    def reraise(self) -> None:
+        try:
+            exc = self.cls(self.message)
+        except TypeError:  # a subclass with another constructor: the message is what matters
+            exc = UserError(self.message)
+        raise exc
+
+
+class _CarryUserErrors(torch.utils.data.Dataset):
+    """``dataset`` whose items are a :class:`_WorkerUserError` instead of raising one (workers only)."""
+
+    def __init__(self, dataset: SnippetDataset) -> None:
+        self.dataset = dataset
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, index: int) -> Any:
+        try:
+            return self.dataset[index]
+        except UserError as exc:
+            return _WorkerUserError(exc)
+
+
+def _collate_or_failure(samples: list[Any]) -> Any:
+    """collate_snippets, or the first carried error of the batch (checked by the training loop)."""
+    for sample in samples:
+        if isinstance(sample, _WorkerUserError):
+            return sample
+    return collate_snippets(samples)
 
 
 def _mean_travel_direction(cameras: Sequence[Any]) -> np.ndarray | None:
