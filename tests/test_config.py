@@ -228,7 +228,7 @@ def test_dataset_config_errors(tmp_path):
         'shading = "flat"': 'shading: must be one of "path", "albedo" (got "flat")',
         'size = "12"': 'size: must be "WIDTHxHEIGHT" or [width, height], positive integers (got "12")',
         "[splits.trian]\ncity = [1]": "splits.trian: unknown key (known: train, val, test)",
-        "[splits.val]\ncity = [1, -2]": "splits.val.city[1]: must be an integer >= 0 (got -2)",
+        "[splits.val]\ncity = [1, -2]": "splits.val.city[1]: must be an integer in [0, 4294967295] (got -2)",
         "[splits.val]\ncity = [1]\n[splits.test]\ncity = [1]":
             "splits.test.city: scene city seed 1 is also in split 'val' (splits are by scene, a scene may be "
             "in one split only)",
