@@ -28,10 +28,9 @@ import numpy as np
 
 from benchmarks.common import RESULTS, commit, machine, write_json
 from fdn.atomic import file_sha256
-from fdn.evaluation.baselines import median_maps
 from fdn.evaluation.report import comparison_markdown
-from fdn.evaluation.score import score
-from fdn.inference import Predictor
+from fdn.evaluation.score import fit_region_baselines, score
+from fdn.inference import Predictor, iter_inputs
 from fdn.sources.base import load_calibration
 from synth.dataset import load_config
 from synth.sequence import render_sequence
@@ -48,29 +47,24 @@ def _test_sequences(root: Path) -> list[Path]:
 
 def predict_published(root: Path, out: Path) -> Path:
     """``fdn predict --checkpoint published`` over every test sequence's rgb/ -> out/<scene>/<frame>.npy."""
-    import cv2
-
     for seq in _test_sequences(root):
         predictor = Predictor("published", load_calibration(seq / "calibration.json"), device="cpu")
         (out / seq.name).mkdir(parents=True, exist_ok=True)
-        for image in sorted((seq / "rgb").glob("*.png")):
-            rgb = np.ascontiguousarray(cv2.imread(str(image), cv2.IMREAD_COLOR)[:, :, ::-1])
-            np.save(out / seq.name / f"{image.stem}.npy", predictor.predict(rgb, where=str(image)))
+        for stem, rgb in iter_inputs(seq / "rgb"):
+            np.save(out / seq.name / f"{stem}.npy", predictor.predict(rgb, where=f"{seq.name}/{stem}"))
     return out
 
 
-def write_baselines(root: Path, crop: list[int], out: Path) -> dict[str, Path]:
-    """The constant and per-pixel median of the fit scenes over the scored crop, as full-frame prediction folders."""
-    x0, y0, w, h = crop
-    fit = [np.load(p)[y0 : y0 + h, x0 : x0 + w] for s in json.loads((root / "manifest.json").read_text())["splits"]["train"]
-           for p in sorted((root / s / "distance").glob("*.npy"))]  # fmt: skip
-    constant, prior = median_maps(np.stack(fit))
+def write_baselines(root: Path, out: Path) -> dict[str, Path]:
+    """The baselines fdn score fits on the suite's fit scenes (fdn.evaluation.score.fit_region_baselines), as
+    prediction folders at the scored region's size."""
+    constant, prior, _ = fit_region_baselines(root)
     folders = {}
     for name, region in (("constant", np.full(prior.shape, constant, np.float32)), ("prior", prior)):
         for seq in _test_sequences(root):
             (out / name / seq.name).mkdir(parents=True, exist_ok=True)
             for image in sorted((seq / "rgb").glob("*.png")):
-                np.save(out / name / seq.name / f"{image.stem}.npy", region.astype(np.float32))  # at the region's size
+                np.save(out / name / seq.name / f"{image.stem}.npy", region)
         folders[name] = out / name
     return folders
 
@@ -118,7 +112,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{root}: incomplete (other shards)", file=sys.stderr)
         return 1
     preds = WORK / f"suite_v{args.version}_predictions"
-    folders = {"published": predict_published(root, preds / "published"), **write_baselines(root, record["crop"], preds)}
+    folders = {"published": predict_published(root, preds / "published"), **write_baselines(root, preds)}
     results: dict[str, Any] = {}
     for name, folder in folders.items():
         res = score(root, folder, baselines=False)

@@ -26,8 +26,10 @@ from typing import Any, Sequence
 import numpy as np
 
 from fdn.evaluation.metrics import _match, _to_numpy, evaluation_mask
+from fdn.viz import theta_map
 
-__all__ = ["DISTANCE_EDGES", "THETA_EDGES", "BandAccumulator", "band_verdicts", "error_breakdown", "theta_degrees"]
+__all__ = ["DISTANCE_EDGES", "THETA_EDGES", "BandAccumulator", "band_verdicts", "camera_view", "error_breakdown",
+           "theta_degrees"]
 
 #: Default distance bands (metres) and incidence-angle bands (degrees).
 DISTANCE_EDGES: tuple[float, ...] = (0.0, 5.0, 10.0, 20.0, 40.0)
@@ -35,13 +37,16 @@ THETA_EDGES: tuple[float, ...] = (0.0, 30.0, 60.0, 90.0, 180.0)
 _KINDS = (("by_distance", "range"), ("by_rows", "rows"), ("by_theta", "theta_deg"))
 
 
+def camera_view(camera: Any) -> tuple[np.ndarray, np.ndarray]:
+    """The field of view [H, W] (bool) and the angle of incidence [H, W] (degrees, NaN outside it) of every
+    pixel centre of ``camera``, from its one (cached) ray table (fdn.viz.theta_map)."""
+    theta, valid = theta_map(camera)
+    return valid, np.where(valid, theta, np.nan)
+
+
 def theta_degrees(camera: Any) -> np.ndarray:
     """Angle of incidence [H, W] (degrees, float64) of every pixel centre of ``camera``; NaN outside the model."""
-    import torch
-
-    rays, valid = camera.pixel_rays("cpu", dtype=torch.float64)
-    z = np.clip(rays[..., 2].numpy(), -1.0, 1.0)
-    return np.where(valid.numpy().astype(bool), np.degrees(np.arccos(z)), np.nan)
+    return camera_view(camera)[1]
 
 
 class BandAccumulator:

@@ -30,11 +30,11 @@ import numpy as np
 import torch
 
 from fdn.data.preprocessing import CropBox, network_camera
-from fdn.evaluation.bands import BandAccumulator, theta_degrees
+from fdn.evaluation.bands import BandAccumulator, camera_view
 from fdn.evaluation.metrics import MetricAccumulator
 from fdn.inference import DistancePredictor, upsample
 
-__all__ = ["Accumulator", "EvalFrame", "EvaluationRun", "Protocol", "caps_json", "crop_theta", "field_of_view",
+__all__ = ["Accumulator", "EvalFrame", "EvaluationRun", "Protocol", "caps_json", "crop_view",
            "network_predict", "per_image_json", "run"]
 
 
@@ -191,14 +191,10 @@ def _shape(frame: EvalFrame) -> tuple[int, ...] | None:
     return None if frame.image is None else tuple(frame.image.shape)
 
 
-def field_of_view(camera: Any, crop: CropBox) -> np.ndarray:
-    """[crop.height, crop.width] bool: the pixels of the crop (at the recorded resolution) inside the field of view."""
-    return network_camera(camera, crop, crop.width, crop.height).pixel_rays("cpu")[1].numpy()
-
-
-def crop_theta(camera: Any, crop: CropBox) -> np.ndarray:
-    """[crop.height, crop.width] angle of incidence (degrees) of the crop's pixels at the recorded resolution."""
-    return theta_degrees(network_camera(camera, crop, crop.width, crop.height))
+def crop_view(camera: Any, crop: CropBox) -> tuple[np.ndarray, np.ndarray]:
+    """The crop's pixels (at the recorded resolution) inside the field of view, [crop.height, crop.width] bool,
+    and their angle of incidence in degrees (NaN outside): fdn.evaluation.bands.camera_view of the cropped camera."""
+    return camera_view(network_camera(camera, crop, crop.width, crop.height))
 
 
 def caps_json(acc: MetricAccumulator) -> dict[str, dict[str, Any]]:

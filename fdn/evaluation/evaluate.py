@@ -56,8 +56,8 @@ from fdn.data.snippets import FrameDataset, sequences_for_split
 from fdn.errors import UserError
 from fdn.evaluation.baselines import baselines_if_available
 from fdn.evaluation.curve import draw_run_curve
-from fdn.evaluation.bands import theta_degrees
-from fdn.evaluation.engine import (EvalFrame, Protocol, caps_json, crop_theta, field_of_view, network_predict,
+from fdn.evaluation.bands import camera_view
+from fdn.evaluation.engine import (EvalFrame, Protocol, caps_json, crop_view, network_predict,
                                    per_image_json, run)  # fmt: skip
 from fdn.evaluation.metrics import eigen_crop_mask
 from fdn.evaluation.report import PAPER_WOODSCAPE, metrics_markdown
@@ -82,12 +82,12 @@ def _sequence_frames(frames: FrameDataset, order: Sequence[int], quantity: str, 
         if compare_at == "gt":
             gt = depth_full if depth_full is not None else item["distance_full"]
             if (si, "gt") not in fov:
-                fov[si, "gt"] = field_of_view(seq.folder.camera, seq.crop), crop_theta(seq.folder.camera, seq.crop)
+                fov[si, "gt"] = crop_view(seq.folder.camera, seq.crop)
             valid, theta = fov[si, "gt"]
         else:
             gt = resample_nearest(depth_full, width, height) if depth_full is not None else item["distance"][0].numpy()
             if (si, "net") not in fov:
-                fov[si, "net"] = item["camera"].pixel_rays("cpu")[1].numpy(), theta_degrees(item["camera"])
+                fov[si, "net"] = camera_view(item["camera"])
             valid, theta = fov[si, "net"]
         if eigen_crop:
             valid = valid & eigen_crop_mask(*gt.shape)

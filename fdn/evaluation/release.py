@@ -22,7 +22,7 @@ from fdn.config import Config
 from fdn.data.preprocessing import scaled_crop
 from fdn.data.subsets import evenly_spaced_items
 from fdn.errors import UserError
-from fdn.evaluation.engine import (EvalFrame, Protocol, caps_json, crop_theta, field_of_view, network_predict,
+from fdn.evaluation.engine import (EvalFrame, Protocol, caps_json, crop_view, network_predict,
                                    per_image_json, run)  # fmt: skip
 from fdn.evaluation.report import PAPER_WOODSCAPE, metrics_markdown
 from fdn.inference import DistancePredictor, prepare
@@ -39,7 +39,8 @@ def _release_frames(release: WoodScapeRelease, samples: Sequence[ReleaseSample],
         image, net_camera = prepare(release.rgb(s), cam, crop, cfg.data.width, cfg.data.height)
         gt = release.distance(s)[crop.y0 : crop.y0 + crop.height, crop.x0 : crop.x0 + crop.width]
         gt = np.where(np.isfinite(gt) & (gt > 0), gt, 0.0)
-        yield EvalFrame(s.id, image, net_camera, gt, field_of_view(cam, crop), group=s.camera, theta=crop_theta(cam, crop))
+        valid, theta = crop_view(cam, crop)
+        yield EvalFrame(s.id, image, net_camera, gt, valid, group=s.camera, theta=theta)
 
 
 def evaluate_release(

@@ -54,13 +54,14 @@ from fdn.data.preprocessing import CropBox
 from fdn.data.snippets import open_sequence, sequences_for_split
 from fdn.errors import UserError
 from fdn.evaluation.baselines import median_maps
-from fdn.evaluation.engine import EvalFrame, Protocol, caps_json, crop_theta, field_of_view, per_image_json, run
+from fdn.evaluation.engine import EvalFrame, Protocol, caps_json, crop_view, per_image_json, run
 from fdn.evaluation.metrics import MetricAccumulator
 from fdn.evaluation.report import metrics_markdown
 from fdn.inference import upsample
 from fdn.sources.base import read_json
 
-__all__ = ["PREDICTION_EXTENSIONS", "SUITE_FILE", "depth_as_distance", "read_prediction", "score", "score_markdown"]
+__all__ = ["PREDICTION_EXTENSIONS", "SUITE_FILE", "depth_as_distance", "fit_region_baselines", "read_prediction", "score",
+           "score_markdown"]
 
 PREDICTION_EXTENSIONS = (".npy", ".png")
 SUITE_FILE = "suite.json"
@@ -165,7 +166,7 @@ def _split_frames(root: Path, split: str, crop_spec: Any, suite: dict[str, Any] 
         cam = reader.camera
         crop = _parse_crop(crop_spec, suite, cam.width, cam.height, str(seq_path))
         if (seq_path, crop) not in fov:
-            fov[seq_path, crop] = field_of_view(cam, crop), crop_theta(cam, crop)
+            fov[seq_path, crop] = crop_view(cam, crop)
         for i in reader.frames:
             try:
                 d = reader.distance(i)
@@ -189,8 +190,13 @@ def _index_predictions(predictions: Path) -> dict[str, Path]:
     return index
 
 
-def _region_prediction(pred: np.ndarray, frame: _Frame, kind: str, where: str) -> tuple[np.ndarray, str]:
-    """A prediction -> (distance over the region at the ground truth's size, how it was matched)."""
+def _region_prediction(pred: np.ndarray, frame: _Frame, kind: str, where: str,
+                       cameras: dict[tuple, Any]) -> tuple[np.ndarray, str]:  # fmt: skip
+    """A prediction -> (distance over the region at the ground truth's size, how it was matched).
+
+    ``cameras`` keeps the camera of each (calibration, covered area, size) a depth prediction is
+    converted with, so that its ray table is computed once for all the frames that share it.
+    """
     c, cam = frame.crop, frame.camera
     h, w = pred.shape
     if (w, h) == (c.width, c.height):
@@ -203,11 +209,12 @@ def _region_prediction(pred: np.ndarray, frame: _Frame, kind: str, where: str) -
         raise UserError(f"{where}: wrong size {w}x{h}: the frame is {cam.width}x{cam.height}, the scored region "
                         f"{c.width}x{c.height} (or any size of its aspect ratio)")
     if kind == "depth":  # z-depth -> distance along the rays of the camera the prediction is an image of
-        x0, y0, cw, ch = covers
-        pcam = cam if (x0, y0, cw, ch) == (0, 0, cam.width, cam.height) else cam.cropped(x0, y0, cw, ch)
-        if (pcam.width, pcam.height) != (w, h):
-            pcam = pcam.resized(w, h)
-        pred = depth_as_distance(pred, pcam)
+        key = (id(cam), covers, w, h)
+        if key not in cameras:
+            x0, y0, cw, ch = covers
+            pcam = cam if covers == (0, 0, cam.width, cam.height) else cam.cropped(x0, y0, cw, ch)
+            cameras[key] = pcam.at_size(w, h)
+        pred = depth_as_distance(pred, cameras[key])
     if mode == "frame, cropped":
         pred = pred[c.y0 : c.y0 + c.height, c.x0 : c.x0 + c.width]
     elif mode != "region":
@@ -245,19 +252,30 @@ class _MetricAndScaled:
         return self.metric.add(pred, gt, valid=valid, name=name)
 
 
-def _baselines(root: Path, frames: Sequence[_Frame], crop_spec: Any, suite: dict[str, Any] | None,
-               caps: tuple[float, ...], protocol: Protocol) -> dict[str, Any] | None:  # fmt: skip
-    """The image-blind baselines fitted on the data's train split (at the region's size), scored on ``frames``."""
+def fit_region_baselines(data: str | os.PathLike[str], crop: str | Sequence[int] | None = "auto",
+                         split: str = "train") -> tuple[float, np.ndarray, int] | None:  # fmt: skip
+    """The image-blind baselines of ``split`` (a suite's fit scenes) over the scored region: (the median of all
+    its ground truth, the per-pixel median map float32 [h, w], the frames); None without such a split or when
+    its regions differ in size."""
+    root = Path(data)
     try:
-        fit = _split_frames(root, "train", crop_spec, suite)
+        fit = _split_frames(root, split, crop, _suite(root))
     except UserError:
         return None
-    shapes = {f.gt.shape for f in fit} | {f.gt.shape for f in frames}
-    if not fit or len(shapes) != 1:
-        return None  # no fit scenes, or regions of several sizes: one map cannot serve them
+    if not fit or len({f.gt.shape for f in fit}) != 1:
+        return None
     constant, prior = median_maps(np.stack([f.gt for f in fit]))
-    maps = {"constant": np.full(prior.shape, constant, np.float32), "prior": prior.astype(np.float32)}
-    out: dict[str, Any] = {"fit": {"split": "train", "frames": len(fit), "constant_m": float(constant)}}
+    return float(constant), prior.astype(np.float32), len(fit)
+
+
+def _baselines(root: Path, frames: Sequence[_Frame], crop_spec: Any, caps: tuple[float, ...], protocol: Protocol) -> dict[str, Any] | None:  # fmt: skip
+    """The image-blind baselines fitted on the data's train split (at the region's size), scored on ``frames``."""
+    fitted = fit_region_baselines(root, crop_spec)
+    if fitted is None or {f.gt.shape for f in frames} != {fitted[1].shape}:
+        return None  # no fit scenes, or regions of several sizes: one map cannot serve them
+    constant, prior, fit_frames = fitted
+    maps = {"constant": np.full(prior.shape, constant, np.float32), "prior": prior}
+    out: dict[str, Any] = {"fit": {"split": "train", "frames": fit_frames, "constant_m": constant}}
     for name, m in maps.items():
         tally = run(lambda batch, m=m: [m for _ in batch], _eval_frames(frames), protocol)
         res = tally.accumulator.results()
@@ -305,6 +323,7 @@ def score(
     problems: list[str] = []
     loaded: dict[str, np.ndarray] = {}
     modes: dict[str, int] = {}
+    cameras: dict[tuple, Any] = {}  # the depth conversion's cameras (_region_prediction)
     if isinstance(predictions, (str, os.PathLike)):
         pred_dir = Path(predictions)
         index = _index_predictions(pred_dir)
@@ -333,7 +352,7 @@ def score(
                 continue
             if pred.ndim != 2:
                 raise UserError(f"{where}: expected [H, W], got shape {tuple(pred.shape)}")
-            region, mode = _region_prediction(pred, f, kind, where)
+            region, mode = _region_prediction(pred, f, kind, where, cameras)
         except UserError as err:
             problems.append(str(err))
             continue
@@ -377,7 +396,7 @@ def score(
         "per_image": per_image_json(metric),
     }
     if baselines:
-        result["baselines"] = _baselines(root, frames, crop, suite, protocol.caps, protocol)
+        result["baselines"] = _baselines(root, frames, crop, protocol.caps, protocol)
     if out_dir is not None:
         write_json(Path(out_dir) / "score.json", result)
         atomic_write_text(Path(out_dir) / "score.md", score_markdown(result))

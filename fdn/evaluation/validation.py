@@ -34,7 +34,7 @@ from fdn.data.snippets import FrameDataset, SnippetDataset, collate_snippets, se
 from fdn.data.subsets import evenly_spaced
 from fdn.errors import UserError
 from fdn.evaluation.bands import error_breakdown
-from fdn.evaluation.engine import EvalFrame, Protocol, crop_theta, field_of_view, network_predict, run
+from fdn.evaluation.engine import EvalFrame, Protocol, crop_view, network_predict, run
 from fdn.inference import DistancePredictor, upsample
 
 __all__ = [
@@ -116,7 +116,7 @@ class HeldOutFrames:
             if gt is None:
                 continue
             if si not in fov:  # field of view of the cropped recording's camera (as fdn.evaluation.evaluate)
-                fov[si] = field_of_view(seq.folder.camera, seq.crop), crop_theta(seq.folder.camera, seq.crop)
+                fov[si] = crop_view(seq.folder.camera, seq.crop)
             images.append(seq.image(frame, data_cfg.width, data_cfg.height))
             self.gt.append(gt)
             self.valid.append(fov[si][0])

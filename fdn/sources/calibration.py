@@ -72,10 +72,10 @@ def _matrix(value: Any, path: Path, field: str, shape: tuple[int, ...]) -> np.nd
     return a.reshape(shape)
 
 
-def read_kitti360_fisheye(path: str | os.PathLike) -> UnifiedCamera:
-    """KITTI-360's image_02.yaml / image_03.yaml (Mei's model) -> UnifiedCamera."""
+def read_kitti360_fisheye(path: str | os.PathLike, fs: Any = None) -> UnifiedCamera:
+    """KITTI-360's image_02.yaml / image_03.yaml (Mei's model) -> UnifiedCamera (``fs``: the file, already parsed)."""
     path = Path(path)
-    fs = _yaml(path)
+    fs = fs if fs is not None else _yaml(path)
     model = fs.getNode("model_type").string()
     if model.upper() != "MEI":
         raise CalibrationError(f"{path}: field 'model_type' is {model!r}; a KITTI-360 fisheye file has MEI")
@@ -90,10 +90,10 @@ def read_kitti360_fisheye(path: str | os.PathLike) -> UnifiedCamera:
                          name=name, source=path)  # fmt: skip
 
 
-def read_opencv_fisheye(path: str | os.PathLike) -> KannalaBrandtCamera:
-    """An OpenCV fisheye calibration (YAML or JSON: K, D, image size) -> KannalaBrandtCamera."""
+def read_opencv_fisheye(path: str | os.PathLike, fs: Any = None) -> KannalaBrandtCamera:
+    """An OpenCV fisheye calibration (YAML or JSON: K, D, image size) -> KannalaBrandtCamera (``fs``: the YAML, parsed)."""
     path = Path(path)
-    if path.suffix.lower() == ".json":
+    if fs is None and path.suffix.lower() == ".json":
         data = read_json(path)
 
         def get(*keys: str) -> Any:
@@ -102,7 +102,7 @@ def read_opencv_fisheye(path: str | os.PathLike) -> KannalaBrandtCamera:
                     return data[k]
             raise CalibrationError(f"{path}: missing field '{keys[0]}'")
     else:
-        fs = _yaml(path)
+        fs = fs if fs is not None else _yaml(path)
 
         def get(*keys: str) -> Any:
             for k in keys:
@@ -131,10 +131,10 @@ def load_camera(path: str | os.PathLike) -> CameraModel:
     """Any calibration file of :data:`CALIBRATION_FORMATS` -> its camera model (module docstring)."""
     path = Path(path)
     if path.suffix.lower() in (".yaml", ".yml"):
-        fs = _yaml(path)
+        fs = _yaml(path)  # parsed once, read by the reader of its kind
         if not fs.getNode("model_type").empty():
-            return read_kitti360_fisheye(path)
-        return read_opencv_fisheye(path)
+            return read_kitti360_fisheye(path, fs)
+        return read_opencv_fisheye(path, fs)
     if path.suffix.lower() == ".json" and path.is_file():
         data = read_json(path)
         if isinstance(data, dict) and "intrinsic" not in data and ("K" in data or "camera_matrix" in data):
