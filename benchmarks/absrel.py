@@ -191,6 +191,7 @@ def train_and_evaluate(name: str, preset: str, dataset: Path, budget_s: float, o
         "snippets": summary["snippets"],
         "final_loss": summary["final_loss"],
         "metrics": result["metrics"],
+        "bands": result.get("bands"),  # distance / row / incidence-angle bands of the test split
         "scale_ratio": result["scale_ratio"],
         "test_frames": result["frames"],
         "eval_dir": str(run_dir / "eval"),
