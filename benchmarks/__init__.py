@@ -26,13 +26,13 @@ Two kinds, shared code in ``common`` (commit, machine, atomic records, timing, F
 
 The API, which the tests import (change it with them):
 
-- ``common``: ROOT, RESULTS, commit, machine, scrub_paths, write_json, time_repeats,
+- ``common``: ROOT, RESULTS, commit, machine, scrub_paths, write_json, time_repeats, t_interval,
   time_alternating, timing_record, count_flops, gemm_peak;
 - ``step_timer``: FDN_API, FixedDataset, synthetic_batch, perturb_offsets, make_trainer,
   make_inference, synced, measure (and the script: ``python benchmarks/step_timer.py``);
 - every ``bench_*``: ``main(argv)``, ``--out PATH`` for a record elsewhere;
   ``bench_train``: bench_train_step, bench_against, exported_tree;
-- ``absrel``: DATASETS, WORK, render, render_config_text, parse_variants, summarise_seeds,
+- ``absrel``: DATASETS, WORK, render, render_config_text, parse_variants, summarise_seeds, compare_seeds,
   summary_markdown;
 - ``resolution``: flow_bands, landscape, gradient_shares, truth_or_prediction, breakdown;
 - ``gate``: RECORD, TOLERANCE, GATE_DATASET, GATE_KEYS, render_gate, evaluate_weights,

@@ -43,12 +43,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
+import statistics
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
-from benchmarks.common import RESULTS, commit, machine, write_json
+from benchmarks.common import RESULTS, commit, machine, t_interval, write_json
 from fdn.atomic import atomic_write_text
 from fdn.evaluation.report import PAPER_WOODSCAPE
 
@@ -312,43 +314,156 @@ def check_against_record(args: argparse.Namespace, dataset: Path) -> int:
     return 1 if problems else 0
 
 
+#: The band families of a run's "bands" (fdn.evaluation.bands) that the seed summary averages.
+BAND_KINDS = {"by_theta": "theta_deg", "by_distance": "range"}  # family: the key of its span
+
+
+def _config_and_seed(name: str) -> tuple[str, int]:
+    config, _, seed = name.rpartition("_seed")
+    return config, int(seed)
+
+
+def _band_abs_rel(run: dict[str, Any], kind: str) -> list[float | None] | None:
+    bands = (run.get("bands") or {}).get(kind)
+    return None if bands is None else [b["abs_rel"] for b in bands]
+
+
 def summarise_seeds(records: list[dict[str, Any]]) -> dict[str, Any]:
-    """Per configuration (run name without its ``_seedN``): mean and spread over the seeds.
+    """Per configuration (run name without its ``_seedN``): mean, spread and 95% t interval over the seeds.
 
-    {"full": {"seeds": [0, 1], "abs_rel": [..], "abs_rel_mean", "abs_rel_std", "a1_mean", ...}, ...};
-    std is the sample standard deviation (0 with one seed).
+    {"full": {"seeds": [0, 1], "abs_rel": [..], "abs_rel_mean", "abs_rel_std", "abs_rel_ci95",
+    "a1_mean", ..., "bands": {"by_theta": {"ranges": [...], "abs_rel_mean": [...]}, ...}}, ...};
+    std is the sample standard deviation (0 with one seed), ci95 the half-width of the
+    Student t interval of the mean (NaN with one seed). A band's mean is None where a seed's
+    band is empty or a run has no bands (records before bands were recorded).
     """
-    import statistics
-
-    groups: dict[str, dict[str, list[float]]] = {}
+    groups: dict[str, dict[str, Any]] = {}
     for record in records:
         for name, run in record["runs"].items():
-            config, _, seed = name.rpartition("_seed")
-            g = groups.setdefault(config, {"seeds": [], "abs_rel": [], "a1": [], "rmse": [], "scale": [], "steps": []})
-            g["seeds"].append(int(seed))
+            config, seed = _config_and_seed(name)
+            g = groups.setdefault(config, {"seeds": [], "abs_rel": [], "a1": [], "rmse": [], "scale": [], "steps": [],
+                                           "_bands": {k: [] for k in BAND_KINDS}, "_ranges": {}})  # fmt: skip
+            g["seeds"].append(seed)
             m = run["metrics"]["40"]
             g["abs_rel"].append(m["abs_rel"]), g["a1"].append(m["a1"]), g["rmse"].append(m["rmse"])
             g["scale"].append(run["scale_ratio"]), g["steps"].append(run["steps"])
+            for kind in BAND_KINDS:
+                g["_bands"][kind].append(_band_abs_rel(run, kind))
+                if _band_abs_rel(run, kind) is not None:
+                    g["_ranges"][kind] = [b[BAND_KINDS[kind]] for b in run["bands"][kind]]
     out: dict[str, Any] = {}
     for config, g in groups.items():
-        entry: dict[str, Any] = dict(g)
+        entry: dict[str, Any] = {k: v for k, v in g.items() if not k.startswith("_")}
         for key in ("abs_rel", "a1", "rmse", "scale", "steps"):
-            entry[f"{key}_mean"] = statistics.fmean(g[key])
+            entry[f"{key}_mean"], entry[f"{key}_ci95"] = t_interval(g[key])
             entry[f"{key}_std"] = statistics.stdev(g[key]) if len(g[key]) > 1 else 0.0
+        entry["bands"] = {}
+        for kind, per_seed in g["_bands"].items():
+            if not per_seed or any(b is None for b in per_seed):
+                continue
+            columns = list(zip(*per_seed))
+            entry["bands"][kind] = {"ranges": g["_ranges"][kind],
+                                    "abs_rel_mean": [None if any(v is None for v in col) else statistics.fmean(col)
+                                                     for col in columns]}  # fmt: skip
         out[config] = entry
     return out
 
 
-def summary_markdown(summary: dict[str, Any], baselines: dict[str, Any]) -> str:
-    """The ablation table: mean +- spread over seeds at 40 m, the prior's row below."""
-    lines = ["| configuration | seeds | Abs Rel | d<1.25 | RMSE | median(gt/pred) | steps |", "|---|---|---|---|---|---|---|"]
+def _verdict(mean: float, half: float) -> str:
+    """The 95% interval of a difference (variant minus reference, lower is better) read as a word."""
+    if math.isnan(half):
+        return "one seed"
+    if mean + half < 0:
+        return "better"
+    if mean - half > 0:
+        return "worse"
+    return "within noise"
+
+
+def compare_seeds(records: list[dict[str, Any]], reference: str) -> dict[str, Any]:
+    """Each configuration against ``reference``, paired by seed: Abs Rel (40 m) differences.
+
+    Per configuration {"seeds": the seeds both have, "delta_mean", "delta_ci95" (variant minus
+    reference, the Student t interval of the paired differences), "verdict": "better" |
+    "worse" | "within noise" | "one seed", and per band family the same per band}. Pairing by
+    seed removes the seed's share of the spread (the data order and the initial weights are
+    the same for both runs of a seed).
+    """
+    by_config: dict[str, dict[int, dict[str, Any]]] = {}
+    for record in records:
+        for name, run in record["runs"].items():
+            config, seed = _config_and_seed(name)
+            by_config.setdefault(config, {})[seed] = run
+    if reference not in by_config:
+        raise ValueError(f"reference configuration {reference!r} not among {sorted(by_config)}")
+    ref = by_config[reference]
+    out: dict[str, Any] = {}
+    for config, runs in by_config.items():
+        if config == reference:
+            continue
+        seeds = sorted(set(runs) & set(ref))
+        if not seeds:
+            continue
+        deltas = [runs[s]["metrics"]["40"]["abs_rel"] - ref[s]["metrics"]["40"]["abs_rel"] for s in seeds]
+        mean, half = t_interval(deltas)
+        entry: dict[str, Any] = {"seeds": seeds, "delta_mean": mean, "delta_ci95": half, "verdict": _verdict(mean, half),
+                                 "bands": {}}  # fmt: skip
+        for kind in BAND_KINDS:
+            pairs = [(_band_abs_rel(runs[s], kind), _band_abs_rel(ref[s], kind)) for s in seeds]
+            if any(a is None or b is None for a, b in pairs):
+                continue
+            bands = []
+            for i in range(len(pairs[0][0])):
+                d = [a[i] - b[i] for a, b in pairs if a[i] is not None and b[i] is not None]
+                if len(d) != len(pairs):
+                    bands.append(None)
+                    continue
+                m, h = t_interval(d)
+                bands.append({"delta_mean": m, "delta_ci95": h, "verdict": _verdict(m, h)})
+            entry["bands"][kind] = bands
+        out[config] = entry
+    return out
+
+
+def _band_label(kind: str, lo: float, hi: float) -> str:
+    return f"{lo:g}-{hi:g}" + ("°" if kind == "by_theta" else " m")
+
+
+def summary_markdown(summary: dict[str, Any], baselines: dict[str, Any],
+                     comparison: dict[str, Any] | None = None, reference: str = "") -> str:  # fmt: skip
+    """The seeds table: mean ± sd over seeds at 40 m, the prior's row below; with ``comparison``
+    (:func:`compare_seeds`) the paired difference to ``reference`` and its verdict, then the
+    Abs Rel per incidence-angle band (mean over seeds) beside the prior's."""
+    head = "| configuration | seeds | Abs Rel | d<1.25 | RMSE | median(gt/pred) | steps |"
+    rule = "|---|---|---|---|---|---|---|"
+    if comparison is not None:
+        head += f" Δ Abs Rel vs {reference} (95% t) | verdict |"
+        rule += "---|---|"
+    lines = [head, rule]
     for config, e in summary.items():
-        lines.append(f"| {config} | {len(e['seeds'])} | {e['abs_rel_mean']:.3f} ± {e['abs_rel_std']:.3f} | "
-                     f"{e['a1_mean']:.3f} ± {e['a1_std']:.3f} | {e['rmse_mean']:.2f} ± {e['rmse_std']:.2f} | "
-                     f"{e['scale_mean']:.3f} | {e['steps_mean']:.0f} |")  # fmt: skip
+        row = (f"| {config} | {len(e['seeds'])} | {e['abs_rel_mean']:.3f} ± {e['abs_rel_std']:.3f} | "
+               f"{e['a1_mean']:.3f} ± {e['a1_std']:.3f} | {e['rmse_mean']:.2f} ± {e['rmse_std']:.2f} | "
+               f"{e['scale_mean']:.3f} | {e['steps_mean']:.0f} |")  # fmt: skip
+        if comparison is not None:
+            c = comparison.get(config)
+            row += (" (reference) | |" if c is None else
+                    f" {c['delta_mean']:+.3f} ± {c['delta_ci95']:.3f} | {c['verdict']} |")  # fmt: skip
+        lines.append(row)
     prior = baselines["prior"]["metrics"]["40"]
     lines.append(f"| per-pixel prior (image-blind) | | {prior['abs_rel']:.3f} | {prior['a1']:.3f} | {prior['rmse']:.2f} | "
-                 f"{baselines['prior']['scale']['40']:.3f} | |")  # fmt: skip
+                 f"{baselines['prior']['scale']['40']:.3f} | |" + (" | |" if comparison is not None else ""))  # fmt: skip
+    prior_theta = (baselines["prior"].get("bands") or {}).get("by_theta")
+    with_theta = {k: e["bands"]["by_theta"] for k, e in summary.items() if "by_theta" in e.get("bands", {})}
+    if prior_theta and with_theta:
+        labels = [_band_label("by_theta", *b["theta_deg"]) for b in prior_theta]
+        lines += ["", "Abs Rel (40 m) by incidence angle, mean over seeds; * = beats the prior in that band", "",
+                  "| configuration | " + " | ".join(labels) + " |", "|---|" + "---|" * len(labels)]  # fmt: skip
+        for config, b in with_theta.items():
+            cells = ["–" if v is None else f"{v:.3f}" + ("*" if p["abs_rel"] is not None and v < p["abs_rel"] else "")
+                     for v, p in zip(b["abs_rel_mean"], prior_theta)]  # fmt: skip
+            lines.append(f"| {config} | " + " | ".join(cells) + " |")
+        lines.append("| per-pixel prior (image-blind) | "
+                     + " | ".join("–" if p["abs_rel"] is None else f"{p['abs_rel']:.3f}" for p in prior_theta) + " |")
     return "\n".join(lines)
 
 
@@ -387,16 +502,26 @@ def breakdown_command(suffix: str, dataset: Path) -> int:
     return 0
 
 
-def summarise_command(files: list[str], suffix: str) -> int:
-    """Merge ablation records (one per seed, e.g. from two processes) into ablation<suffix>.json."""
+def summarise_command(files: list[str], out_name: str, reference: str) -> int:
+    """Merge records of the same configurations over seeds (e.g. one process per seed) into ``out_name``.json.
+
+    Adds the per-configuration summary over seeds (:func:`summarise_seeds`), each
+    configuration against ``reference`` paired by seed (:func:`compare_seeds`) and the table.
+    """
     records = [json.loads(Path(f).read_text()) for f in files]
+    names = [name for r in records for name in r["runs"]]
+    if len(set(names)) != len(names):
+        raise SystemExit(f"--summarise: a run appears in two records: {sorted({n for n in names if names.count(n) > 1})}")
     merged = {**records[0], "runs": {k: v for r in records for k, v in r["runs"].items()},
-              "seeds": sorted({s for r in records for s in r.get("seeds", [])}),
-              "commits": sorted({r["commit"] for r in records}), "merged_from": [Path(f).name for f in files]}  # fmt: skip
+              "seeds": sorted({_config_and_seed(n)[1] for n in names}),
+              "commits": sorted({r["commit"] for r in records}), "merged_from": [Path(f).name for f in files],
+              "notes": [r.get("note") for r in records]}  # fmt: skip
     merged["summary"] = summarise_seeds(records)
-    merged["table_40"] = summary_markdown(merged["summary"], merged["baselines_test"])
+    merged["reference"] = reference
+    merged["comparison"] = compare_seeds(records, reference)
+    merged["table_40"] = summary_markdown(merged["summary"], merged["baselines_test"], merged["comparison"], reference)
     print(merged["table_40"])
-    print(f"wrote {write_json(RESULTS / f'ablation{suffix}.json', merged)}")
+    print(f"wrote {write_json(RESULTS / f'{out_name}.json', merged)}")
     return 0
 
 
@@ -429,7 +554,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--ablation-budget", type=float, default=None, help="seconds per ablation run (default budget/3)")
     parser.add_argument("--ablation-seeds", default="0,1", metavar="S,S", help="ablation: train.seed values (default 0,1)")
     parser.add_argument("--summarise", nargs="+", metavar="JSON", default=[],
-                        help="merge ablation records of other seeds (e.g. two processes) into ablation<tag>.json")
+                        help="merge records of other seeds (e.g. two processes) into ablation<tag>.json, or with "
+                             "--sweep NAME into sweep_NAME.json")
+    parser.add_argument("--reference", default="", metavar="CONFIG",
+                        help="--summarise: the configuration the others are compared with, paired by seed "
+                             "(default: base for a sweep, full for the ablation)")
     parser.add_argument("--device", default="auto")
     parser.add_argument("--override", action="append", default=[], metavar="key=value",
                         help="extra config override for every run (repeatable)")
@@ -458,7 +587,8 @@ def main(argv: list[str] | None = None) -> int:
     kind = "tiny" if args.tiny else args.data
     suffix = ("_tiny" if args.tiny else "_paper_size" if kind == "paper_size" else "") + args.tag
     if args.summarise:  # merges records: nothing is rendered or trained
-        return summarise_command(args.summarise, suffix)
+        out_name = f"sweep_{args.sweep}" if args.sweep else f"ablation{suffix}"
+        return summarise_command(args.summarise, out_name, args.reference or ("base" if args.sweep else "full"))
     dataset = render(kind)
     overrides = list(args.override)
     if args.tiny:
@@ -504,7 +634,9 @@ def main(argv: list[str] | None = None) -> int:
         record = run_set("ablation", spec, args, dataset, overrides, info, suffix)
         record["seeds"] = seeds
         record["summary"] = summarise_seeds([record])
-        record["table_40_seeds"] = summary_markdown(record["summary"], record["baselines_test"])
+        record["comparison"] = compare_seeds([record], "full")
+        record["table_40_seeds"] = summary_markdown(record["summary"], record["baselines_test"], record["comparison"],
+                                                    "full")  # fmt: skip
         write_json(RESULTS / f"ablation{suffix}.json", record)
         print(record["table_40_seeds"])
     return 0

@@ -21,12 +21,12 @@ import statistics
 import subprocess
 import time
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 from fdn import atomic
 
 __all__ = ["ROOT", "RESULTS", "commit", "machine", "write_json", "time_repeats", "time_alternating",
-           "timing_record", "count_flops", "gemm_peak"]
+           "timing_record", "count_flops", "gemm_peak", "t_interval"]
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
@@ -218,3 +218,23 @@ def gemm_peak(threads: int | None = None, size: int = 2048, repeats: int = 5, de
         torch.set_num_threads(previous)
     return {"gflop_per_s": 2 * size**3 / timing["median_s"] / 1e9, "size": size, "threads": used,
             "device": device, "median_s": timing["median_s"]}  # fmt: skip
+
+
+def t_interval(values: Sequence[float], level: float = 0.95) -> tuple[float, float]:
+    """Mean and half-width of the two-sided Student t interval of ``values`` (NaN half-width below 2 values).
+
+    Seeds and scenes are few (2 to 6): the normal quantile 1.96 would call a 2-seed
+    difference significant that the t quantile (12.7 at one degree of freedom) does not.
+    """
+    import math
+
+    from scipy.stats import t
+
+    n = len(values)
+    if n == 0:
+        raise ValueError("t_interval: no values")
+    mean = statistics.fmean(values)
+    if n < 2:
+        return mean, math.nan
+    half = float(t.ppf(0.5 + level / 2, n - 1)) * statistics.stdev(values) / math.sqrt(n)
+    return mean, half

@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import statistics
 import sys
 import tempfile
 from pathlib import Path
@@ -26,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks.common import RESULTS, commit, machine, write_json
+from benchmarks.common import RESULTS, commit, machine, t_interval, write_json
 from fdn.atomic import file_sha256
 from fdn.evaluation.report import comparison_markdown
 from fdn.evaluation.score import fit_region_baselines, score
@@ -38,9 +39,6 @@ from synth.suite import render_suite, suite
 
 WORK = Path(__file__).resolve().parent / "work"
 #: Student's t quantile (two-sided 95%) for n - 1 degrees of freedom, n = 2 .. 10 scenes.
-_T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262}
-
-
 def _test_sequences(root: Path) -> list[Path]:
     return [root / s for s in json.loads((root / "manifest.json").read_text())["splits"]["test"]]
 
@@ -76,12 +74,11 @@ def spread(per_image: list[dict[str, Any]], cap: str = "40") -> dict[str, Any]:
         m = r["metrics"].get(cap)
         if m is not None:
             scenes.setdefault(r["name"].split("/")[0], []).append(m["abs_rel"])
-    values = np.array([np.mean(v) for v in scenes.values()])
-    n = len(values)
-    std = float(values.std(ddof=1)) if n > 1 else math.nan
-    half = _T95.get(n - 1, 1.96) * std / math.sqrt(n) if n > 1 else math.nan
-    return {"per_scene": {k: float(np.mean(v)) for k, v in scenes.items()}, "scenes": n, "mean": float(values.mean()),
-            "std": std, "ci95": [float(values.mean() - half), float(values.mean() + half)]}  # fmt: skip
+    values = [float(np.mean(v)) for v in scenes.values()]
+    mean, half = t_interval(values)
+    std = statistics.stdev(values) if len(values) > 1 else math.nan
+    return {"per_scene": {k: float(np.mean(v)) for k, v in scenes.items()}, "scenes": len(values), "mean": mean,
+            "std": std, "ci95": [mean - half, mean + half]}  # fmt: skip
 
 
 def rerender_check(root: Path, record: dict[str, Any]) -> dict[str, Any]:

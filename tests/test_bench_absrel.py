@@ -39,6 +39,50 @@ def test_summarise_seeds_groups_configurations_across_records():
     assert "| full | 2 | 0.220 ± 0.028 |" in table and "| per-pixel prior (image-blind) | | 0.310 |" in table
 
 
+def _banded(abs_rel: float, theta: list[float], seed_offset: float = 0.0) -> dict:
+    run = _run(abs_rel, 0.7, 100)
+    run["bands"] = {"by_theta": [{"theta_deg": [lo, hi], "abs_rel": v + seed_offset}
+                                 for (lo, hi), v in zip([(0, 30), (30, 60), (60, 90), (90, 180)], theta)],
+                    "by_distance": [{"range": [0, 5], "abs_rel": abs_rel}]}  # fmt: skip
+    return run
+
+
+def test_t_interval_matches_the_student_quantiles():
+    from benchmarks.common import t_interval
+
+    mean, half = t_interval([0.02, 0.04])  # sd = 0.01 * sqrt(2), t(0.975, 1) = 12.706
+    assert mean == pytest.approx(0.03) and half == pytest.approx(12.7062 * 0.01, rel=1e-4)
+    mean, half = t_interval([-0.05, -0.04, -0.06])  # sd 0.01, t(0.975, 2) = 4.303
+    assert mean == pytest.approx(-0.05) and half == pytest.approx(4.3027 * 0.01 / 3**0.5, rel=1e-4)
+    assert t_interval([0.3])[0] == 0.3 and t_interval([0.3])[1] != t_interval([0.3])[1]  # NaN with one value
+
+
+def test_compare_seeds_pairs_by_seed_and_reads_the_interval():
+    # seed 1 is worse for every configuration by 0.1: unpaired, the spread would hide the lever
+    records = [{"runs": {f"base_seed{s}": _banded(0.20 + 0.1 * s, [0.1, 0.3, 0.4, 0.3], 0.1 * s),
+                         f"lever_seed{s}": _banded(0.20 + 0.1 * s + d, [0.1, 0.3 + d, 0.4, 0.3], 0.1 * s),
+                         f"noisy_seed{s}": _banded(0.20 + 0.1 * s + n, [0.1, 0.3, 0.4, 0.3], 0.1 * s)}}
+               for s, d, n in ((0, -0.05, 0.03), (1, -0.04, -0.03), (2, -0.06, 0.0))]  # fmt: skip
+    comparison = absrel.compare_seeds(records, "base")
+    lever = comparison["lever"]
+    assert lever["seeds"] == [0, 1, 2] and lever["delta_mean"] == pytest.approx(-0.05)
+    assert lever["delta_ci95"] == pytest.approx(4.3027 * 0.01 / 3**0.5, rel=1e-4) and lever["verdict"] == "better"
+    assert comparison["noisy"]["verdict"] == "within noise"
+    theta = lever["bands"]["by_theta"]
+    assert [b["verdict"] for b in theta] == ["within noise", "better", "within noise", "within noise"]
+    summary = absrel.summarise_seeds(records)
+    assert summary["base"]["bands"]["by_theta"]["abs_rel_mean"] == pytest.approx([0.2, 0.4, 0.5, 0.4])
+    assert summary["base"]["bands"]["by_theta"]["ranges"][3] == [90, 180]
+    base = {"prior": {"metrics": {"40": {"abs_rel": 0.31, "a1": 0.79, "rmse": 5.6}}, "scale": {"40": 1.0},
+                      "bands": {"by_theta": [{"theta_deg": [lo, hi], "abs_rel": 0.45}
+                                             for lo, hi in [(0, 30), (30, 60), (60, 90), (90, 180)]]}}}  # fmt: skip
+    table = absrel.summary_markdown(summary, base, comparison, "base")
+    assert "| lever | 3 | 0.250 ± 0.095 |" in table and "| -0.050 ± 0.025 | better |" in table
+    assert "| base | 0.200* | 0.400* | 0.500 | 0.400* |" in table  # * where the band beats the prior's 0.45
+    with pytest.raises(ValueError, match="reference configuration 'full'"):
+        absrel.compare_seeds(records, "full")
+
+
 @pytest.mark.slow
 def test_a_complete_set_is_read_beside_a_render_lock_and_a_changed_config_renders(tmp_path):
     """Two benchmarks started together on one finished set must both start: the second used to

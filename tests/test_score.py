@@ -211,7 +211,7 @@ def test_the_suite_records_spread_over_scenes_is_a_t_interval():
     out = spread(per_image)
     assert out["scenes"] == 3 and out["per_scene"] == {"s0": 0.1, "s1": 0.2, "s2": 0.3}
     assert out["mean"] == pytest.approx(0.2) and out["std"] == pytest.approx(0.1)
-    assert out["ci95"] == pytest.approx([0.2 - 4.303 * 0.1 / 3**0.5, 0.2 + 4.303 * 0.1 / 3**0.5])  # t(0.975, 2 dof)
+    assert out["ci95"] == pytest.approx([0.2 - 4.3027 * 0.1 / 3**0.5, 0.2 + 4.3027 * 0.1 / 3**0.5], rel=1e-4)  # t(0.975, 2)
 
 
 @pytest.mark.slow
