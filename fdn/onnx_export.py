@@ -40,6 +40,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import hashlib
+import json
 import logging
 import os
 import warnings
@@ -56,6 +57,7 @@ from fdn.config import Config
 from fdn.errors import UserError
 from fdn.inference import DistancePredictor
 from fdn.nn import DistanceNet
+from fdn.output_lock import OutputLock
 
 __all__ = [
     "SIDECAR_FORMAT",
@@ -66,6 +68,8 @@ __all__ = [
     "DistanceHead",
     "parse_size",
     "sidecar_path",
+    "check_export_target",
+    "export_lock",
     "export_distance_net",
     "export_checkpoint",
     "verify_onnx",
@@ -127,6 +131,39 @@ def _check_writable(out: Path) -> None:
         raise UserError(f"--out {out}: is a folder; give the model's file name, e.g. {out / 'model.onnx'}")
     # the files are replaced atomically (temp file + rename): their folder must be writable
     check_output_dir(out.parent, "--out")
+
+
+def export_lock(out: str | os.PathLike[str]) -> OutputLock:
+    """``fdn export``'s exclusive lock on ``out``: ``.<name>.fdn-export.lock`` beside it (its folder must exist)."""
+    out = Path(out)
+    return OutputLock(out.parent, f".{out.name}.fdn-export.lock", "fdn export", target=out,
+                      hint="wait for it or choose another --out")  # fmt: skip
+
+
+def _is_fdn_sidecar(path: Path) -> bool:
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False
+    return isinstance(data, dict) and data.get("format") == SIDECAR_FORMAT
+
+
+def check_export_target(out: str | os.PathLike[str], overwrite: bool = False) -> Path:
+    """Before the export: ``out`` can be written (its folder is created) and is not someone else's file.
+
+    An existing ``out`` or sidecar is replaced only when it is a previous export (an fdn
+    sidecar beside it, or the export's lock file) or with ``overwrite``; otherwise one
+    line naming the file. Call it before taking :func:`export_lock`.
+    """
+    out = Path(out)
+    _check_writable(out)
+    sidecar = sidecar_path(out)
+    existing = [p for p in (out, sidecar) if p.exists()]
+    previous = _is_fdn_sidecar(sidecar) or export_lock(out).path.exists()
+    if existing and not previous and not overwrite:
+        raise UserError(f"--out {out}: {existing[0]} exists and was not written by fdn export (no fdn sidecar "
+                        f"{sidecar.name}); choose another file name or give --overwrite to replace it")  # fmt: skip
+    return out
 
 
 @contextlib.contextmanager

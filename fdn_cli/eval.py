@@ -11,8 +11,9 @@ from __future__ import annotations
 
 import argparse
 import sys
+from contextlib import nullcontext
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Sequence
 
 from fdn.atomic import atomic_write_text, write_json
 from fdn.checkpoint import check_output_dir
@@ -23,10 +24,17 @@ from fdn.evaluation.metrics import check_caps
 from fdn.evaluation.release import evaluate_release
 from fdn.evaluation.report import kitti_markdown, metrics_markdown
 from fdn.nn.precision import PRECISIONS
+from fdn.output_lock import OutputLock, check_owned_folder, lock_name
 from fdn.sources.registry import detect_layout
 from fdn.sources.kitti_eigen import KITTI_SPLITS
+from fdn.training.run_dir import RUN_ENTRIES
 
-__all__ = ["kitti_main", "main"]
+__all__ = ["EVAL_OUTPUTS", "kitti_main", "main"]
+
+#: What marks a folder as fdn eval's own besides its lock file (outputs from before the lock
+#: existed), and a training run's entries: evaluating into the run's folder keeps the
+#: metrics beside the checkpoint (fdn.training.run_dir.clear_run leaves them there).
+EVAL_OUTPUTS: tuple[str, ...] = ("metrics.json", *RUN_ENTRIES)
 
 
 def main(argv: Sequence[str] | None = None, prog: str = "fdn eval") -> int:
@@ -40,6 +48,8 @@ def main(argv: Sequence[str] | None = None, prog: str = "fdn eval") -> int:
     parser.add_argument("--data", required=True, help="dataset folder with manifest.json, or one sequence folder")
     parser.add_argument("--split", default="test", help="split of the manifest (default: test)")
     parser.add_argument("--out", default="runs/eval", help="output folder (metrics.json, metrics.md, pictures/)")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="write into a non-empty --out that fdn eval did not write (files of the same names are replaced)")
     parser.add_argument("--caps", type=float, nargs="+", default=[80.0, 40.0, 30.0], help="distance caps in metres")
     parser.add_argument("--compare-at", choices=("gt", "network"), default="gt",
                         help="gt: upsample the prediction to the ground truth (default); network: resample GT (nearest)")
@@ -58,7 +68,17 @@ def main(argv: Sequence[str] | None = None, prog: str = "fdn eval") -> int:
                              "see fdn/evaluation/kitti_eigen.py")  # fmt: skip
     args = parser.parse_args(argv)
     _check_options(parser, args)
-    check_output_dir(args.out)  # before the evaluation, not after it
+    out = check_output_dir(args.out)  # before the evaluation, not after it
+    check_owned_folder(out, "eval", EVAL_OUTPUTS, args.overwrite)  # before the lock: a refused folder gets no lock file
+    with OutputLock(out, lock_name("eval"), "fdn eval"):  # one evaluation at a time writes into --out
+        result = _evaluate(args)
+    print(metrics_markdown(result))
+    print(f"{prog}: wrote {Path(args.out) / 'metrics.json'}")
+    return 0
+
+
+def _evaluate(args: argparse.Namespace) -> dict[str, Any]:
+    """The evaluation ``fdn eval`` asked for (a release, or a dataset / sequence / drive), into args.out."""
     # the layout from fdn.sources.registry; a folder of none goes to evaluate(), whose readers name what is missing
     if detect_layout(args.data, default="") == "woodscape-release":  # a rendered release (pairs): fdn/evaluation/release.py
         if args.precision != "float32":
@@ -70,9 +90,7 @@ def main(argv: Sequence[str] | None = None, prog: str = "fdn eval") -> int:
         result = evaluate(args.checkpoint, args.data, args.split, args.out, args.caps, args.compare_at,
                           args.median_scaling, args.pictures, args.device, args.save_predictions, args.max_frames,
                           args.eigen_crop, precision=args.precision)  # fmt: skip
-    print(metrics_markdown(result))
-    print(f"{prog}: wrote {Path(args.out) / 'metrics.json'}")
-    return 0
+    return result
 
 
 def _check_options(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
@@ -97,17 +115,24 @@ def kitti_main(argv: Sequence[str] | None = None, prog: str = "fdn eval") -> int
     parser.add_argument("--split-file", required=True, help="monodepth2's splits/<split>/test_files.txt")
     parser.add_argument("--benchmark", help="eigen_benchmark: the depth benchmark's data_depth_annotated root")
     parser.add_argument("--out", help="write metrics.json and metrics.md here")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="write into a non-empty --out that fdn eval did not write")
     parser.add_argument("--device", default="auto")
     parser.add_argument("--max-images", type=int, default=0, help="only the first N (0 = all)")
     args = parser.parse_args(list(argv) if argv is not None else None)
     if args.max_images < 0:
         parser.error(f"--max-images must be >= 0 (0 = all), got {args.max_images}")
-    results = evaluate_checkpoint(args.checkpoint, args.raw, args.split, args.split_file, args.benchmark,
-                                  args.device, args.max_images)  # fmt: skip
-    text = kitti_markdown(results)
+    lock: OutputLock | nullcontext[None] = nullcontext()
+    if args.out:  # owned and locked as in main()
+        out = check_output_dir(args.out)
+        check_owned_folder(out, "eval", EVAL_OUTPUTS, args.overwrite)
+        lock = OutputLock(out, lock_name("eval"), "fdn eval")
+    with lock:
+        results = evaluate_checkpoint(args.checkpoint, args.raw, args.split, args.split_file, args.benchmark,
+                                      args.device, args.max_images)  # fmt: skip
+        text = kitti_markdown(results)
+        if args.out:
+            write_json(out / "metrics.json", results)
+            atomic_write_text(out / "metrics.md", text)
     print(text)
-    if args.out:
-        out = Path(args.out)
-        write_json(out / "metrics.json", results)
-        atomic_write_text(out / "metrics.md", text)
     return 0

@@ -10,7 +10,7 @@ import argparse
 from typing import Sequence
 
 from fdn.errors import UserError
-from fdn.onnx_export import TOLERANCE, export_checkpoint, parse_size, sidecar_path
+from fdn.onnx_export import TOLERANCE, check_export_target, export_checkpoint, export_lock, parse_size, sidecar_path
 
 __all__ = ["main"]
 
@@ -25,6 +25,8 @@ def main(argv: Sequence[str] | None = None, prog: str = "fdn export") -> int:
     parser.add_argument("--checkpoint", required=True,
                         help="checkpoint written by fdn train (.pt), or published (the shipped benchmark model)")
     parser.add_argument("--out", required=True, help="ONNX file to write, e.g. model.onnx")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace an existing --out (or its sidecar) that fdn export did not write")
     parser.add_argument("--size", default=None,
                         help="input WIDTHxHEIGHT, multiples of 32 (default: the checkpoint's network size)")
     parser.add_argument("--static-batch", action="store_true", help="fix the batch size to 1 (default: dynamic)")
@@ -35,8 +37,10 @@ def main(argv: Sequence[str] | None = None, prog: str = "fdn export") -> int:
     size = parse_size(args.size) if args.size is not None else None
     if not args.tolerance > 0:
         raise UserError(f"--tolerance must be > 0, got {args.tolerance}")
-    sidecar = export_checkpoint(args.checkpoint, args.out, size, verify=not args.no_verify,
-                                dynamic_batch=not args.static_batch, tolerance=args.tolerance)
+    out = check_export_target(args.out, args.overwrite)  # before the lock: a refused file gets no lock beside it
+    with export_lock(out):  # one export at a time writes this model and its sidecar
+        sidecar = export_checkpoint(args.checkpoint, out, size, verify=not args.no_verify,
+                                    dynamic_batch=not args.static_batch, tolerance=args.tolerance)
     inp, outp = sidecar["input"], sidecar["output"]
     print(f"{args.out}: {inp['name']} [{', '.join(map(str, inp['shape']))}] RGB in [0, 1] -> {outp['name']} "
           f"[{', '.join(map(str, outp['shape']))}] metres in [{outp['min']:g}, {outp['max']:g}], "

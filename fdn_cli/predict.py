@@ -8,6 +8,7 @@ input frame ``<name>.npy`` (float32 metres at the input size) and ``<name>.png``
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 from typing import Sequence
 
 from fdn import viz
@@ -16,6 +17,7 @@ from fdn.checkpoint import check_output_dir
 from fdn.errors import UserError
 from fdn.inference import Predictor, iter_inputs
 from fdn.nn.precision import PRECISIONS, resolve_precision
+from fdn.output_lock import OutputLock, check_owned_folder, lock_name
 from fdn.sources.calibration import load_camera
 
 __all__ = ["main"]
@@ -29,6 +31,8 @@ def main(argv: Sequence[str] | None = None, prog: str = "fdn predict") -> int:
     parser.add_argument("--calib", required=True, help="WoodScape calibration JSON of the input camera")
     parser.add_argument("--input", required=True, help="an image, a folder of images or a video")
     parser.add_argument("--out", required=True, help="output folder")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="write into a non-empty --out that fdn predict did not write (files of the same names are replaced)")
     parser.add_argument("--crop", default="auto", help="auto (the checkpoint's data.crop), none, or x0,y0,w,h")
     parser.add_argument("--every", type=int, default=1, help="use every k-th frame/image")
     parser.add_argument("--max-frames", type=int, default=0, help="stop after this many frames (0 = all)")
@@ -44,6 +48,13 @@ def main(argv: Sequence[str] | None = None, prog: str = "fdn predict") -> int:
     if args.max_frames < 0:
         raise UserError(f"--max-frames must be >= 0 (0 = all), got {args.max_frames}")
     out = check_output_dir(args.out)  # before loading anything
+    check_owned_folder(out, "predict", overwrite=args.overwrite)  # before the lock: a refused folder gets no lock file
+    with OutputLock(out, lock_name("predict"), "fdn predict"):  # one prediction at a time writes into --out
+        return _predict(args, out, prog)
+
+
+def _predict(args: argparse.Namespace, out: Path, prog: str) -> int:
+    """Every frame of ``args.input`` into ``out`` (owned and locked by :func:`main`)."""
     camera = load_camera(args.calib)
     predictor = Predictor(args.checkpoint, camera, crop=args.crop, device=args.device, precision=args.precision)
     try:

@@ -182,4 +182,4 @@ def test_bad_input_is_one_line(tmp_path, capsys):
         locked = tmp_path / "locked"
         locked.mkdir(mode=0o500)
         assert "not writable" in _run_error(capsys, "--checkpoint", str(foreign), "--out", str(locked / "m.onnx"))
-    assert not list(tmp_path.glob("*.onnx*"))
+    assert not [p for p in tmp_path.glob("*.onnx*") if not p.name.endswith(".fdn-export.lock")]  # lock files aside

@@ -136,9 +136,9 @@ def test_inputs_sharing_a_stem_are_refused_before_anything_is_written(tiny_check
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1, err
     assert str(folder / "frame.jpg") in err and str(folder / "frame.png") in err and "frame.npy" in err, err
-    assert not list(out.iterdir())  # refused before the first map
+    assert [p.name for p in out.iterdir()] == [".fdn-predict.lock"]  # refused before the first map
     # --every 2 keeps frame.jpg and other.png only: no clash, both written
     assert fdn_cli.main([*argv, "--every", "2", "--no-png"]) == 0
-    assert sorted(p.name for p in out.iterdir()) == ["frame.npy", "other.npy"]
+    assert sorted(p.name for p in out.iterdir()) == [".fdn-predict.lock", "frame.npy", "other.npy"]
     assert fdn_cli.main([*argv, "--max-frames=-1"]) == 2
     assert "--max-frames must be >= 0" in capsys.readouterr().err

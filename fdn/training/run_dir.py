@@ -14,76 +14,37 @@ so a stale lock file never blocks a later run; the file is never deleted, becaus
 unlinking a lock file lets two processes lock two different inodes. Under torchrun
 only rank 0 takes it (the ranks of one run share the folder). The lock is re-entrant
 within a process (``fdn train`` takes it before checking the folder, the Trainer again
-for the loop), counted per folder.
+for the loop), counted per folder. The lock itself is fdn.output_lock.OutputLock.
 """
 
 from __future__ import annotations
 
-import fcntl
 import os
 import shutil
 from pathlib import Path
-from types import TracebackType
 
 from fdn.errors import UserError
+from fdn.output_lock import OutputLock, OutputLockedError, lock_name
 
 __all__ = ["LOCK_NAME", "RUN_ENTRIES", "RunLock", "RunLockedError", "check_run_dir", "clear_run"]
 
-LOCK_NAME = ".fdn-train.lock"
+LOCK_NAME = lock_name("train")  # .fdn-train.lock
 #: What a training run writes into its folder (fdn.training.train.Trainer): the marks of a run.
 RUN_ENTRIES: tuple[str, ...] = ("checkpoints", "config.toml", "curve.json", "tensorboard")
 
-# realpath of a locked folder -> [lock file descriptor, how many holders in this process]
-_HELD: dict[str, list[int]] = {}
 
-
-class RunLockedError(UserError):
+class RunLockedError(OutputLockedError):
     """Another process holds the folder's training lock; the message names its pid."""
 
 
-class RunLock:
-    """``with RunLock(folder):`` the exclusive training lock on ``folder`` (which must exist)."""
+class RunLock(OutputLock):
+    """``with RunLock(folder):`` the exclusive training lock on ``folder`` (which must exist).
+
+    The lock of fdn.output_lock (shared with eval, predict and export) on :data:`LOCK_NAME`.
+    """
 
     def __init__(self, folder: str | os.PathLike[str]) -> None:
-        self.folder = Path(folder)
-        self._key: str | None = None
-
-    def __enter__(self) -> RunLock:
-        key = os.path.realpath(self.folder)
-        if key in _HELD:
-            _HELD[key][1] += 1
-            self._key = key
-            return self
-        path = self.folder / LOCK_NAME
-        try:
-            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
-        except OSError as exc:
-            raise UserError(f"{path}: cannot create the training lock file ({exc.strerror or exc})") from exc
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            holder = os.pread(fd, 32, 0).decode("ascii", "replace").strip() or "unknown"
-            os.close(fd)
-            raise RunLockedError(f"{self.folder}: another training run is writing to this folder "
-                                 f"(pid {holder}, lock {path}); wait for it or choose another --out") from None
-        except OSError:
-            pass  # a file system without flock (some network mounts): train unlocked, as synth renders
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, f"{os.getpid()}\n".encode("ascii"), 0)
-        _HELD[key] = [fd, 1]
-        self._key = key
-        return self
-
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:  # fmt: skip
-        if self._key is None:
-            return
-        held = _HELD[self._key]
-        held[1] -= 1
-        if held[1] == 0:
-            del _HELD[self._key]
-            os.close(held[0])  # closing the last descriptor releases the flock
-        self._key = None
+        super().__init__(folder, LOCK_NAME, "training run", error=RunLockedError)
 
 
 def _run_marks(folder: Path) -> list[str]:
