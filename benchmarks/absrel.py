@@ -50,7 +50,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from benchmarks.common import RESULTS, commit, machine, t_interval, write_json
+from benchmarks.common import RESULTS, ROOT, commit, machine, t_interval, write_json
 from fdn.atomic import atomic_write_text
 from fdn.evaluation.report import PAPER_WOODSCAPE
 
@@ -104,6 +104,23 @@ city = [101]
 DATASETS["paper_size"] = (DATASETS["full"].replace('name = "absrel"', 'name = "absrel_paper_size"')
                           .replace('size = "320x240"', 'size = "640x480"')
                           .replace("# benchmarks/absrel.py: fixed", "# benchmarks/absrel.py --data paper_size: at 640x480, fixed"))  # fmt: skip
+
+# Fresh test scenes (issue 17): seeds no benchmark or gate configuration trains, validates or
+# tests on, rendered exactly as the "full" set; only scored (--fresh), their baselines fitted
+# on the full set's training scenes.
+DATASETS["fresh"] = """# benchmarks/absrel.py --fresh: a second test split of unused seeds, rendered as the full set
+name = "absrel_fresh"
+frames = 40
+size = "320x240"
+fps = 15
+spp = 8
+shading = "path"
+
+[splits.test]
+city = [301, 304]
+residential = [302, 305]
+suburban = [303, 306]
+"""
 
 ABLATIONS = {
     "no_backward_sequence": ["loss.backward_sequence=false"],
@@ -525,6 +542,64 @@ def summarise_command(files: list[str], out_name: str, reference: str) -> int:
     return 0
 
 
+def fresh_command(files: list[str]) -> int:
+    """Score the checkpoints of recorded runs, and the published model, on the fresh test scenes.
+
+    For each record (default absrel.json): every run's checkpoint (benchmarks/work/runs/, as
+    the record names it) on the fresh split beside its recorded test-split score, and the
+    image-blind baselines at its network size fitted on the full set's training scenes;
+    written to ``<record>_fresh.json``. Issue 17's target: Abs Rel on the fresh scenes within
+    0.05 of the test split's.
+    """
+    from fdn.checkpoint import PUBLISHED, checkpoint_config, load_checkpoint
+    from fdn.evaluation.baselines import evaluate_baselines
+    from fdn.evaluation.evaluate import evaluate
+
+    full, fresh = render("full"), render("fresh")
+    baselines: dict[tuple[int, int], dict[str, Any]] = {}
+
+    def score(checkpoint: Path, test_metrics: dict[str, Any] | None) -> dict[str, Any]:
+        cfg = checkpoint_config(load_checkpoint(checkpoint), checkpoint)
+        size = (cfg.data.width, cfg.data.height)
+        if size not in baselines:
+            cfg.data.dataset = str(full)
+            baselines[size] = evaluate_baselines(cfg, fresh, "test", fit_data=full)
+        if test_metrics is None:  # the published model: its test-split score measured here too
+            test_metrics = evaluate(checkpoint, full, "test", None, pictures=0, baselines=False)["metrics"]["40"]
+        res = evaluate(checkpoint, fresh, "test", None, pictures=0, baselines=False)
+        now, prior = res["metrics"]["40"], baselines[size]["prior"]["metrics"]["40"]
+        return {"network_size": list(size), "test": test_metrics, "fresh": now, "fresh_bands": res["bands"],
+                "fresh_scale_ratio": res["scale_ratio"], "delta_abs_rel": now["abs_rel"] - test_metrics["abs_rel"],
+                "within_0.05": abs(now["abs_rel"] - test_metrics["abs_rel"]) <= 0.05,
+                "beats_prior_on_fresh": now["abs_rel"] < prior["abs_rel"]}  # fmt: skip
+
+    for name in files or [str(RESULTS / "absrel.json")]:
+        path = Path(name)
+        record = json.loads(path.read_text())
+        out: dict[str, Any] = {"commit": commit(), "machine": machine(), "record": path.name,
+                               "record_commits": sorted({record.get("commit", "")} | set(record.get("commits", []))),
+                               "dataset": DATASETS["fresh"], "fresh_frames": count_frames(fresh, "test"),
+                               "runs": {}}  # fmt: skip
+        for run_name, run in record["runs"].items():
+            checkpoint = ROOT / run["checkpoint"]
+            if not checkpoint.is_file():
+                print(f"{path.name}: {run_name}: no checkpoint at {run['checkpoint']} (trained elsewhere?): skipped")
+                continue
+            out["runs"][run_name] = score(checkpoint, run["metrics"]["40"])
+        out["published"] = score(PUBLISHED, None)
+        out["baselines_fresh"] = {f"{w}x{h}": b for (w, h), b in baselines.items()}
+        lines = ["| model | test Abs Rel | fresh Abs Rel | difference | fresh d<1.25 | fresh prior Abs Rel |",
+                 "|---|---|---|---|---|---|"]
+        for run_name, r in [*out["runs"].items(), ("published", out["published"])]:
+            prior = out["baselines_fresh"]["{}x{}".format(*r["network_size"])]["prior"]["metrics"]["40"]
+            lines.append(f"| {run_name} | {r['test']['abs_rel']:.3f} | {r['fresh']['abs_rel']:.3f} | "
+                         f"{r['delta_abs_rel']:+.3f} | {r['fresh']['a1']:.3f} | {prior['abs_rel']:.3f} |")  # fmt: skip
+        out["table_40"] = "\n".join(lines)
+        print(out["table_40"])
+        print(f"wrote {write_json(RESULTS / f'{path.stem}_fresh.json', out)}")
+    return 0
+
+
 def parse_variants(specs: list[str], parser: argparse.ArgumentParser) -> dict[str, list[str]]:
     """``["base:", "hi:data.width=256,data.height=128"]`` -> {"base": [], "hi": ["data.width=256", ...]}."""
     variants: dict[str, list[str]] = {}
@@ -556,6 +631,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--summarise", nargs="+", metavar="JSON", default=[],
                         help="merge records of other seeds (e.g. two processes) into ablation<tag>.json, or with "
                              "--sweep NAME into sweep_NAME.json")
+    parser.add_argument("--fresh", nargs="*", metavar="JSON", default=None,
+                        help="score the runs of these records (default absrel.json) and the published model on "
+                             "freshly rendered scenes of unused seeds: <record>_fresh.json")
     parser.add_argument("--reference", default="", metavar="CONFIG",
                         help="--summarise: the configuration the others are compared with, paired by seed "
                              "(default: base for a sweep, full for the ablation)")
@@ -589,6 +667,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.summarise:  # merges records: nothing is rendered or trained
         out_name = f"sweep_{args.sweep}" if args.sweep else f"ablation{suffix}"
         return summarise_command(args.summarise, out_name, args.reference or ("base" if args.sweep else "full"))
+    if args.fresh is not None:  # scores recorded checkpoints: nothing is trained
+        return fresh_command(args.fresh)
     dataset = render(kind)
     overrides = list(args.override)
     if args.tiny:

@@ -126,3 +126,26 @@ def test_fdn_eval_reports_the_baselines_and_the_curve(dataset, tmp_path):
     assert "Error by band at 40 m" in text and "| θ 0-30° |" in text and "Beats the prior" in text
     pictures = sorted((tmp_path / "eval" / "pictures").glob("*.png"))
     assert len(pictures) == 1
+
+
+def test_baselines_of_a_test_only_set_are_fitted_on_another_sets_training_scenes(dataset, tmp_path):
+    """benchmarks.absrel --fresh: fresh scenes have no training split; their baselines are the training set's."""
+    import json
+    import os
+
+    from fdn.errors import UserError
+    from fdn.evaluation.baselines import evaluate_baselines
+
+    fresh = tmp_path / "fresh"
+    fresh.mkdir()
+    for name in ("test_a", "test_b"):
+        os.symlink(dataset / name, fresh / name)
+    (fresh / "manifest.json").write_text(json.dumps({"splits": {"test": ["test_a", "test_b"]}}))
+    cfg = load_config("smoke", ["model.deformable=false", f"data.dataset={dataset}"])
+    with pytest.raises(UserError, match="train"):
+        evaluate_baselines(cfg, fresh, "test")
+    got = evaluate_baselines(cfg, fresh, "test", fit_data=dataset)
+    ref = evaluate_baselines(cfg, dataset, "test")
+    assert got["fit"] == ref["fit"] and got["fit"]["split"] == "train"
+    for name in ("constant", "prior"):
+        assert got[name]["metrics"]["40"] == pytest.approx(ref[name]["metrics"]["40"])

@@ -143,15 +143,18 @@ def describe(b: Baselines) -> dict[str, Any]:
 
 def evaluate_baselines(cfg: Config, data: str | Path | None = None, split: str = "test",
                        caps: tuple[float, ...] = (80.0, 40.0, 30.0), train_split: str | None = None,
-                       max_frames: int = 0) -> dict[str, Any]:  # fmt: skip
+                       max_frames: int = 0, fit_data: str | Path | None = None) -> dict[str, Any]:  # fmt: skip
     """Fit the baselines on ``train_split`` and score them on ``split`` as ``fdn eval`` scores a model.
+
+    ``fit_data``: fit on ``train_split`` of this dataset instead of ``data``'s (a test set of
+    fresh scenes has no training split: its baselines are the training set's).
 
     Returns {"constant": {"metrics": {cap: ...}, "scale": {...}, "bands": {...}}, "prior": {...}, "fit": describe(...)}.
     The comparison is fdn.evaluation.validation.HeldOutFrames (same crop, upsampling, pixel
     selection and metrics as fdn.evaluation.evaluate; tests/test_validation.py checks it).
     """
 
-    fitted = fit_baselines(cfg, data, train_split)
+    fitted = fit_baselines(cfg, data if fit_data is None else fit_data, train_split)
     frames = HeldOutFrames(cfg, data, split=split, max_frames=max_frames, caps=caps)
     out: dict[str, Any] = {"fit": describe(fitted)}
     for name in BASELINE_NAMES:
