@@ -9,7 +9,9 @@ outright (SIGKILL, power loss) can leave its ``.<name>.<random>.tmp`` behind:
 
 Files get the mode a plain ``open()`` would give them (0666 minus the umask),
 not mkstemp's private 0600: outputs on a shared machine stay readable when the
-umask says so. JSON is strict (no NaN / Infinity, which standard parsers reject):
+umask says so. A full disk (ENOSPC) or quota (EDQUOT) while writing, flushing,
+fsyncing or renaming is :class:`DiskFullError`: one line naming the file and the
+bytes it needed, the temp file removed and the old file intact. JSON is strict (no NaN / Infinity, which standard parsers reject):
 a non-finite number raises :class:`NonFiniteJSONError` naming the file and field.
 
 Used by fdn (configs, calibrations, checkpoints, metrics, pictures, predictions),
@@ -19,25 +21,29 @@ dependencies (OpenCV, torch) are imported only by the writers that need them.
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import io
 import json
 import os
+import re
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
-from typing import IO, Any, Iterator
+from typing import IO, Any, Iterable, Iterator
 
 import numpy as np
 
 from fdn.errors import UserError
 
 __all__ = [
+    "DiskFullError",
     "NonFiniteJSONError",
     "TEMP_SUFFIX",
     "atomic_open",
     "current_umask",
     "remove_stale_temps",
+    "stale_temps",
     "atomic_write_bytes",
     "atomic_write_text",
     "jsonable",
@@ -50,10 +56,65 @@ __all__ = [
 
 
 TEMP_SUFFIX = ".tmp"
+# what tempfile.mkstemp(prefix=".<name>.", suffix=".tmp") names a temp file: 8 characters of
+# tempfile's alphabet between them; remove_stale_temps touches nothing else
+_TEMP_NAME = re.compile(r"^\.(.+)\.[a-z0-9_]{8}" + re.escape(TEMP_SUFFIX) + "$")
+#: errno values that mean "no room": a full file system, an exhausted quota
+_NO_SPACE = (errno.ENOSPC, errno.EDQUOT)
 
 
 class NonFiniteJSONError(UserError, ValueError):
     """A NaN or an infinity was about to be written into a JSON file (message names file and field)."""
+
+
+class DiskFullError(UserError):
+    """No space left (ENOSPC / EDQUOT) writing a file: the message names it and the bytes it needed."""
+
+
+class _CountingFile:
+    """The temp file's handle, counting the bytes handed to it and keeping the write error it saw.
+
+    torch.save reports a failed write as "RuntimeError: unexpected pos"; the OSError kept
+    here says it was a full disk and how far the write got.
+    """
+
+    def __init__(self, f: IO[bytes]) -> None:
+        self._f = f
+        self.attempted = 0  # bytes passed to write(), the failing call included
+        self.error: OSError | None = None
+
+    def write(self, data: Any) -> int:
+        self.attempted += memoryview(data).nbytes
+        try:
+            return self._f.write(data)
+        except OSError as exc:
+            self.error = exc
+            raise
+
+    def __getattr__(self, name: str) -> Any:  # flush, fileno, tell, ... of the real file
+        return getattr(self._f, name)
+
+
+def _no_space(exc: BaseException | None) -> OSError | None:
+    """The ENOSPC / EDQUOT OSError in ``exc``'s chain (cause or context), or None."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        seen.add(id(exc))
+        if isinstance(exc, OSError) and exc.errno in _NO_SPACE:
+            return exc
+        exc = exc.__cause__ or exc.__context__
+    return None
+
+
+def _disk_full(path: Path, err: OSError, need: str) -> DiskFullError:
+    """The one-line error for no space writing ``path``; ``need`` says how many bytes it needed."""
+    try:
+        st = os.statvfs(path.parent)
+        free = f", {st.f_bavail * st.f_frsize} bytes free there"
+    except OSError:
+        free = ""
+    return DiskFullError(f"{path}: {err.strerror or os.strerror(err.errno)} (writing {need}{free}); "
+                         f"nothing written, the previous {path.name} (if any) is unchanged")  # fmt: skip
 
 
 def current_umask() -> int:
@@ -71,57 +132,87 @@ def current_umask() -> int:
 
 
 @contextmanager
-def atomic_open(path: str | os.PathLike) -> Iterator[IO[bytes]]:
+def atomic_open(path: str | os.PathLike, size: int | None = None) -> Iterator[IO[bytes]]:
     """A binary file handle whose content replaces ``path`` atomically when the block ends.
 
     The handle writes to ``.<name>.<random>.tmp`` next to ``path``; on a normal exit it
     is flushed, fsynced and renamed over ``path``; on an exception it is deleted. The
-    file gets mode 0666 & ~umask, as ``open()`` would create it.
+    file gets mode 0666 & ~umask, as ``open()`` would create it. No space left at any
+    step raises :class:`DiskFullError` (``size``, when known, is the size it names).
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=TEMP_SUFFIX, dir=path.parent)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=TEMP_SUFFIX, dir=path.parent)
+    except OSError as exc:  # no inode or directory block left for the temp file
+        if exc.errno in _NO_SPACE:
+            raise _disk_full(path, exc, f"{size} bytes" if size is not None else "a new file") from exc
+        raise
+    sink: _CountingFile | None = None
     try:
         os.fchmod(fd, 0o666 & ~current_umask())  # mkstemp creates 0600 whatever the umask
         with os.fdopen(fd, "wb") as f:
-            yield f
+            sink = _CountingFile(f)
+            yield sink  # type: ignore[misc]  # a file handle in all but name
             f.flush()
-            os.fsync(f.fileno())
+            os.fsync(f.fileno())  # delayed allocation (NFS, ext4) can first report ENOSPC here
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         try:
             os.unlink(tmp)
         except FileNotFoundError:
             pass
+        if sink is not None and sink.error is not None and sink.error.errno in _NO_SPACE:
+            # a write failed part-way: unless the caller said, the total is unknown (torch.save streams)
+            need = f"{size} bytes" if size is not None else f"at least {sink.attempted} bytes"
+            raise _disk_full(path, sink.error, need) from exc
+        full = _no_space(exc)  # flush, fsync or rename: every byte was handed over
+        if full is not None:
+            written = size if size is not None else sink.attempted if sink is not None else 0
+            raise _disk_full(path, full, f"{written} bytes") from exc
         raise
 
 
-def remove_stale_temps(folder: str | os.PathLike) -> list[Path]:
-    """Delete the temp files :func:`atomic_open` left in ``folder`` (not recursive); returns them.
+def stale_temps(folder: str | os.PathLike, names: Iterable[str] | None = None) -> list[Path]:
+    """The temp files :func:`atomic_open` left in ``folder`` (not recursive), sorted.
 
-    Only names of the form ``.<name>.<random>.tmp`` are touched. Call it only when no
-    other process writes into ``folder`` (a resumed job that holds the folder).
+    Only regular files named ``.<name>.<random>.tmp`` count (``<random>``: the 8
+    characters of tempfile's alphabet that mkstemp puts there); with ``names``, only
+    the temp files of those targets (``names=["last.pt"]``: ``.last.pt.<random>.tmp``).
     """
     folder = Path(folder)
-    removed = []
     try:
-        entries = list(folder.iterdir())
+        entries = sorted(folder.iterdir())
     except (FileNotFoundError, NotADirectoryError):
-        return removed
+        return []
+    targets = None if names is None else set(names)
+    found = []
     for p in entries:
-        name = p.name
-        if name.startswith(".") and name.endswith(TEMP_SUFFIX) and name.count(".") >= 3 and p.is_file():
-            try:
-                p.unlink()
-                removed.append(p)
-            except FileNotFoundError:
-                pass
+        m = _TEMP_NAME.match(p.name)
+        if m and (targets is None or m.group(1) in targets) and p.is_file() and not p.is_symlink():
+            found.append(p)
+    return found
+
+
+def remove_stale_temps(folder: str | os.PathLike, names: Iterable[str] | None = None) -> list[Path]:
+    """Delete :func:`stale_temps` ``(folder, names)``; returns the paths deleted.
+
+    Call it only when no other process writes into ``folder`` (a resumed job that holds
+    the folder), or name the targets only this job writes.
+    """
+    removed = []
+    for p in stale_temps(folder, names):
+        try:
+            p.unlink()
+            removed.append(p)
+        except FileNotFoundError:
+            pass
     return removed
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     """Write ``data`` to ``path`` atomically (temp file in the same folder + os.replace)."""
-    with atomic_open(path) as f:
+    with atomic_open(path, size=len(data)) as f:
         f.write(data)
 
 

@@ -85,7 +85,10 @@ def build_networks(cfg: Config) -> tuple[DistanceNet, PoseNet]:
 
 
 def save_checkpoint(state: dict[str, Any], path: str | os.PathLike[str]) -> None:
-    """Write a checkpoint atomically (temp file in the same folder, then os.replace)."""
+    """Write a checkpoint atomically (temp file in the same folder, then os.replace).
+
+    A full disk is fdn.atomic.DiskFullError (one line naming the file; the old checkpoint intact).
+    """
     torch_save(state, path)
 
 

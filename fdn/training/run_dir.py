@@ -23,10 +23,11 @@ import os
 import shutil
 from pathlib import Path
 
+from fdn.atomic import stale_temps
 from fdn.errors import UserError
 from fdn.output_lock import OutputLock, OutputLockedError, lock_name
 
-__all__ = ["LOCK_NAME", "RUN_ENTRIES", "RunLock", "RunLockedError", "check_run_dir", "clear_run"]
+__all__ = ["LOCK_NAME", "RUN_ENTRIES", "RunLock", "RunLockedError", "check_run_dir", "clear_run", "remove_stale_saves"]
 
 LOCK_NAME = lock_name("train")  # .fdn-train.lock
 #: What a training run writes into its folder (fdn.training.train.Trainer): the marks of a run.
@@ -92,4 +93,25 @@ def clear_run(folder: str | os.PathLike[str]) -> list[str]:
             shutil.rmtree(path)
         else:
             path.unlink()
+    return removed
+
+
+def remove_stale_saves(folder: str | os.PathLike[str]) -> list[tuple[Path, int]]:
+    """Delete the temp files a killed save of this run left (SIGKILL mid-write); returns (path, bytes).
+
+    Every fdn.atomic temp file in ``checkpoints/`` (only the trainer writes there), and in
+    the folder itself only those of the run's own files (config.toml, curve.json): an
+    evaluation written into the run folder may be writing its own temp file right now.
+    Call it holding the folder's :class:`RunLock`.
+    """
+    folder = Path(folder)
+    removed = []
+    for where, names in ((folder / "checkpoints", None), (folder, ("config.toml", "curve.json"))):
+        for path in stale_temps(where, names):
+            try:
+                size = path.stat().st_size
+                path.unlink()
+            except FileNotFoundError:
+                continue
+            removed.append((path, size))
     return removed

@@ -84,7 +84,7 @@ from fdn.evaluation.curve import LearningCurve
 from fdn.evaluation.validation import HeldOutFrames, HeldOutSnippets
 from fdn.geometry.camera_batch import depth_to_distance as _depth_to_distance  # noqa: F401 - tests/test_kitti.py
 from fdn.nn.networks import pose_pairs, travel_direction
-from fdn.training.run_dir import RunLock
+from fdn.training.run_dir import RunLock, remove_stale_saves
 from fdn.objective.poses import metric_snippet_poses, scaled_ground_truth_poses
 from fdn.nn.precision import autocast, to_float32
 from fdn.objective import losses, objective
@@ -491,8 +491,18 @@ class Trainer:
         :class:`TrainingInterrupted` is raised (``--resume`` continues bit-identically).
         """
         self.out_dir.mkdir(parents=True, exist_ok=True)
-        with self._run_lock():  # no second trainer writes this folder's checkpoints meanwhile
+        with self._run_lock() as lock:  # no second trainer writes this folder's checkpoints meanwhile
+            if self._resumed and lock is not None:  # the lock's holder (rank 0 under torchrun) cleans up
+                self._remove_stale_saves()
             return self._train()
+
+    def _remove_stale_saves(self) -> None:
+        """Delete the temp files a save killed mid-write left (a checkpoint's is as large as the
+        checkpoint); one line on stderr says which."""
+        removed = remove_stale_saves(self.out_dir)
+        if removed:
+            names = ", ".join(f"{p.relative_to(self.out_dir)} ({size / 1e6:.1f} MB)" for p, size in removed)
+            print(f"fdn train: resume: removed {len(removed)} temp file(s) of a killed save: {names}", file=sys.stderr)
 
     def _run_lock(self) -> AbstractContextManager[Any]:
         """The folder's exclusive training lock (fdn.training.run_dir.RunLock), held while training."""
