@@ -18,11 +18,19 @@ import numpy as np
 
 from fdn.errors import UserError
 from fdn.geometry.camera_info import describe
+from fdn.memory import check_memory
 from fdn.paths import default_calibration, default_image
 from fdn.sources.calibration import load_camera
 from fdn.viz import draw_theta_isolines, save_png
 
-__all__ = ["check_output_path", "main"]
+__all__ = ["camera_memory_bytes", "check_output_path", "main"]
+
+
+def camera_memory_bytes(width: int, height: int) -> float:
+    """Estimated peak memory of ``fdn camera`` on a ``width`` x ``height`` calibration: 55 bytes a pixel
+    measured (maximum resident set, 640x483 against 2560x1932, at 06e61cd), 64 used, + 0.3 GB for
+    numpy, torch and OpenCV."""
+    return 0.3e9 + 64.0 * int(width) * int(height)
 
 
 def check_output_path(path: Path, option: str = "--out") -> None:
@@ -53,12 +61,21 @@ def main(argv: list[str], prog: str = "fdn camera") -> int:
     parser.add_argument("--image", type=Path, default=None, help="image to draw on (default: the real front image when the default calibration is used)")
     parser.add_argument("--step", type=float, default=15.0, help="isoline step in degrees (default 15)")
     parser.add_argument("--out", type=Path, default=Path("camera_isolines.png"), help="picture to write")
+    parser.add_argument("--max-memory-gb", type=float, default=None,
+                        help="refuse a calibration whose picture would need more memory than this "
+                             "(default $FDN_MAX_MEMORY_GB or 75%% of RAM)")
     args = parser.parse_args(argv)
     if not (math.isfinite(args.step) and 0 < args.step <= 180):
         parser.error(f"--step must be a number of degrees in (0, 180], got {args.step}")
+    if args.max_memory_gb is not None and not (math.isfinite(args.max_memory_gb) and args.max_memory_gb > 0):
+        parser.error(f"--max-memory-gb must be a positive number of GB, got {args.max_memory_gb}")
     check_output_path(args.out)
     calib = args.calib or default_calibration()
     camera = load_camera(calib)  # a folder, non-UTF-8, bad fields: CalibrationError naming the file
+    # the picture, the incidence-angle map and the pixel rays are per-pixel arrays: refuse a size
+    # the machine cannot hold before allocating the first of them
+    check_memory(camera_memory_bytes(camera.width, camera.height),
+                 f"{calib}: a {camera.width}x{camera.height} calibration", args.max_memory_gb)  # fmt: skip
     image_path = args.image if args.image is not None else (default_image() if args.calib is None else None)
     if image_path is not None:
         bgr = cv2.imread(str(image_path), cv2.IMREAD_COLOR)

@@ -91,6 +91,8 @@ def _parser(prog: str) -> argparse.ArgumentParser:
     r.add_argument("--start-time", type=_float_in(0.0, MAX_WORLD_DURATION_S, hi_open=True), default=0.0,
                    help=f"time of frame 0 on the trajectory, seconds (0 <= t < {MAX_WORLD_DURATION_S:g})")
     r.add_argument("--no-progress", action="store_true")
+    r.add_argument("--max-memory-gb", type=_float_in(1e-3, 1e6), default=None,
+                   help="refuse a size whose estimated memory is above this (default $FDN_MAX_MEMORY_GB or 75%% of RAM)")
     r.add_argument("--out", required=True, help="output sequence folder")
     d = sub.add_parser("dataset", help="render a train/val/test set from a TOML config (resumable)")
     d.add_argument("--config", required=True, help="dataset TOML (see synth/configs/small.toml)")
@@ -170,6 +172,7 @@ def _run(args: argparse.Namespace, prog: str) -> int:
                 calib=args.calib,
                 start_time=args.start_time,
                 progress=not args.no_progress,
+                max_memory_gb=args.max_memory_gb,
             )
             print(
                 f"{res['out_dir']}: {len(res['rendered'])} frames rendered, {len(res['skipped'])} kept "

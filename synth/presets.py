@@ -91,6 +91,11 @@ PRESET_SCHEMA = {
     }),
 }
 _SECTIONS = [k for k, f in PRESET_SCHEMA.items() if f.kind == "table"]
+#: Smallest non-zero spacings (field, metres, why): closer, neighbouring objects intersect.
+_MIN_SPACINGS: tuple[tuple[str, float, str], ...] = (
+    ("vegetation.street_tree_spacing_m", 4.0, "two tree crowns (radius 1.6 to 2.6 m) apart"),
+    ("furniture.light_spacing_m", 5.0, "a street light's arm (1.6 m) and lamp apart"),
+)
 
 
 def _merge(base: dict, override: dict) -> dict:
@@ -154,4 +159,11 @@ def load_preset(preset: str | Path | dict) -> tuple[dict[str, dict[str, Any]], s
                            f"{e['cruise_speed_kmh'] + 10} (got {show(e['turn_speed_kmh'])})")
     if 0 < e["lead_gap_m"] < 10.0:
         raise config_error(source, "ego.lead_gap_m", f"must be 0 (no lead car) or >= 10 (got {show(e['lead_gap_m'])})")
+    # spacings: each street gets length / spacing objects, so a tiny spacing (0.001 m) passed the
+    # range check and built millions of meshes until memory ran out; below these, objects overlap
+    for field, least, why in _MIN_SPACINGS:
+        section, key = field.split(".")
+        value = config[section][key]
+        if 0 < value < least:
+            raise config_error(source, field, f"must be 0 (none) or >= {least:g} m, {why} (got {show(value)})")
     return config, name

@@ -76,6 +76,7 @@ __all__ = [
     "DEFAULT_ALBEDO_SAMPLES",
     "subpixel_offsets",
     "SKY_ALBEDO_SRGB",
+    "frame_memory_bytes",
 ]
 
 #: Default samples per pixel of path shading (see benchmarks/results/render.json
@@ -87,6 +88,13 @@ DEFAULT_ALBEDO_SAMPLES = 16
 SKY_ALBEDO_SRGB = (0.55, 0.70, 0.90)
 #: Largest wavefront handed to Mitsuba at once (rays); bounds the memory.
 MAX_WAVEFRONT = 1 << 20
+# Peak memory of one frame (fdn.memory's estimate, checked before a render writes anything):
+# maximum resident set size of one-frame renders of the city preset, 64x48 against 640x480
+# (AMD EPYC, 2 threads, at 06e61cd), rounded up. Path shading: 224 B per pixel (ray tables,
+# accumulators, the denoiser) + 126 B per wavefront lane (Dr.Jit's arrays, per_pass x pixels
+# lanes); albedo shading: 238 B per pixel + 140 B per sub-pixel ray; the scene, Mitsuba and
+# torch themselves about 0.55 GB.
+_PIXEL_BYTES, _LANE_BYTES, _SUBPIXEL_BYTES, _BASE_BYTES = 250, 130, 150, 0.55e9
 #: Sky parameters of the sunsky emitter (clear sky, grey ground).
 SKY_TURBIDITY = 3.0
 SKY_GROUND_ALBEDO = 0.15
@@ -211,6 +219,18 @@ def world_T_world_vehicle(world: Any, time_s: float) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- renderer
+
+
+def frame_memory_bytes(width: int, height: int, shading: str = "path", spp: int = DEFAULT_SPP,
+                       albedo_samples: int = DEFAULT_ALBEDO_SAMPLES) -> float:  # fmt: skip
+    """Estimated peak memory (bytes) of rendering one ``width`` x ``height`` frame (the measured per-pixel
+    and per-lane costs above); frames are rendered one at a time, so a sequence needs no more."""
+    n_pix = int(width) * int(height)
+    if shading == "albedo":
+        per_pixel = _PIXEL_BYTES + (_SUBPIXEL_BYTES * albedo_samples if albedo_samples > 1 else 0)
+        return _BASE_BYTES + float(n_pix) * per_pixel
+    per_pass = max(1, min(int(spp), MAX_WAVEFRONT // max(1, n_pix)))  # as Renderer._path_radiance
+    return _BASE_BYTES + float(n_pix) * _PIXEL_BYTES + float(per_pass * n_pix) * _LANE_BYTES
 
 
 def subpixel_offsets(samples: int) -> np.ndarray:

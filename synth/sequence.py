@@ -41,6 +41,7 @@ import json
 import math
 import os
 import platform
+import shutil
 import time
 from pathlib import Path
 from typing import Any
@@ -50,17 +51,20 @@ import numpy as np
 from fdn.atomic import file_sha256, remove_stale_temps
 from fdn.errors import UserError
 from fdn.geometry.camera import CalibrationError
+from fdn.memory import check_memory
 from fdn.paths import default_calibration
 from fdn.schema import ConfigError
 from fdn.sources.calibration import load_camera
 from fdn.sources.woodscape import MAX_FRAME_INTERVAL_US, MIN_FRAME_INTERVAL_US
 from synth import scene
 from synth.io import write_json, write_npy, write_ply, write_png
-from synth.render import DEFAULT_ALBEDO_SAMPLES, DEFAULT_SPP, Renderer, select_variant, subpixel_offsets
+from synth.render import (DEFAULT_ALBEDO_SAMPLES, DEFAULT_SPP, Renderer, frame_memory_bytes, select_variant,
+                          subpixel_offsets)
 
 __all__ = [
     "SequenceError",
     "check_timing",
+    "check_render_resources",
     "check_seed",
     "MAX_SEED",
     "render_sequence",
@@ -243,6 +247,31 @@ class _FolderLock:
             self.fd = None
 
 
+def check_render_resources(out_dir: Path, frames: int, size: tuple[int, int], shading: str, spp: int,
+                           albedo_samples: int, max_memory_gb: float | None = None) -> None:  # fmt: skip
+    """Before anything is written: one frame's memory (synth.render.frame_memory_bytes) within the limit
+    (fdn.memory.check_memory: MemoryLimitError), and room on the output's file system for the distance
+    maps of the frames not on disk yet (float32 .npy: 4 bytes a pixel, the rest comes on top; SequenceError)."""
+    width, height = size
+    detail = f"{spp} spp" if shading == "path" else f"{albedo_samples} sub-pixel rays"
+    check_memory(frame_memory_bytes(width, height, shading, spp, albedo_samples),
+                 f"{out_dir}: size {width}x{height} ({shading} shading, {detail})", max_memory_gb)  # fmt: skip
+    distance = out_dir / "distance"
+    todo = sum(1 for i in range(frames) if not (distance / f"{i:06d}.npy").exists()) if distance.is_dir() else frames
+    need = todo * (4 * width * height + 128)  # + the .npy header
+    probe = out_dir
+    while not probe.exists() and probe != probe.parent:  # the file system the folder will be on
+        probe = probe.parent
+    try:
+        free = shutil.disk_usage(probe).free
+    except OSError:
+        return
+    if need > free:
+        raise SequenceError(f"{out_dir}: {todo} frames at {width}x{height} need at least {need / 1e9:.1f} GB on disk "
+                            f"(their distance maps alone), {free / 1e9:.1f} GB free at {probe}; "
+                            "render fewer frames, a smaller size, or into another file system")  # fmt: skip
+
+
 def check_seed(seed: Any) -> int:
     """``seed`` as an int, or SequenceError: an integer with 0 <= seed <= MAX_SEED (2**32 - 1)."""
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
@@ -310,6 +339,7 @@ def render_sequence(
     denoise: bool = True,
     sensor: Any = None,
     albedo_samples: int | None = None,
+    max_memory_gb: float | None = None,
 ) -> dict[str, Any]:
     """Render (or resume) one sequence folder; see the module docstring for the layout.
 
@@ -318,6 +348,8 @@ def render_sequence(
     sensor: optional synth.render.SensorEffects (noise, JPEG, vignetting; off by default).
     albedo_samples: stratified sub-pixel rays per pixel of albedo shading (a perfect
         square, default synth.render.DEFAULT_ALBEDO_SAMPLES; 1 = pixel-centre lookup).
+    max_memory_gb: the memory limit of :func:`check_render_resources` (default $FDN_MAX_MEMORY_GB or
+        75 % of the machine's memory, fdn.memory).
     Returns {"out_dir", "frames", "rendered": [indices], "skipped": [indices], "seconds"}.
     """
 
@@ -338,6 +370,9 @@ def render_sequence(
         subpixel_offsets(albedo_samples_resolved)
     except ValueError as e:
         raise SequenceError(str(e)) from None
+    # before the calibration, the world or meta.json: a size the machine cannot render is refused first
+    check_render_resources(out_dir, frames, (width, height), shading, spp_resolved, albedo_samples_resolved,
+                           max_memory_gb)  # fmt: skip
     calib_path, camera = _load_camera(calib, (width, height))
     if out_dir.exists() and not out_dir.is_dir():
         raise SequenceError(f"output path {out_dir} exists and is not a folder")
