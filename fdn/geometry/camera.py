@@ -54,6 +54,16 @@ def _source_name(source: str | os.PathLike | None) -> str:
     return str(source) if source is not None else "<calibration dict>"
 
 
+def _mapping_field(data: Mapping[str, Any], key: str, source: str) -> Mapping[str, Any]:
+    """``data[key]``, which must be a JSON object: CalibrationError naming the file and the field otherwise
+    (a list there was reported as "intrinsic.model is None", sending the user to a field that is not the fault)."""
+    value = _field(data, key, source, "")
+    if not isinstance(value, Mapping):
+        raise CalibrationError(f"{source}: field '{key}' must be an object (a JSON mapping of named values), "
+                               f"got {type(value).__name__}")  # fmt: skip
+    return value
+
+
 def _field(data: Mapping[str, Any], key: str, source: str, prefix: str) -> Any:
     if not isinstance(data, Mapping) or key not in data:
         raise CalibrationError(f"{source}: missing field '{prefix}{key}'")
@@ -382,8 +392,8 @@ class FisheyeCamera(Extrinsic, CameraModel):
         src = _source_name(source)
         if not isinstance(data, Mapping):
             raise CalibrationError(f"{src}: expected a JSON object at the top level")
-        intrinsic = _field(data, "intrinsic", src, "")
-        model = intrinsic.get("model", "radial_poly") if isinstance(intrinsic, Mapping) else None
+        intrinsic = _mapping_field(data, "intrinsic", src)
+        model = intrinsic.get("model", "radial_poly")
         if model != "radial_poly":
             raise CalibrationError(f"{src}: field 'intrinsic.model' is {model!r}; only 'radial_poly' is supported")
         order = intrinsic.get("poly_order", 4)
@@ -397,7 +407,7 @@ class FisheyeCamera(Extrinsic, CameraModel):
         aspect = _number(intrinsic, "aspect_ratio", src, "intrinsic.")
         quaternion = translation = None
         if "extrinsic" in data:
-            extrinsic = data["extrinsic"]
+            extrinsic = _mapping_field(data, "extrinsic", src)
             quaternion = _field(extrinsic, "quaternion", src, "extrinsic.")
             translation = _field(extrinsic, "translation", src, "extrinsic.")
             for fname, value, n in (("quaternion", quaternion, 4), ("translation", translation, 3)):

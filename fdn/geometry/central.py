@@ -38,7 +38,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from fdn.geometry.camera import CalibrationError, CameraModel, Extrinsic, _field, _number, _source_name
+from fdn.geometry.camera import CalibrationError, CameraModel, Extrinsic, _field, _mapping_field, _number, _source_name
 
 __all__ = ["CENTRAL_MODELS", "CentralCamera", "DoubleSphereCamera", "ExtendedUnifiedCamera", "KannalaBrandtCamera",
            "UnifiedCamera", "fit_kannala_brandt", "on_image_of"]
@@ -234,8 +234,8 @@ class CentralCamera(Extrinsic, CameraModel):
     def from_dict(cls, data: Mapping[str, Any], source: str | os.PathLike | None = None) -> "CentralCamera":
         """A WoodScape-layout calibration dict whose ``intrinsic.model`` is one of :data:`CENTRAL_MODELS`."""
         src = _source_name(source)
-        intrinsic = _field(data, "intrinsic", src, "")
-        model = intrinsic.get("model") if isinstance(intrinsic, Mapping) else None
+        intrinsic = _mapping_field(data, "intrinsic", src)  # a list: "must be an object", not "model is None"
+        model = intrinsic.get("model")
         if model not in CENTRAL_MODELS:
             raise CalibrationError(f"{src}: field 'intrinsic.model' is {model!r}; the models are radial_poly, "
                                    f"{', '.join(CENTRAL_MODELS)}")  # fmt: skip
@@ -248,8 +248,9 @@ class CentralCamera(Extrinsic, CameraModel):
                                    f"(parameters: {', '.join(kind.PARAMS)})")  # fmt: skip
         quaternion = translation = None
         if "extrinsic" in data:
-            quaternion = _field(data["extrinsic"], "quaternion", src, "extrinsic.")
-            translation = _field(data["extrinsic"], "translation", src, "extrinsic.")
+            extrinsic = _mapping_field(data, "extrinsic", src)
+            quaternion = _field(extrinsic, "quaternion", src, "extrinsic.")
+            translation = _field(extrinsic, "translation", src, "extrinsic.")
         return kind(numbers["width"], numbers["height"], numbers["fx"], numbers["fy"], numbers["cx"], numbers["cy"],
                     params, quaternion=quaternion, translation=translation, name=str(data.get("name", "")),
                     source=source)  # fmt: skip
