@@ -25,8 +25,12 @@ def main(argv: Sequence[str] | None = None, prog: str = "fdn doctor") -> int:
                         help="a frame interval over this is a warning (over 10 s, or under 1 ms: an error, as in the readers)")
     parser.add_argument("--snippet-length", type=int, default=3, help="N of the training snippets of sequences (paper: 3)")
     parser.add_argument("--max-problems", type=int, default=200, help="problem lines printed")
+    parser.add_argument("--quick", action="store_true",
+                        help="read image headers only (size, colour mode) instead of decoding every frame: "
+                             "faster, but a truncated or corrupt frame passes")
     args = parser.parse_args(list(argv) if argv is not None else None)
     report = diagnose(args.data, static_kmh=args.static_kmh, max_speed_kmh=args.max_speed_kmh, max_gap=args.max_gap,
-                      max_interval_s=args.max_interval_s, split=args.split, snippet_length=args.snippet_length)  # fmt: skip
+                      max_interval_s=args.max_interval_s, split=args.split, snippet_length=args.snippet_length,
+                      quick=args.quick)  # fmt: skip
     print(format_report(report, args.max_problems))
     return 1 if report.errors else 0

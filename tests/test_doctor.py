@@ -149,7 +149,7 @@ def test_sequence_time_going_backwards_and_speed_units(rendered, tmp_path) -> No
     assert (rep.samples, rep.static) == (len(snippets) + snippets.num_static_dropped, snippets.num_static_dropped) == (2, 1)
     shutil.rmtree(ds / "train" / "city_0001_MVL")
     lines = _lines(diagnose(ds))
-    assert any("manifest.json: field 'splits.train'" in s and "city_0001_MVL" in s for s in lines), lines
+    assert any("manifest.json: field 'splits.train[1]'" in s and "city_0001_MVL" in s for s in lines), lines
 
 
 def test_kitti_drive(tmp_path) -> None:

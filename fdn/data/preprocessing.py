@@ -21,6 +21,7 @@ import torch
 from fdn.config import DataConfig
 from fdn.errors import UserError
 from fdn.geometry.pose import vehicle_displacement
+from fdn.sources.base import MIN_IMAGE_SIDE
 
 __all__ = [
     "DataError",
@@ -57,6 +58,7 @@ def scaled_crop(cfg: DataConfig, width: int, height: int, where: str = "data.cro
     scaled to this recording (rounded to whole pixels, then clipped into the image).
     """
     if not cfg.crop:
+        _check_min_size(width, height, width, height, where)
         return CropBox(0, 0, width, height)
     x0, y0, cw, ch = cfg.crop
     if cfg.crop_reference:
@@ -69,7 +71,17 @@ def scaled_crop(cfg: DataConfig, width: int, height: int, where: str = "data.cro
         raise DataError(
             f"{where}: crop {list(cfg.crop)} -> ({x0}, {y0}, {cw}, {ch}) does not fit a {width}x{height} image"
         )
+    _check_min_size(cw, ch, width, height, where)
     return CropBox(x0, y0, cw, ch)
+
+
+def _check_min_size(cw: int, ch: int, width: int, height: int, where: str) -> None:
+    """DataError when the image the network sees (``cw x ch`` of a ``width x height`` recording) is under
+    fdn.sources.base.MIN_IMAGE_SIDE a side."""
+    if cw < MIN_IMAGE_SIDE or ch < MIN_IMAGE_SIDE:
+        cropped = "" if (cw, ch) == (width, height) else f" (the crop of a {width}x{height} recording)"
+        raise DataError(f"{where}: the image is {cw}x{ch} px{cropped}, smaller than the minimum "
+                        f"{MIN_IMAGE_SIDE}x{MIN_IMAGE_SIDE} px to train or evaluate on")  # fmt: skip
 
 
 def network_camera(camera: Any, crop: CropBox, width: int, height: int) -> Any:

@@ -87,12 +87,18 @@ def sequences_for_split(cfg: DataConfig, split: str) -> list[Path]:
     data.dataset is read by its layout (fdn.sources.registry): a dataset folder's manifest
     gives the split; a single sequence folder (or KITTI drive) works as a dataset of one.
     """
+    if isinstance(cfg.sequences, (str, os.PathLike)):  # iterating it would take each character for a folder
+        raise DataError(f"data.sequences: must be a list of sequence folder names, got a string {str(cfg.sequences)!r} "
+                        f"(write [{str(cfg.sequences)!r}])")  # fmt: skip
     if cfg.sequences:
         seqs = [Path(s) for s in cfg.sequences]
     else:
         if not cfg.dataset:
             raise DataError("data.dataset: no dataset folder (or data.sequences) configured")
         root = Path(cfg.dataset)
+        if root.exists() and not root.is_dir():  # not "no manifest.json": the path is there, the wrong kind
+            raise DataError(f"{root}: is a file, not a folder (data.dataset: a dataset folder with manifest.json, "
+                            "or a sequence folder)")  # fmt: skip
         reject_release(root, "a dataset (manifest.json) or sequence folder")
         layout = detect_layout(root, default="")
         if layout and LAYOUTS[layout].kind == "sequence":
@@ -103,6 +109,9 @@ def sequences_for_split(cfg: DataConfig, split: str) -> list[Path]:
             seqs = DatasetFolder(root).sequences(split)
         except FormatError as exc:  # names the manifest and the field
             raise DataError(str(exc)) from None
+    files = [str(s) for s in seqs if s.exists() and not s.is_dir()]
+    if files:
+        raise DataError(f"data: {', '.join(files[:5])}: is a file, not a folder (expected sequence folders)")
     missing = [str(s) for s in seqs if not s.is_dir()]
     if missing:
         raise DataError(f"data: sequence folder(s) missing: {', '.join(missing[:5])}")

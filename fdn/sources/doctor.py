@@ -2,7 +2,7 @@
 
 Detects the layout (fdn.sources.registry: a WoodScape-schema sequence folder, a
 dataset with manifest.json, the WoodScape release's pairs, a raw KITTI drive or a
-KITTI raw root of date folders) and reads, without decoding any image:
+KITTI raw root of date folders) and reads:
 
 * every calibration: field of view, the 90-degree image circle, the range where
   rho(theta) is monotonic (a calibration that turns over inside the image fails);
@@ -13,7 +13,14 @@ KITTI raw root of date folders) and reads, without decoding any image:
   backwards, repeating, under 1 ms or over 10 s apart (errors), and a frame interval long
   for its series, reported with its displacement dx = 0.5 (v_a + v_b) |t_b - t_a|
   (a warning: the signature of unrelated images taken as consecutive frames);
-* every image header: it opens, and its size is its calibration's;
+* every frame, decoded in full by the readers' own :func:`fdn.sources.base.read_rgb` (a
+  truncated or corrupt file, a grey frame, a FIFO or device named like a frame are errors
+  with the message training would stop with; ``--quick``: headers only, as before), and
+  its size is its calibration's; nothing that is not a regular file is opened (a FIFO
+  would block the doctor);
+* a dataset's manifest.json: every entry a relative folder inside the dataset, listed
+  once, in one split only (:meth:`fdn.sources.dataset.DatasetFolder.problems`, the check
+  every reader applies), every problem reported, the other folders still checked;
 * how many training samples would be dropped as static (a frame under ``--static-kmh``,
   paper: 2 km/h): pairs of a release, N-frame snippets (``--snippet-length``, paper: 3)
   of a sequence.
@@ -42,7 +49,8 @@ from fdn.errors import UserError
 from fdn.geometry.camera import CalibrationError, FisheyeCamera
 from fdn.geometry.central import CentralCamera
 from fdn.geometry.camera_info import describe
-from fdn.sources.base import image_size, load_calibration, read_json
+from fdn.sources.base import (MIN_IMAGE_SIDE, check_regular_file, load_calibration, read_json, read_rgb, require_folder,
+                              rgb_size)
 from fdn.sources.dataset import DatasetFolder
 from fdn.sources.kitti import CALIB_FILE, OXTS_FIELDS, KittiDrive, KittiRaw, kitti_speed_kmh, read_calib_cam_to_cam, read_oxts, read_timestamps
 from fdn.sources import registry
@@ -50,6 +58,7 @@ from fdn.sources.registry import detect_layout, open_source
 from fdn.sources.vehicle import (
     MAX_GAP,
     MAX_SPEED_KMH,
+    MAX_TIMESTAMP_US,
     NEIGHBOUR_INTERVAL_S,
     check_interval,
     check_intervals,
@@ -109,8 +118,9 @@ class Report:
 
 class _Checker:
     def __init__(self, report: Report, static_kmh: float, max_speed_kmh: float, max_gap: float, max_interval_s: float,
-                 snippet_length: int = 3):  # fmt: skip
+                 snippet_length: int = 3, quick: bool = False):  # fmt: skip
         self.report = report
+        self.quick = quick  # frames: headers only (rgb_size) instead of decoding them (read_rgb)
         self.snippet_length = snippet_length
         self.static_kmh = static_kmh
         self.max_speed_kmh = max_speed_kmh
@@ -144,9 +154,13 @@ class _Checker:
     # -- calibration
     def calibration(self, path: Path) -> Any:
         try:
+            check_regular_file(path, "a calibration file")  # before read_text: a FIFO would block it
             text = path.read_text(encoding="utf-8")
-        except FileNotFoundError:
+        except FileNotFoundError:  # MissingDataError too
             self.error(f"{path}: calibration file not found")
+            return None
+        except UserError as e:  # a folder, a FIFO, a device
+            self.error(str(e))
             return None
         except OSError as e:
             self.error(f"{path}: cannot read ({e.strerror})")
@@ -158,13 +172,20 @@ class _Checker:
         except UserError as e:
             self.error(str(e))
             cam = None
+        if cam is not None and min(cam.width, cam.height) < MIN_IMAGE_SIDE:  # what training refuses (scaled_crop)
+            self.error(f"{path}: fields 'intrinsic.width', 'intrinsic.height' say {cam.width}x{cam.height}: smaller "
+                       f"than the minimum {MIN_IMAGE_SIDE}x{MIN_IMAGE_SIDE} px to train or evaluate on")  # fmt: skip
         self._calib[text] = cam
         return cam
 
-    # -- images (headers only)
+    # -- frames: decoded as the readers decode them, or headers only (--quick)
     def image(self, path: Path, size: tuple[int, int] | None, calib: Path | str) -> None:
         try:
-            got = image_size(path)  # the header only; pixels are not decoded
+            if self.quick:
+                got = rgb_size(path)  # the header: size and colour mode, a truncated file passes
+            else:
+                img = read_rgb(path)  # the readers' decode: the same message as training's for a bad file
+                got = (img.shape[1], img.shape[0])
         except UserError as e:
             self.error(str(e))
             return
@@ -185,6 +206,8 @@ class _Checker:
             return None
         check_speed(out["ego_speed"], str(path), self, max_kmh=self.max_speed_kmh)  # reported; the timestamp is still checked
         check_timestamp(out["timestamp"], str(path), self)
+        if out["timestamp"] >= MAX_TIMESTAMP_US:
+            return None  # reported above; its intervals are not representable (they read as "duplicates")
         return out
 
     def intervals(self, records: Sequence[tuple[str, dict]]) -> None:
@@ -330,13 +353,19 @@ def _leaf(ck: _Checker, path: Path, label: str) -> None:
 
 def _dataset(ck: _Checker, root: Path, label: str) -> None:
     try:
-        members = DatasetFolder(root).members()
+        folder = DatasetFolder(root)
+        problems = folder.problems()  # the readers' rule (DatasetFolder.splits raises the first of these)
+        members = folder.members(skip_bad=True)
     except UserError as e:
         ck.error(str(e))
         return
+    for message in problems:
+        ck.error(message)
     for m in members:
-        if not m.path.is_dir():
-            ck.error(f"{m.where}: sequence folder {m.path} missing")
+        try:
+            require_folder(m.path, "sequence folder", m.where)  # absent, or a file: named as the readers name it
+        except UserError as e:
+            ck.error(str(e))
             continue
         _leaf(ck, m.path, m.label)
     if ck.report.columns:
@@ -421,19 +450,21 @@ def diagnose(
     max_interval_s: float = NEIGHBOUR_INTERVAL_S,
     split: str | os.PathLike | None = None,
     snippet_length: int = 3,
+    quick: bool = False,
 ) -> Report:
     """Check a data folder (see the module docstring); the Report lists the problems.
 
     ``max_speed_kmh``, ``max_gap`` and ``max_interval_s`` are the warning thresholds of
     fdn.sources.vehicle (the errors are the readers'); ``static_kmh`` and ``snippet_length``
-    count the samples training would drop.
+    count the samples training would drop. ``quick``: frames are checked by their headers
+    only (size, colour mode), not decoded: a truncated frame then passes.
     """
     root = Path(data)
     layout = detect_layout(root)
     report = Report(layout, root)
     if snippet_length < 2:
         raise UserError(f"--snippet-length must be >= 2, got {snippet_length}")
-    ck = _Checker(report, static_kmh, max_speed_kmh, max_gap, max_interval_s, snippet_length)
+    ck = _Checker(report, static_kmh, max_speed_kmh, max_gap, max_interval_s, snippet_length, quick)
     if split is not None and layout != "woodscape-release":
         raise UserError(f"--split: only a WoodScape release has split files, {root} is {registry.LAYOUTS[layout].description}")
     if layout == "woodscape-release":

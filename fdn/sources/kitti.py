@@ -49,7 +49,7 @@ import numpy as np
 import torch
 
 from fdn.geometry.camera import CalibrationError, PinholeCamera, depth_to_distance
-from fdn.sources.base import FormatError, MissingDataError, image_size
+from fdn.sources.base import FormatError, MissingDataError, check_regular_file, image_size, read_rgb, rgb_size
 from fdn.sources.vehicle import STRICT, ProblemSink, check_vehicle_series
 
 __all__ = [
@@ -105,8 +105,7 @@ def parse_timestamp_us(text: str, where: str = "timestamp") -> int:
 def read_timestamps(path: str | os.PathLike) -> list[int]:
     """timestamps.txt -> one integer microsecond timestamp per (non-empty) line, in frame order."""
     path = Path(path)
-    if not path.is_file():
-        raise MissingDataError(f"{path}: file not found")
+    check_regular_file(path)  # missing: "file not found"; a FIFO or device is named, not opened
     lines = path.read_text(encoding="utf-8").splitlines()
     while lines and not lines[-1].strip():
         lines.pop()
@@ -178,8 +177,7 @@ def read_calib_cam_to_cam(path: str | os.PathLike, camera: str = "02") -> Pinhol
 def read_oxts(path: str | os.PathLike) -> np.ndarray:
     """One oxts/data/*.txt file -> float64 [30] (fields in :data:`OXTS_FIELDS` order)."""
     path = Path(path)
-    if not path.is_file():
-        raise MissingDataError(f"{path}: file not found")
+    check_regular_file(path)  # missing: "file not found"; a FIFO or device is named, not opened
     lines = [ln for ln in path.read_text(encoding="utf-8").splitlines() if ln.strip()]
     if len(lines) != 1:
         raise FormatError(f"{path}: expected one line of {len(OXTS_FIELDS)} numbers, got {len(lines)} lines")
@@ -203,8 +201,7 @@ def read_depth_png(path: str | os.PathLike) -> np.ndarray:
     import cv2
 
     path = Path(path)
-    if not path.is_file():
-        raise MissingDataError(f"{path}: file not found")
+    check_regular_file(path)  # missing: "file not found"; a FIFO or device is named, not opened
     raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if raw is None or raw.ndim != 2 or raw.dtype != np.uint16:
         what = "unreadable" if raw is None else f"{raw.dtype} {raw.shape}"
@@ -292,19 +289,15 @@ class KittiDrive:
 
     def rgb(self, i: int) -> np.ndarray:
         """uint8 [H, W, 3] RGB of frame i (must have the calibration's S_rect_02 size)."""
-        import cv2
-
         p = self.path / "image_02" / "data" / f"{self._name(i)}.png"
-        img = cv2.imread(str(p), cv2.IMREAD_COLOR)
-        if img is None:
-            raise FormatError(f"{p}: not a readable image")
+        img = read_rgb(p)  # the doctor's rule: decoded in full, grey refused
         cam = self.camera
         if img.shape[:2] != (cam.height, cam.width):
             raise FormatError(
                 f"{p}: image is {img.shape[1]}x{img.shape[0]} but {self.calibration_path}: "
                 f"S_rect_02 says {cam.width}x{cam.height}"
             )
-        return np.ascontiguousarray(img[:, :, ::-1])
+        return img
 
     def _timestamps(self, sensor: str) -> list[int] | None:
         if sensor not in self._stamps:
@@ -352,7 +345,7 @@ class KittiDrive:
         cam = self.camera
         for i in self.frames:
             p = self._rgb[i]
-            w, h = image_size(p)
+            w, h = rgb_size(p)  # header only, grey refused
             if (w, h) != (cam.width, cam.height):
                 raise FormatError(
                     f"{p}: image is {w}x{h} but {self.calibration_path}: field 'S_rect_02' says {cam.width}x{cam.height}"

@@ -140,6 +140,8 @@ def detect_layout(path: str | os.PathLike, kinds: Sequence[Kind] | None = None, 
     if not p.is_dir():
         if default is not None:
             return default
+        if p.exists():  # "not found" would send the user looking for a path that is there
+            raise UserError(f"{p}: is a file, not a folder (expected a data folder)")
         raise UserError(f"{p}: folder not found")
     tried = [l for l in LAYOUTS.values() if kinds is None or l.kind in kinds]
     for layout in tried:

@@ -36,6 +36,7 @@ __all__ = [
     "MAX_FRAME_INTERVAL_US",
     "MAX_GAP",
     "MAX_SPEED_KMH",
+    "MAX_TIMESTAMP_US",
     "MIN_FRAME_INTERVAL_US",
     "NEIGHBOUR_INTERVAL_S",
     "STRICT",
@@ -55,6 +56,10 @@ __all__ = [
 #: nanoseconds, or frames of different recordings (errors).
 MIN_FRAME_INTERVAL_US = 1_000
 MAX_FRAME_INTERVAL_US = 10_000_000
+#: Time stamps are microseconds (since any epoch) below 2^53 (285 years): beyond it float64, in
+#: which the displacement is computed, cannot tell consecutive microseconds apart, so frames
+#: 100 ms apart read as the same instant (reported as a "duplicate" before this bound).
+MAX_TIMESTAMP_US = 2**53
 #: Faster is a warning (km/h expected: m/h or m/s written as km/h show up here).
 MAX_SPEED_KMH = 250.0
 #: A frame interval over NEIGHBOUR_INTERVAL_S, or over MAX_GAP times the series' typical one, is a warning.
@@ -94,10 +99,15 @@ def _number(data: dict, key: str, where: str, sink: ProblemSink) -> float | None
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         sink.error(f"{where}: field '{key}' is not a number: {value!r}")
         return None
-    if not math.isfinite(value):
+    try:
+        number = float(value)
+    except OverflowError:  # a JSON integer beyond float64 (10**400): a traceback before
+        sink.error(f"{where}: field '{key}' is out of range: an integer of {len(str(abs(value)))} digits")
+        return None
+    if not math.isfinite(number):
         sink.error(f"{where}: field '{key}' must be a finite number, got {value!r}")
         return None
-    return float(value)
+    return number
 
 
 def vehicle_record(
@@ -135,9 +145,14 @@ def check_speed(kmh: float, where: str, sink: ProblemSink = STRICT, field: str =
 
 
 def check_timestamp(t_us: float, where: str, sink: ProblemSink = STRICT) -> bool:
-    """Error unless ``t_us`` is finite and >= 0 (microseconds); whether it is usable."""
+    """Error unless ``t_us`` is finite, >= 0 and < :data:`MAX_TIMESTAMP_US` (microseconds); whether it is usable."""
     if not math.isfinite(t_us) or t_us < 0:
         sink.error(f"{where}: field 'timestamp' is {t_us!r}: expected microseconds >= 0")
+        return False
+    if t_us >= MAX_TIMESTAMP_US:
+        sink.error(f"{where}: field 'timestamp' is {t_us:.6g} us: out of range (microseconds must be < 2^53 = "
+                   f"{MAX_TIMESTAMP_US:.4g}, 285 years; beyond it consecutive microseconds are not representable "
+                   "and frames would read as the same instant)")  # fmt: skip
         return False
     return True
 

@@ -15,8 +15,9 @@ FileNotFoundError). Malformed files raise :class:`FormatError`; both name the
 file and the field. fdn never imports synth: this module is the only reader.
 
 :meth:`SequenceFolder.validate` checks a whole folder before training or
-evaluation starts (fdn.data.snippets calls it): every image's size against the
-calibration (headers only, nothing decoded), every ground-truth file's shape,
+evaluation starts (fdn.data.snippets calls it): every image's size and colour mode
+against the calibration (headers only, nothing decoded; :meth:`SequenceFolder.rgb`
+decodes with :func:`fdn.sources.base.read_rgb`, the doctor's rule), every ground-truth file's shape,
 and the vehicle data as a series (:func:`fdn.sources.vehicle.check_vehicle_series`, re-exported
 here): timestamps in microseconds, strictly increasing, 1 ms to 10 s apart; speeds finite and >= 0.
 """
@@ -34,12 +35,16 @@ from fdn.geometry.camera import FisheyeCamera
 from fdn.sources.base import (
     FormatError,
     MissingDataError,
+    check_regular_file,
     image_size,
     load_calibration,
     npy_shape,
     read_distance,
     read_json,
+    read_rgb,
     reject_release,
+    require_folder,
+    rgb_size,
 )
 from fdn.sources.vehicle import (
     MAX_FRAME_INTERVAL_US,
@@ -77,7 +82,8 @@ def _matrix(value: Any, where: str) -> np.ndarray:
 def is_sequence_folder(path: str | os.PathLike) -> bool:
     """Whether ``path`` looks like a sequence folder: rgb/ (or rgb_images/) and calibration.json (or calibration/)."""
     p = Path(path)
-    return any((p / d).is_dir() for d in _RGB_DIRS) and ((p / "calibration.json").is_file() or (p / "calibration").is_dir())
+    # exists(), not is_file(): a FIFO or folder named calibration.json is a sequence whose reader names the fault
+    return any((p / d).is_dir() for d in _RGB_DIRS) and ((p / "calibration.json").exists() or (p / "calibration").is_dir())
 
 
 class SequenceFolder:
@@ -92,8 +98,7 @@ class SequenceFolder:
 
     def __init__(self, path: str | os.PathLike) -> None:
         self.path = Path(path)
-        if not self.path.is_dir():
-            raise MissingDataError(f"{self.path}: sequence folder not found")
+        require_folder(self.path, "sequence folder")  # absent: not found; a file: "is a file, not a folder"
         reject_release(self.path, "a sequence folder (calibration.json, rgb/, vehicle_data/)")
         rgb_dir = next((self.path / d for d in _RGB_DIRS if (self.path / d).is_dir()), None)
         if rgb_dir is None:
@@ -116,7 +121,7 @@ class SequenceFolder:
     @property
     def calibration_path(self) -> Path:
         p = self.path / "calibration.json"
-        if p.is_file():
+        if p.exists():  # a FIFO or a folder of that name: load_calibration names it
             return p
         d = self.path / "calibration"
         if d.is_dir():
@@ -158,15 +163,11 @@ class SequenceFolder:
         return self._find("distance", i, ".npy")
 
     def rgb(self, i: int) -> np.ndarray:
-        """uint8 [H, W, 3] RGB of frame i."""
-        import cv2
-
+        """uint8 [H, W, 3] RGB of frame i (fdn.sources.base.read_rgb: the doctor's rule and message)."""
         p = self.rgb_path(i)
-        img = cv2.imread(str(p), cv2.IMREAD_COLOR)
-        if img is None:
-            raise FormatError(f"{p}: not a readable image")
+        img = read_rgb(p)
         self._check_size(p, img.shape[1], img.shape[0], "image")
-        return np.ascontiguousarray(img[:, :, ::-1])
+        return img
 
     def _check_size(self, p: Path, width: int, height: int, what: str) -> None:
         cam = self.camera
@@ -185,6 +186,7 @@ class SequenceFolder:
         import cv2
 
         p = self._find("dynamic", i, ".png")
+        check_regular_file(p, "a PNG mask")  # a FIFO would block cv2.imread
         m = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
         if m is None or m.ndim != 2:
             raise FormatError(f"{p}: expected a single-channel PNG mask")
@@ -204,15 +206,16 @@ class SequenceFolder:
     def validate(self) -> None:
         """Check the whole folder before work starts; raises a UserError naming the file and the field.
 
-        The calibration (loads, usable field of view); every image's size against it
-        (headers only, via PIL); every distance / dynamic file present has that size
+        The calibration (loads, usable field of view); every image's size against it and
+        its colour mode (headers only, via PIL: a truncated frame is found when it is read,
+        by :func:`fdn.sources.base.read_rgb`, or before by ``fdn doctor``); every distance / dynamic file present has that size
         too (headers only); the vehicle data of every frame, as a series
         (:func:`check_vehicle_series`). About 0.1 ms per frame: nothing is decoded.
         """
         self.camera  # noqa: B018 (loads and checks the calibration: CalibrationError names the field)
         for i in self.frames:
             p = self._rgb[i]
-            self._check_size(p, *image_size(p), "image")
+            self._check_size(p, *rgb_size(p), "image")  # header only; grey frames refused here already
         for i in self.frames:
             p = self.path / "distance" / f"{self._stem(i)}.npy"
             if p.is_file():

@@ -39,8 +39,8 @@ import numpy as np
 
 from fdn.atomic import atomic_write_text
 from fdn.geometry.camera import FisheyeCamera
-from fdn.sources.base import FormatError, MissingDataError, image_size, load_calibration, read_distance, read_json
-from fdn.sources.vehicle import STRICT, displacement_m, vehicle_record
+from fdn.sources.base import FormatError, MissingDataError, check_regular_file, load_calibration, read_distance, read_json, read_rgb, rgb_size
+from fdn.sources.vehicle import STRICT, check_timestamp, displacement_m, vehicle_record
 
 __all__ = [
     "CAMERAS",
@@ -160,6 +160,7 @@ def read_vehicle_file(path: str | os.PathLike) -> dict[str, float]:
     path = Path(path)
     record = vehicle_record(read_json(path), path, STRICT, optional=())  # fdn.sources.vehicle
     assert record is not None  # STRICT raised otherwise
+    check_timestamp(record["timestamp"], str(path), STRICT)  # the doctor's range: nothing it rejects reads here
     return record
 
 
@@ -256,6 +257,7 @@ class WoodScapeRelease:
         if s.id in self._by_sample:
             return self._by_sample[s.id]
         path = self.calibration_path(s)
+        check_regular_file(path, "a calibration JSON file")  # a FIFO would block the read
         try:
             text = path.read_text(encoding="utf-8")
         except OSError as e:
@@ -288,19 +290,15 @@ class WoodScapeRelease:
 
     def rgb(self, s: ReleaseSample, previous: bool = False) -> np.ndarray:
         """uint8 [H, W, 3] RGB of the current (or previous) image; FormatError when its size is not the calibration's."""
-        import cv2
-
         p = self.previous_path(s) if previous else self.image_path(s)
-        img = cv2.imread(str(p), cv2.IMREAD_COLOR)
-        if img is None:
-            raise FormatError(f"{p}: not a readable image")
+        img = read_rgb(p)  # the doctor's rule: decoded in full, grey refused
         cam = self.camera(s)
         if img.shape[:2] != (cam.height, cam.width):
             raise FormatError(
                 f"{p}: image is {img.shape[1]}x{img.shape[0]} but {self.calibration_path(s)} "
                 f"(fields 'intrinsic.width/height') is {cam.width}x{cam.height}"
             )
-        return np.ascontiguousarray(img[:, :, ::-1])
+        return img
 
     def validate(self) -> None:
         """Check every sample before work starts (as SequenceFolder.validate): its calibration
@@ -310,7 +308,7 @@ class WoodScapeRelease:
         for s in self.samples:
             cam = self.camera(s)
             for p in (self.previous_path(s), self.image_path(s)):
-                w, h = image_size(p)
+                w, h = rgb_size(p)
                 if (w, h) != (cam.width, cam.height):
                     raise FormatError(f"{p}: image is {w}x{h} but {self.calibration_path(s)} "
                                       f"(fields 'intrinsic.width/height') is {cam.width}x{cam.height}")  # fmt: skip
