@@ -40,8 +40,9 @@ from typing import Any, Mapping
 
 from fdn.errors import UserError
 from fdn.schema import Bool, Choice, ConfigError, Dict, Field, Float, Int, List, Str, check, config_error, read_toml, show
+from fdn.sources.base import MIN_IMAGE_SIDE
 from synth.io import write_json
-from synth.presets import PRESETS, load_preset
+from synth.presets import PRESETS, load_preset, preset_path
 from synth.sequence import MAX_SEED, SequenceError, frame_complete, parse_size, render_sequence
 
 __all__ = [
@@ -87,7 +88,8 @@ def _size(value: Any) -> list[int]:
     try:
         return list(parse_size(value))
     except SequenceError:
-        raise ValueError(f'must be "WIDTHxHEIGHT" or [width, height], positive integers (got {show(value)})') from None
+        raise ValueError(f'must be "WIDTHxHEIGHT" or [width, height], integers of at least {MIN_IMAGE_SIDE} px '
+                         f"(the smallest image training accepts; got {show(value)})") from None
 
 
 def load_config(config_path: str | os.PathLike) -> dict[str, Any]:
@@ -108,16 +110,43 @@ def load_config(config_path: str | os.PathLike) -> dict[str, Any]:
         cfg["calib"] = str(c.resolve())
     else:
         cfg["calib"] = None
-    seen: dict[tuple[str, int], str] = {}
+    _check_scenes_once(cfg, path)
+    return cfg
+
+
+def _check_scenes_once(cfg: dict[str, Any], path: Path) -> None:
+    """ConfigError unless every scene (preset file, seed) is in one split, once, with a folder of its own.
+
+    After normalisation: a preset is the file it names (``city``, ``scenes/city.toml`` and
+    ``./scenes/../scenes/city.toml`` are one scene file, synth.presets.preset_path), the seed the
+    integer the schema checked (within 32 bits, so no two seeds render one scene). Two preset files
+    with one file name (``a/city.toml``, ``b/city.toml``) would share the folder ``<split>/city_<seed>``.
+    """
+    seen: dict[tuple[str, int], tuple[str, str]] = {}  # (preset file, seed) -> (split, preset as written)
+    folders: dict[str, str] = {}  # sequence folder -> preset as written
     for split, presets in cfg["splits"].items():
         for preset, seeds in presets.items():
+            scene_file = os.path.normpath(os.path.abspath(preset_path(preset)))
             for s in seeds:
-                if (preset, s) in seen:
-                    raise config_error(str(path), f"splits.{split}.{preset}",
-                                       f"scene {preset} seed {s} is also in split '{seen[(preset, s)]}' "
-                                       "(splits are by scene, a scene may be in one split only)")
-                seen[(preset, s)] = split
-    return cfg
+                field = f"splits.{split}.{preset}"
+                first = seen.get((scene_file, s))
+                alias = first is not None and first[1] != preset  # one file, two spellings
+                as_first = f" as {first[1]}" if alias else ""
+                same = f"the same preset file {scene_file}" if alias else ""
+                if first is not None and first[0] == split:
+                    raise config_error(str(path), field, f"scene {preset} seed {s} is listed twice in split '{split}'"
+                                       + (f"{as_first} ({same})" if alias else ""))  # fmt: skip
+                if first is not None:
+                    raise config_error(str(path), field,
+                                       f"scene {preset} seed {s} is also in split '{first[0]}'{as_first} "
+                                       f"({same + '; ' if alias else ''}splits are by scene, a scene may be in one "
+                                       "split only)")  # fmt: skip
+                seen[(scene_file, s)] = (split, preset)
+                folder = f"{split}/{Path(preset).stem}_{s:04d}"  # dataset_sequences' name
+                if folder in folders:
+                    raise config_error(str(path), field, f"seed {s} would render into {folder}, the folder of preset "
+                                       f"{folders[folder]} (two preset files named {Path(preset).name}; rename one)")  # fmt: skip
+                folders[folder] = preset
 
 
 def _check_presets(cfg: dict[str, Any], path: Path) -> None:

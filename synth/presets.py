@@ -108,6 +108,16 @@ def _merge(base: dict, override: dict) -> dict:
     return out
 
 
+def preset_path(preset: str | Path) -> Path:
+    """The TOML file a preset names: a bare name (no ".toml", no "/") is scenes/<name>.toml, anything
+    else a path (relative to the working directory). Not checked to exist."""
+    text = str(preset)
+    path = Path(text)
+    if path.suffix != ".toml" and path.parent == Path(".") and "/" not in text:
+        return SCENES_DIR / f"{text}.toml"
+    return path
+
+
 def _resolve_raw(preset: str | Path | dict, depth: int = 0) -> tuple[dict, str, str]:
     """(raw merged dict, source label for errors, preset name)."""
     if depth > 8:
@@ -117,9 +127,8 @@ def _resolve_raw(preset: str | Path | dict, depth: int = 0) -> tuple[dict, str, 
         raw.pop("name", None)
     else:
         text = str(preset)
-        path = Path(text)
-        if path.suffix != ".toml" and path.parent == Path(".") and "/" not in text:
-            path = SCENES_DIR / f"{text}.toml"
+        path = preset_path(text)
+        if path != Path(text):  # a bare name: one of scenes/
             if not path.exists():
                 raise ConfigError(f"{path}: unknown preset {show(text)} (known: {', '.join(PRESETS)}; "
                                   "or pass a path to a .toml file)")

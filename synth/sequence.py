@@ -55,6 +55,7 @@ from fdn.memory import check_memory
 from fdn.paths import default_calibration
 from fdn.schema import ConfigError
 from fdn.sources.calibration import load_camera
+from fdn.sources.base import MIN_IMAGE_SIDE
 from fdn.sources.woodscape import MAX_FRAME_INTERVAL_US, MIN_FRAME_INTERVAL_US
 from synth import scene
 from synth.io import write_json, write_npy, write_ply, write_png
@@ -115,6 +116,9 @@ def parse_size(text: str | tuple[int, int] | list[int]) -> tuple[int, int]:
             raise SequenceError(f"size {text!r}: expected WIDTHxHEIGHT with integers, e.g. 640x483") from None
     if not (isinstance(w, (int, np.integer)) and isinstance(h, (int, np.integer))) or w < 1 or h < 1:
         raise SequenceError(f"size {text!r}: width and height must be positive integers")
+    if w < MIN_IMAGE_SIDE or h < MIN_IMAGE_SIDE:  # what training would refuse (fdn.data.preprocessing)
+        raise SequenceError(f"size {text!r}: at least {MIN_IMAGE_SIDE}x{MIN_IMAGE_SIDE} px (fdn.sources.base."
+                            "MIN_IMAGE_SIDE: the smallest image training and evaluation accept)")  # fmt: skip
     return int(w), int(h)
 
 

@@ -226,7 +226,10 @@ def test_dataset_config_errors(tmp_path):
         'frames = "two"': 'frames: must be an integer >= 1 (got "two")',
         "fps = 0": "fps: must be a number > 0 (got 0)",
         'shading = "flat"': 'shading: must be one of "path", "albedo" (got "flat")',
-        'size = "12"': 'size: must be "WIDTHxHEIGHT" or [width, height], positive integers (got "12")',
+        'size = "12"': 'size: must be "WIDTHxHEIGHT" or [width, height], integers of at least 16 px (the smallest '
+                         'image training accepts; got "12")',
+        'size = "1x1"': 'size: must be "WIDTHxHEIGHT" or [width, height], integers of at least 16 px (the smallest '
+                          'image training accepts; got "1x1")',
         "[splits.trian]\ncity = [1]": "splits.trian: unknown key (known: train, val, test)",
         "[splits.val]\ncity = [1, -2]": "splits.val.city[1]: must be an integer in [0, 4294967295] (got -2)",
         "[splits.val]\ncity = [1]\n[splits.test]\ncity = [1]":

@@ -149,11 +149,11 @@ def test_output_path_errors(tmp_path):
     f = tmp_path / "file"
     f.write_text("x")
     with pytest.raises(SequenceError, match="not a folder"):
-        render_sequence(f, _small_world(), 0, frames=1, size=(16, 12), shading="albedo", progress=False)
+        render_sequence(f, _small_world(), 0, frames=1, size=(16, 16), shading="albedo", progress=False)
     (tmp_path / "other").mkdir()
     (tmp_path / "other" / "x.txt").write_text("x")
     with pytest.raises(SequenceError, match="not empty"):
-        render_sequence(tmp_path / "other", _small_world(), 0, frames=1, size=(16, 12), shading="albedo", progress=False)
+        render_sequence(tmp_path / "other", _small_world(), 0, frames=1, size=(16, 16), shading="albedo", progress=False)
     with pytest.raises(SequenceError, match="size"):
         render_sequence(tmp_path / "s", _small_world(), 0, frames=1, size="16by12", shading="albedo", progress=False)
 
