@@ -229,6 +229,12 @@ def test_a_fifo_named_like_a_frame_is_reported_not_opened(tmp_path, calib64) -> 
     assert any(m.startswith(f"{seq / 'calibration.json'}: is a named pipe (FIFO)") for m in lines), lines
     with pytest.raises(CalibrationError, match=r"calibration\.json: is a named pipe"):
         _within(60, lambda: load_calibration(seq / "calibration.json"))
+    release = tmp_path / "release"  # a WoodScape release's split file given as --split
+    for sub in ("rgb_images", "previous_images", "calibration_data/calibration"):
+        (release / sub).mkdir(parents=True)
+    os.mkfifo(tmp_path / "train.txt")
+    lines = _errors(_within(60, lambda: diagnose(release, split=tmp_path / "train.txt")))
+    assert lines[0].startswith(f"{tmp_path / 'train.txt'}: is a named pipe (FIFO), not a regular file"), lines
 
 
 @pytest.mark.parametrize("ext", [".png", ".jpg"])

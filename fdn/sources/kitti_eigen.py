@@ -24,11 +24,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 
 from fdn.errors import UserError
-from fdn.sources.base import FormatError, MissingDataError
+from fdn.sources.base import FormatError, MissingDataError, read_rgb
 from fdn.sources.kitti import read_calib_cam_to_cam, read_calib_fields, read_depth_png
 
 __all__ = [
@@ -211,12 +210,8 @@ class KittiEigenSplit:
         return read_depth_png(path)
 
     def rgb(self, it: KittiTestItem) -> np.ndarray:
-        """uint8 [H, W, 3] RGB of the test image."""
-        p = self.image_path(it)
-        img = cv2.imread(str(p), cv2.IMREAD_COLOR)
-        if img is None:
-            raise FormatError(f"{p}: not a readable image")
-        return np.ascontiguousarray(img[:, :, ::-1])
+        """uint8 [H, W, 3] RGB of the test image (fdn.sources.base.read_rgb: the readers' one rule for frames)."""
+        return read_rgb(self.image_path(it))
 
     def __len__(self) -> int:
         return len(self.items)

@@ -114,6 +114,8 @@ def parse_sample_name(name: str, where: str) -> ReleaseSample:
 def read_split_file(path: str | os.PathLike) -> list[ReleaseSample]:
     """Samples of an OmniDet split file (one ``00019_FV.png`` per line; blank lines and ``#`` comments skipped)."""
     path = Path(path)
+    if path.exists():
+        check_regular_file(path, "a split file")  # a FIFO given as --split would block read_text
     try:
         lines = path.read_text(encoding="utf-8").splitlines()
     except FileNotFoundError:
