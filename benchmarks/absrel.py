@@ -402,7 +402,9 @@ def compare_seeds(records: list[dict[str, Any]], reference: str) -> dict[str, An
 
     Per configuration {"seeds": the seeds both have, "delta_mean", "delta_ci95" (variant minus
     reference, the Student t interval of the paired differences), "verdict": "better" |
-    "worse" | "within noise" | "one seed", and per band family the same per band}. Pairing by
+    "worse" | "within noise" | "one seed", "seeds_worse" (how many seeds' differences are
+    positive: with two seeds the t quantile is 12.7, so a lever that is worse in both by
+    different amounts is still "within noise"), and per band family the same per band}. Pairing by
     seed removes the seed's share of the spread (the data order and the initial weights are
     the same for both runs of a seed).
     """
@@ -424,7 +426,7 @@ def compare_seeds(records: list[dict[str, Any]], reference: str) -> dict[str, An
         deltas = [runs[s]["metrics"]["40"]["abs_rel"] - ref[s]["metrics"]["40"]["abs_rel"] for s in seeds]
         mean, half = t_interval(deltas)
         entry: dict[str, Any] = {"seeds": seeds, "delta_mean": mean, "delta_ci95": half, "verdict": _verdict(mean, half),
-                                 "bands": {}}  # fmt: skip
+                                 "seeds_worse": sum(d > 0 for d in deltas), "bands": {}}  # fmt: skip
         for kind in BAND_KINDS:
             pairs = [(_band_abs_rel(runs[s], kind), _band_abs_rel(ref[s], kind)) for s in seeds]
             if any(a is None or b is None for a, b in pairs):
@@ -454,8 +456,8 @@ def summary_markdown(summary: dict[str, Any], baselines: dict[str, Any],
     head = "| configuration | seeds | Abs Rel | d<1.25 | RMSE | median(gt/pred) | steps |"
     rule = "|---|---|---|---|---|---|---|"
     if comparison is not None:
-        head += f" Δ Abs Rel vs {reference} (95% t) | verdict |"
-        rule += "---|---|"
+        head += f" Δ Abs Rel vs {reference} (95% t) | verdict | seeds worse |"
+        rule += "---|---|---|"
     lines = [head, rule]
     for config, e in summary.items():
         row = (f"| {config} | {len(e['seeds'])} | {e['abs_rel_mean']:.3f} ± {e['abs_rel_std']:.3f} | "
@@ -463,24 +465,27 @@ def summary_markdown(summary: dict[str, Any], baselines: dict[str, Any],
                f"{e['scale_mean']:.3f} | {e['steps_mean']:.0f} |")  # fmt: skip
         if comparison is not None:
             c = comparison.get(config)
-            row += (" (reference) | |" if c is None else
-                    f" {c['delta_mean']:+.3f} ± {c['delta_ci95']:.3f} | {c['verdict']} |")  # fmt: skip
+            row += (" (reference) | | |" if c is None else
+                    f" {c['delta_mean']:+.3f} ± {c['delta_ci95']:.3f} | {c['verdict']} | "
+                    f"{c.get('seeds_worse', '')}/{len(c['seeds'])} |")  # fmt: skip
         lines.append(row)
     prior = baselines["prior"]["metrics"]["40"]
     lines.append(f"| per-pixel prior (image-blind) | | {prior['abs_rel']:.3f} | {prior['a1']:.3f} | {prior['rmse']:.2f} | "
-                 f"{baselines['prior']['scale']['40']:.3f} | |" + (" | |" if comparison is not None else ""))  # fmt: skip
-    prior_theta = (baselines["prior"].get("bands") or {}).get("by_theta")
-    with_theta = {k: e["bands"]["by_theta"] for k, e in summary.items() if "by_theta" in e.get("bands", {})}
-    if prior_theta and with_theta:
-        labels = [_band_label("by_theta", *b["theta_deg"]) for b in prior_theta]
-        lines += ["", "Abs Rel (40 m) by incidence angle, mean over seeds; * = beats the prior in that band", "",
+                 f"{baselines['prior']['scale']['40']:.3f} | |" + (" | | |" if comparison is not None else ""))  # fmt: skip
+    for kind, what in (("by_theta", "incidence angle"), ("by_distance", "ground-truth distance")):
+        prior_bands = (baselines["prior"].get("bands") or {}).get(kind)
+        banded = {k: e["bands"][kind] for k, e in summary.items() if kind in e.get("bands", {})}
+        if not prior_bands or not banded:
+            continue
+        labels = [_band_label(kind, *b[BAND_KINDS[kind]]) for b in prior_bands]
+        lines += ["", f"Abs Rel (40 m) by {what}, mean over seeds; * = beats the prior in that band", "",
                   "| configuration | " + " | ".join(labels) + " |", "|---|" + "---|" * len(labels)]  # fmt: skip
-        for config, b in with_theta.items():
+        for config, b in banded.items():
             cells = ["–" if v is None else f"{v:.3f}" + ("*" if p["abs_rel"] is not None and v < p["abs_rel"] else "")
-                     for v, p in zip(b["abs_rel_mean"], prior_theta)]  # fmt: skip
+                     for v, p in zip(b["abs_rel_mean"], prior_bands)]  # fmt: skip
             lines.append(f"| {config} | " + " | ".join(cells) + " |")
         lines.append("| per-pixel prior (image-blind) | "
-                     + " | ".join("–" if p["abs_rel"] is None else f"{p['abs_rel']:.3f}" for p in prior_theta) + " |")
+                     + " | ".join("–" if p["abs_rel"] is None else f"{p['abs_rel']:.3f}" for p in prior_bands) + " |")
     return "\n".join(lines)
 
 

@@ -77,7 +77,8 @@ def test_compare_seeds_pairs_by_seed_and_reads_the_interval():
                       "bands": {"by_theta": [{"theta_deg": [lo, hi], "abs_rel": 0.45}
                                              for lo, hi in [(0, 30), (30, 60), (60, 90), (90, 180)]]}}}  # fmt: skip
     table = absrel.summary_markdown(summary, base, comparison, "base")
-    assert "| lever | 3 | 0.250 ± 0.095 |" in table and "| -0.050 ± 0.025 | better |" in table
+    assert "| lever | 3 | 0.250 ± 0.095 |" in table and "| -0.050 ± 0.025 | better | 0/3 |" in table
+    assert comparison["noisy"]["seeds_worse"] == 1  # +0.03, -0.03, 0.0
     assert "| base | 0.200* | 0.400* | 0.500 | 0.400* |" in table  # * where the band beats the prior's 0.45
     with pytest.raises(ValueError, match="reference configuration 'full'"):
         absrel.compare_seeds(records, "full")
