@@ -177,3 +177,22 @@ def test_two_ranks_stay_identical_and_share_the_data(tiny_sequence, tmp_path):
         assert resumed[name].keys() == reference[name].keys() and not any(k.startswith("module.") for k in resumed[name])
         for key, value in reference[name].items():
             assert torch.equal(resumed[name][key], value), f"{name}.{key} differs after resume"
+
+
+def test_only_rank_0_writes_the_shared_config(tmp_path):
+    """Every rank used to write OUT/config.toml: on --resume rank 0's clean-up of a killed save's
+    temp files could delete rank 1's temp config.toml mid-write (rank 1 then died with exit 1)."""
+    from types import SimpleNamespace
+
+    from fdn.config import load_config
+    from fdn.training.distributed import DistributedTrainer
+
+    cfg = load_config("smoke", [])
+    for is_main, written in ((False, False), (True, True)):
+        out = tmp_path / f"main_{is_main}"
+        out.mkdir()
+        rank = DistributedTrainer.__new__(DistributedTrainer)  # no process group: only what _save_config reads
+        rank.cfg, rank.out_dir, rank.ctx = cfg, out, SimpleNamespace(is_main=is_main)
+        rank._save_config()
+        assert (out / "config.toml").is_file() is written
+        assert list(out.iterdir()) == ([out / "config.toml"] if written else [])

@@ -202,6 +202,12 @@ class DistributedTrainer(Trainer):
         # one lock per run, not per process: rank 0 holds it for the group (the ranks share --out)
         return super()._run_lock() if self.ctx.is_main else nullcontext()
 
+    def _save_config(self) -> None:
+        # rank 0 alone writes the shared folder's config.toml: a second writer's temp file could
+        # be taken for a killed save's by rank 0's resume clean-up and deleted under it
+        if self.ctx.is_main:
+            super()._save_config()
+
     def save(self, path: Any = None) -> Any:
         # rank 0 writes (atomically), the others do nothing: no collective here, because the
         # trainer's mid-epoch checkpoints follow each rank's own clock

@@ -508,9 +508,12 @@ class Trainer:
         """The folder's exclusive training lock (fdn.training.run_dir.RunLock), held while training."""
         return RunLock(self.out_dir)
 
+    def _save_config(self) -> None:
+        save_config(self.cfg, self.out_dir / "config.toml")
+
     def _train(self) -> dict[str, Any]:
         t = self.cfg.train
-        save_config(self.cfg, self.out_dir / "config.toml")
+        self._save_config()
         t0 = time.monotonic()
         reason = self._stop_reason(t0)
         max_epochs = t.epochs if t.epochs > 0 else sys.maxsize
