@@ -108,19 +108,16 @@ DATASETS["paper_size"] = (DATASETS["full"].replace('name = "absrel"', 'name = "a
 # Fresh test scenes (issue 17): seeds no benchmark or gate configuration trains, validates or
 # tests on, rendered exactly as the "full" set; only scored (--fresh), their baselines fitted
 # on the full set's training scenes.
-DATASETS["fresh"] = """# benchmarks/absrel.py --fresh: a second test split of unused seeds, rendered as the full set
-name = "absrel_fresh"
-frames = 40
-size = "320x240"
-fps = 15
-spp = 8
-shading = "path"
-
-[splits.test]
+DATASETS["fresh"] = (DATASETS["full"].split("[splits.train]")[0]  # the full set's render settings
+                      .replace('name = "absrel"', 'name = "absrel_fresh"')
+                      .replace("# benchmarks/absrel.py: fixed train set (6 scenes), validation scenes (3) and held-out test "
+                               "scenes (3, other seeds)",
+                               "# benchmarks/absrel.py --fresh: a second test split of unused seeds, rendered as the full set")
+                      + """[splits.test]
 city = [301, 304]
 residential = [302, 305]
 suburban = [303, 306]
-"""
+""")  # fmt: skip
 
 ABLATIONS = {
     "no_backward_sequence": ["loss.backward_sequence=false"],
@@ -364,10 +361,11 @@ def summarise_seeds(records: list[dict[str, Any]]) -> dict[str, Any]:
             m = run["metrics"]["40"]
             g["abs_rel"].append(m["abs_rel"]), g["a1"].append(m["a1"]), g["rmse"].append(m["rmse"])
             g["scale"].append(run["scale_ratio"]), g["steps"].append(run["steps"])
-            for kind in BAND_KINDS:
-                g["_bands"][kind].append(_band_abs_rel(run, kind))
-                if _band_abs_rel(run, kind) is not None:
-                    g["_ranges"][kind] = [b[BAND_KINDS[kind]] for b in run["bands"][kind]]
+            for kind, span in BAND_KINDS.items():
+                values = _band_abs_rel(run, kind)
+                g["_bands"][kind].append(values)
+                if values is not None:
+                    g["_ranges"][kind] = [b[span] for b in run["bands"][kind]]
     out: dict[str, Any] = {}
     for config, g in groups.items():
         entry: dict[str, Any] = {k: v for k, v in g.items() if not k.startswith("_")}
