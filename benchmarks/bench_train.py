@@ -8,6 +8,9 @@ Timed in the same run, so that their ratios mean something on a shared box:
 - "baseline" (float32, pure-torch deformable convolution) and "fast"
   (``train.precision=auto``: bfloat16 autocast where the CPU has AMX/AVX512-BF16, the
   C++ deformable kernel) of today's code, in this process;
+- the objective alone (Eq. 13, forward and backward on the step's network outputs) against
+  the whole plain step at 128x64 and 256x128, with the fused photometric kernel and with
+  the torch chain (``objective_share_*``: its share of the step);
 - with ``--against REV``: today's tree and the tree of commit REV (exported with
   ``git archive``, its C++ kernels built if it has any), each in its own subprocess
   (benchmarks/step_timer.py), alternated round after round. ``--against 1b9a203`` is
@@ -42,13 +45,13 @@ import subprocess
 import sys
 import tempfile
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 import torch
 
 import fdn
-from benchmarks.common import (RESULTS, ROOT, commit, count_flops, gemm_peak, machine, time_repeats,
-                               timing_record, write_json)  # fmt: skip
+from benchmarks.common import (RESULTS, ROOT, commit, count_flops, gemm_peak, machine, time_alternating,
+                               time_repeats, timing_record, write_json)  # fmt: skip
 from benchmarks.step_timer import make_trainer, perturb_offsets, synced
 from fdn.nn import _ext
 from fdn.nn.precision import autocast, resolve_precision
@@ -117,6 +120,50 @@ def bench_inference(width: int, height: int, deformable: bool, repeats: int, fas
     timing["precision"] = str(resolve_precision(precision, device)).replace("torch.", "")
     timing["frames_per_s"] = 1.0 / timing["median_s"]
     return timing
+
+
+def objective_inputs(trainer: Any, batch: dict[str, Any]) -> Callable[[], None]:
+    """One forward and backward pass of the objective (Eq. 13) alone, on the trainer's
+    network outputs and poses for ``batch`` held as leaves: the part of a step that the
+    fused photometric kernel (fdn/nn/csrc/photometric.cpp) serves."""
+    from fdn.objective import objective
+
+    images, camera = batch["images"], batch["camera"]
+    b, n, _, h, w = images.shape
+    with torch.no_grad():
+        out = trainer.distance_net(batch["images_aug"].reshape(b * n, 3, h, w))
+        poses, _ = trainer.predict_poses(batch["images_aug"], batch["dx"])
+    leaves = {s: o.detach().clone().requires_grad_(True) for s, o in out.items()}
+    poses = {k: v.detach() for k, v in poses.items()}
+
+    def run() -> None:
+        maps = {s: {f: d.reshape(b, n, 1, *d.shape[-2:])[:, f] for f in range(n)} for s, d in leaves.items()}
+        objective.objective(images, maps, poses, camera, trainer.objective_options).total.backward()
+
+    return run
+
+
+def bench_objective_share(width: int, height: int, batch: int, repeats: int) -> dict[str, Any]:
+    """The objective's share of the plain training step (issue 21's target: <= 15%).
+
+    Alternated in one process, round after round: the whole step, the objective alone
+    with the fused photometric kernel (today's default) and with the torch chain
+    (``fdn.nn._ext.disabled()``). ``share`` = objective / step; ``share_torch`` the share
+    the torch chain would have in a step that is otherwise the same
+    (objective_torch / (step - objective + objective_torch)).
+    """
+    trainer, b = make_trainer(width, height, batch, False, ["train.precision=float32"])
+    objective_call = objective_inputs(trainer, b)
+
+    def objective_torch() -> None:
+        with _ext.disabled():
+            objective_call()
+
+    timings = time_alternating({"step": lambda: trainer.train_step(b), "objective": objective_call,
+                                "objective_torch": objective_torch}, repeats)  # fmt: skip
+    step, fused, torch_chain = (timings[k]["median_s"] for k in ("step", "objective", "objective_torch"))
+    return {**timings, "share": fused / step, "share_torch": torch_chain / (step - fused + torch_chain),
+            "objective_speedup": torch_chain / fused}  # fmt: skip
 
 
 # ----------------------------------------------------------------------------- against an older commit
@@ -239,6 +286,12 @@ def main(argv: list[str] | None = None) -> int:
             results[f"train_{width}x{height}_deformable_over_plain_{path}"] = (
                 results[f"train_{width}x{height}_deformable_{path}"]["median_s"]
                 / results[f"train_{width}x{height}_plain_{path}"]["median_s"])
+    for width, height in ((128, 64), (256, 128)):
+        key = f"objective_share_{width}x{height}"
+        results[key] = r = bench_objective_share(width, height, args.batch, max(args.repeats, 5))
+        print(f"{key}: objective {r['objective']['median_s'] * 1e3:.0f} ms of a {r['step']['median_s'] * 1e3:.0f} ms "
+              f"step ({r['share']:.0%}; the torch chain {r['objective_torch']['median_s'] * 1e3:.0f} ms, "
+              f"{r['share_torch']:.0%})", flush=True)  # fmt: skip
     for deformable in (False, True):
         kind = "deformable" if deformable else "plain"
         for fast in (False, True):

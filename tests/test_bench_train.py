@@ -44,7 +44,9 @@ def test_train_step_bench_runs_both_paths_with_the_same_work():
         assert r["roofline_s"] == pytest.approx(r["gflop"] / 50.0)
         assert r["ceiling_samples_per_s"] == pytest.approx(1 / r["roofline_s"])  # batch 1
         assert 0 < r["fraction_of_roofline"] < 1  # no implementation beats the matrix products' time
-    assert fast["gflop"] == pytest.approx(base["gflop"], rel=1e-6)
+    # the same network work; the baseline's torch photometric chain adds its 3x3 box filters
+    # (depthwise convolutions the counter counts, 0.2% here), the fused kernel's are not counted
+    assert fast["gflop"] < base["gflop"] < fast["gflop"] * 1.005
     # the convolutions' work grows with the pixels: 4x the pixels, close to 4x the work
     bigger = bench_train.bench_train_step(128, 64, 1, True, 1, fast=True, peak=50.0)
     assert bigger["gflop"] / fast["gflop"] == pytest.approx(4.0, rel=0.05)

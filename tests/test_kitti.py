@@ -409,13 +409,13 @@ def test_trainer_warps_a_depth_network_with_distance(drive, tmp_path, monkeypatc
 
     trainer.distance_net = Constant()
     seen: list[torch.Tensor] = []
-    real = objective.inverse_warp  # the trainer's objective lives in fdn.objective.objective
+    real = objective.sample_grid  # every warp of the objective (fdn.objective.objective) starts here
 
-    def spy(source, distance, T, camera):
+    def spy(distance, T, camera):
         seen.append(distance.detach())
-        return real(source, distance, T, camera)
+        return real(distance, T, camera)
 
-    monkeypatch.setattr(objective, "inverse_warp", spy)
+    monkeypatch.setattr(objective, "sample_grid", spy)
     trainer.compute_losses(collate_snippets([trainer.dataset[0]]))
     sizes = set()
     for d in seen:

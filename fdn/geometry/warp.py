@@ -19,7 +19,9 @@ from torch import Tensor
 from fdn.geometry.camera import CameraModel
 from fdn.geometry.camera_batch import Cameras, per_sample, pixel_valid
 
-__all__ = ["backproject", "project_points", "uv_to_grid", "inverse_warp", "warp_distance", "transform_map"]
+__all__ = ["backproject", "project_points", "uv_to_grid", "sample_grid", "sample", "distance_in_source",
+           "inverse_warp", "warp_distance", "transform_map"]
+
 
 def _check_map(name: str, x: Tensor, camera: CameraModel) -> None:
     if x.dim() != 4:
@@ -81,16 +83,34 @@ def uv_to_grid(uv: Tensor, valid: Tensor, width: int, height: int) -> Tensor:
     return torch.where(valid.squeeze(1).unsqueeze(-1), grid, torch.full_like(grid, -3.0))
 
 
-def _sample_grid(source: Tensor, distance: Tensor, T_source_target: Tensor, camera: Cameras):
-    """Shared chain: grid into the source, ego mask, and the transformed points."""
+def sample_grid(distance: Tensor, T_source_target: Tensor, camera: Cameras) -> tuple[Tensor, Tensor, Tensor]:
+    """The chain Eq. (6) -> transform -> Eq. (7) of every target pixel, shared by every sampling with it.
+
+    distance [B,1,H,W] of the target pixels, T_source_target [B,4,4] -> (grid [B,H,W,2] for
+    :func:`sample`, valid [B,1,H,W] bool: the ego mask M_{t->t'}, points in the source camera
+    [B,3,H,W]). One grid serves every map sampled from the same source camera at the same
+    size (the source image, its distance map): fdn.objective computes it once per pair.
+    """
     if T_source_target.shape != (distance.shape[0], 4, 4):
         raise ValueError(f"T_source_target must be [B,4,4], got {tuple(T_source_target.shape)}")
     points_target = backproject(distance, camera)
     points_source = transform_map(T_source_target, points_target)
     uv, valid = project_points(points_source, camera)
     valid = valid & pixel_valid(camera, distance.shape[0], distance.device, distance.dtype) & (distance > 0)
-    grid = uv_to_grid(uv, valid, source.shape[-1], source.shape[-2])
+    grid = uv_to_grid(uv, valid, distance.shape[-1], distance.shape[-2])
     return grid, valid, points_source
+
+
+def sample(source: Tensor, grid: Tensor) -> Tensor:
+    """source [B,C,H,W] sampled bilinearly at a :func:`sample_grid` grid (zeros outside) -> [B,C,H,W]."""
+    return F.grid_sample(source, grid.to(source.dtype), mode="bilinear", padding_mode="zeros", align_corners=True)
+
+
+def distance_in_source(points_source: Tensor) -> Tensor:
+    """||P|| of points [B,3,H,W] in the source camera -> [B,1,H,W]: D_{t->t'} of Eq. (12)."""
+    # sqrt of the channel sum, not linalg.vector_norm(dim=1): that strided reduction is ~60x
+    # slower on CPU (fdn's training-step profile). The clamp keeps the gradient finite at 0.
+    return points_source.square().sum(1, keepdim=True).clamp_min(torch.finfo(points_source.dtype).tiny).sqrt()
 
 
 def inverse_warp(
@@ -104,9 +124,10 @@ def inverse_warp(
     the target pixel is in the field of view, its point projects inside the source
     image and within the source's field of view.
     """
-    grid, valid, _ = _sample_grid(source, distance, T_source_target, camera)
-    warped = F.grid_sample(source, grid.to(source.dtype), mode="bilinear", padding_mode="zeros", align_corners=True)
-    return warped, valid
+    if source.shape[-2:] != distance.shape[-2:]:
+        raise ValueError(f"source {tuple(source.shape)} and distance {tuple(distance.shape)} differ in size")
+    grid, valid, _ = sample_grid(distance, T_source_target, camera)
+    return sample(source, grid), valid
 
 
 def warp_distance(
@@ -119,11 +140,7 @@ def warp_distance(
     transformed = D_{t->t'}(p_t) = ||T_{t->t'} P_t||, the distance of the target's
     point seen from the source camera; valid = the ego mask M_{t->t'}.
     """
-    grid, valid, points_source = _sample_grid(source_distance, distance, T_source_target, camera)
-    sampled = F.grid_sample(
-        source_distance, grid.to(source_distance.dtype), mode="bilinear", padding_mode="zeros", align_corners=True
-    )
-    # sqrt of the channel sum, not linalg.vector_norm(dim=1): that strided reduction is ~60x
-    # slower on CPU (fdn's training-step profile). The clamp keeps the gradient finite at 0.
-    transformed = points_source.square().sum(1, keepdim=True).clamp_min(torch.finfo(points_source.dtype).tiny).sqrt()
-    return sampled, transformed, valid
+    if source_distance.shape[-2:] != distance.shape[-2:]:
+        raise ValueError(f"source {tuple(source_distance.shape)} and distance {tuple(distance.shape)} differ in size")
+    grid, valid, points_source = sample_grid(distance, T_source_target, camera)
+    return sample(source_distance, grid), distance_in_source(points_source), valid

@@ -4,8 +4,9 @@
 installed torch into fdn/nn/_build/ (scripts/setup.sh runs it, so `make setup`
 builds it); `load()` loads a build that matches the current sources and torch
 version and registers ``torch.ops.fdn.deform_im2col`` (+ backward), the
-deformable convolution's gather, and ``torch.ops.fdn.fisheye_pixel_rays``,
-fdn.geometry.camera's per-pixel ray table.
+deformable convolution's gather, ``torch.ops.fdn.fisheye_pixel_rays``,
+fdn.geometry.camera's per-pixel ray table, and ``torch.ops.fdn.photometric_error``
+(+ backward), the objective's per-pixel error of Eq. (8) (fdn.objective.losses).
 Anything missing (no compiler, a stale or absent build, a non-CPU torch
 without the headers) leaves the pure-torch path in place: `load()` returns
 False and `why_unavailable()` says why, once, in one line.
@@ -29,8 +30,8 @@ import torch
 
 __all__ = ["SOURCES", "FLAGS", "BUILD_DIR", "library_path", "build", "load", "available", "why_unavailable", "disabled"]
 
-SOURCES = (Path(__file__).resolve().parent / "csrc" / "deform_im2col.cpp",
-           Path(__file__).resolve().parent / "csrc" / "fisheye_rays.cpp")
+SOURCES = tuple(Path(__file__).resolve().parent / "csrc" / name
+                for name in ("deform_im2col.cpp", "fisheye_rays.cpp", "photometric.cpp", "max_pool.cpp"))
 BUILD_DIR = Path(__file__).resolve().parent / "_build"
 _DISABLE_ENV = "FDN_DISABLE_CPP_EXT"
 

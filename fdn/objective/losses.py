@@ -35,6 +35,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from fdn.nn import _ext
+
 __all__ = [
     "INVALID_ERROR",
     "SSIM_C1",
@@ -191,6 +193,13 @@ def photometric_error(
     if not 0.0 <= alpha <= 1.0:
         raise ValueError(f"fdn.objective.losses.photometric_error: alpha must be in [0, 1], got {alpha}")
     mask = None if valid is None else _as_mask("valid", valid, target)
+    if _fused_applies(target, prediction):
+        return _FusedPhotometricError.apply(target, prediction, mask, alpha)
+    return _photometric_error_torch(target, prediction, alpha, mask)
+
+
+def _photometric_error_torch(target: Tensor, prediction: Tensor, alpha: float, mask: Tensor | None) -> Tensor:
+    """photometric_error in torch operations: the reference of the fused C++ kernel (and its fallback)."""
     if mask is not None:
         # Zero invalid pixels first so that inf/NaN there cannot reach the gradient.
         zero = torch.zeros((), dtype=target.dtype, device=target.device)
@@ -202,6 +211,41 @@ def photometric_error(
     if mask is not None:
         error = torch.where(mask, error, torch.full((), INVALID_ERROR, dtype=error.dtype, device=error.device))
     return error
+
+
+def _fused_applies(target: Tensor, prediction: Tensor) -> bool:
+    """Whether photometric_error runs as the fused C++ kernel (fdn/nn/csrc/photometric.cpp).
+
+    It computes the gradient with respect to the prediction only, so a target that needs one
+    (never in the objective: targets are images) takes the torch path, as do other devices,
+    dtypes, a missing build and ``fdn.nn._ext.disabled()``.
+    """
+    if target.device.type != "cpu" or prediction.device.type != "cpu" or target.dtype != prediction.dtype:
+        return False
+    if target.dtype not in (torch.float32, torch.float64) or target.shape[-1] < 2 or target.shape[-2] < 2:
+        return False
+    if target.requires_grad and torch.is_grad_enabled():
+        return False
+    return _ext.available()
+
+
+class _FusedPhotometricError(torch.autograd.Function):
+    """photometric_error as torch.ops.fdn.photometric_error, with the kernel's explicit backward."""
+
+    @staticmethod
+    def forward(ctx, target: Tensor, prediction: Tensor, mask: Tensor | None, alpha: float) -> Tensor:  # type: ignore[override]
+        ctx.save_for_backward(target, prediction, mask)
+        ctx.alpha = alpha
+        return torch.ops.fdn.photometric_error(target, prediction, mask, alpha, SSIM_C1, SSIM_C2, INVALID_ERROR)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> tuple[None, Tensor | None, None, None]:  # type: ignore[override]
+        target, prediction, mask = ctx.saved_tensors
+        grad_prediction = None
+        if ctx.needs_input_grad[1]:
+            grad_prediction = torch.ops.fdn.photometric_error_backward(grad, target, prediction, mask, ctx.alpha,
+                                                                        SSIM_C1, SSIM_C2)  # fmt: skip
+        return None, grad_prediction, None, None
 
 
 def is_valid_error(error: Tensor) -> Tensor:

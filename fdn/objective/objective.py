@@ -60,11 +60,12 @@ from fdn.config import SCALE_RESOLUTIONS, LossConfig
 from fdn.errors import UserError
 from fdn.geometry.camera import CameraModel
 from fdn.geometry.camera_batch import Cameras, depth_to_distance, pixel_valid
-from fdn.geometry.warp import inverse_warp, warp_distance
+from fdn.geometry.warp import distance_in_source, sample, sample_grid
 from fdn.objective import losses
 
 __all__ = [
     "Poses",
+    "Grids",
     "ObjectiveOptions",
     "ObjectiveResult",
     "upsample_distances",
@@ -82,6 +83,10 @@ __all__ = [
 
 Poses = Mapping[tuple[int, int], Tensor]  # (a, b) -> T_a_b [B, 4, 4]: camera b -> camera a
 Masks = Mapping[int, Tensor]  # frame -> [B, 1, H, W] bool: pixels the photometric terms may use
+#: (a, b) -> fdn.geometry.warp.sample_grid of frame a's pixels into camera b (grid, valid, points):
+#: one scale's terms share them (the forward sequence's warps are CSDCL's pairs (c, s), the
+#: backward sequence's its pairs (s, c)), so 6 of 10 grids are computed per 3-frame scale.
+Grids = dict[tuple[int, int], tuple[Tensor, Tensor, Tensor]]
 
 
 @dataclass(frozen=True)
@@ -143,23 +148,36 @@ def upsample_distances(
     return full
 
 
+def _grid(grids: Grids | None, a: int, b: int, distance: Tensor, poses: Poses, camera: Cameras
+          ) -> tuple[Tensor, Tensor, Tensor]:  # fmt: skip
+    """sample_grid of frame a's pixels (``distance``: its map) into camera b, from ``grids`` when there."""
+    if grids is not None and (a, b) in grids:
+        return grids[(a, b)]
+    found = sample_grid(distance, poses[(b, a)], camera)
+    if grids is not None:
+        grids[(a, b)] = found
+    return found
+
+
 def _keep(valid: Tensor, keep: Masks | None, frame: int) -> Tensor:
     return valid if keep is None or frame not in keep else valid & keep[frame]
 
 
 def photometric_forward(
     images: Tensor, distance: Tensor, poses: Poses, camera: Cameras, centre: int, sources: Sequence[int],
-    options: ObjectiveOptions, keep: Masks | None = None,
+    options: ObjectiveOptions, keep: Masks | None = None, grids: Grids | None = None,
 ) -> tuple[Tensor, dict[str, Tensor], list[Tensor]]:  # fmt: skip
     """^nL_p^f: I_c reconstructed from every source (Eq. 7-10, fdn.objective.losses.reprojection_loss).
 
     images [B,N,3,H,W]; distance of the centre [B,1,H,W]; uses poses[(s, c)] = T_s_c.
-    ``keep[c]`` (optional) removes target pixels, e.g. moving objects for an oracle.
+    ``keep[c]`` (optional) removes target pixels, e.g. moving objects for an oracle;
+    ``grids`` (optional) the scale's shared warp grids (:data:`Grids`).
     Returns (loss, info of reprojection_loss, warped images).
     """
     warped, valids = [], []
     for s in sources:
-        wimg, valid = inverse_warp(images[:, s], distance, poses[(s, centre)], camera)
+        grid, valid, _ = _grid(grids, centre, s, distance, poses, camera)
+        wimg = sample(images[:, s], grid)
         warped.append(wimg)
         valids.append(_keep(valid, keep, centre) if options.ego_mask else (None if keep is None else keep.get(centre)))
     loss, info = losses.reprojection_loss(
@@ -172,15 +190,16 @@ def photometric_forward(
 
 def photometric_backward(
     images: Tensor, distances: Mapping[int, Tensor], poses: Poses, camera: Cameras, centre: int,
-    targets: Sequence[int], options: ObjectiveOptions, keep: Masks | None = None,
+    targets: Sequence[int], options: ObjectiveOptions, keep: Masks | None = None, grids: Grids | None = None,
 ) -> Tensor:  # fmt: skip
     """^nL_p^b: each frame t of ``targets`` reconstructed from I_c (poses[(c, t)] = T_c_t), averaged.
 
-    distances {frame: [B,1,H,W]} must hold every target's map.
+    distances {frame: [B,1,H,W]} must hold every target's map; ``grids`` as photometric_forward's.
     """
     back = []
     for t in targets:
-        wimg, valid = inverse_warp(images[:, centre], distances[t], poses[(centre, t)], camera)
+        grid, valid, _ = _grid(grids, t, centre, distances[t], poses, camera)
+        wimg = sample(images[:, centre], grid)
         mask = _keep(valid, keep, t) if options.ego_mask else (None if keep is None else keep.get(t))
         loss_b, _ = losses.reprojection_loss(
             images[:, t], [wimg], [mask],
@@ -193,26 +212,28 @@ def photometric_backward(
 
 def distance_consistency(
     distances: Mapping[int, Tensor], poses: Poses, camera: Cameras, frames: Sequence[int],
-    keep: Masks | None = None, defined: Masks | None = None,
+    keep: Masks | None = None, defined: Masks | None = None, grids: Grids | None = None,
 ) -> Tensor:  # fmt: skip
     """^nL_dc, Eq. (12): sum over every pair i < j of ``frames``, both directions (a -> b), of
-    mean_valid |D_{a->b} - D^_{a->b}| (fdn.geometry.warp.warp_distance + fdn.objective.losses.distance_consistency).
+    mean_valid |D_{a->b} - D^_{a->b}| (fdn.geometry.warp.warp_distance's chain + fdn.objective.losses.distance_consistency).
 
     distances {frame: [B,1,H,W]}; uses poses[(b, a)] = T_b_a for both orders. ``keep[a]``
     removes target pixels; ``defined[b]`` (ground truth with holes) keeps only samples whose
-    whole bilinear footprint in frame b is defined (a hole is 0, not a distance).
+    whole bilinear footprint in frame b is defined (a hole is 0, not a distance); ``grids``
+    as photometric_forward's.
     """
     dc = []
     frames = list(frames)
     for x, i in enumerate(frames):
         for j in frames[x + 1 :]:
             for a, b in ((i, j), (j, i)):
+                grid, valid, points = _grid(grids, a, b, distances[a], poses, camera)
+                transformed = distance_in_source(points)
                 if defined is None or b not in defined:
-                    sampled, transformed, valid = warp_distance(distances[b], distances[a], poses[(b, a)], camera)
+                    sampled = sample(distances[b], grid)
                 else:
                     # sample the definition mask with the same grid: 1 only when all 4 neighbours are defined
-                    source = torch.cat([distances[b], defined[b].to(distances[b].dtype)], dim=1)
-                    both, transformed, valid = warp_distance(source, distances[a], poses[(b, a)], camera)
+                    both = sample(torch.cat([distances[b], defined[b].to(distances[b].dtype)], dim=1), grid)
                     sampled = both[:, :1]
                     valid = valid & (both[:, 1:] > 1.0 - 1e-4)
                 valid = _keep(valid, keep, a)
@@ -290,14 +311,16 @@ def scale_terms(
     if valid is None:
         valid = pixel_valid(camera, b, images.device)
     full = upsample_distances(distances, (h, w), camera, output)
+    grids: Grids = {}
     terms: dict[str, Tensor] = {}
-    loss_f, info, warped = photometric_forward(images, full[c], poses, camera, c, sources, options, keep)
+    loss_f, info, warped = photometric_forward(images, full[c], poses, camera, c, sources, options, keep, grids)
     terms["photometric_forward"] = loss_f
     info = {"error": info["error"], "mask": info["mask"], "automask": info["automask"], "warped": warped[0].detach()}
     if options.backward_sequence:
-        terms["photometric_backward"] = photometric_backward(images, full, poses, camera, c, sources, options, keep)
+        terms["photometric_backward"] = photometric_backward(images, full, poses, camera, c, sources, options, keep,
+                                                             grids)  # fmt: skip
     if options.csdcl and options.gamma > 0:
-        terms["distance_consistency"] = distance_consistency(full, poses, camera, range(n), keep, defined)
+        terms["distance_consistency"] = distance_consistency(full, poses, camera, range(n), keep, defined, grids)
     if options.beta > 0:
         targets = [c] + (sources if options.backward_sequence else [])
         terms["smoothness"] = smoothness(distances, images, targets, valid, defined)
