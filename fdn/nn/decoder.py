@@ -28,7 +28,7 @@ from torch import Tensor, nn
 from .deform import DeformConv2d
 from .resnet import make_norm
 
-__all__ = ["DistanceDecoder", "ConvBlock", "SubPixelUpsample", "icnr_"]
+__all__ = ["DistanceDecoder", "ConvBlock", "OutputHead", "SubPixelUpsample", "icnr_"]
 
 _WHERE = "fdn/nn/decoder.py"
 
@@ -39,6 +39,61 @@ def _pad1(x: Tensor) -> Tensor:
     """Reflection padding by one pixel (replicate on size-1 axes, where reflect is undefined)."""
     mode = "reflect" if min(x.shape[-2:]) > 1 else "replicate"
     return F.pad(x, (1, 1, 1, 1), mode=mode)
+
+
+class _TapSum(torch.autograd.Function):
+    """[B, 9, H+2, W+2] per-tap products -> [B, 1, H, W]: out(p) = sum_t taps_t(p + offset_t).
+
+    Summed in float32 when the taps are bfloat16 or float16 (under autocast nine such adds
+    would cost the logits their precision); the gradient is each tap's shifted copy of the
+    output gradient, written into one buffer (autograd's slice backward would allocate a
+    full-size zero tensor per tap).
+    """
+
+    @staticmethod
+    def forward(ctx, taps: Tensor) -> Tensor:  # type: ignore[override]
+        b, k, hp, wp = taps.shape
+        h, w = hp - 2, wp - 2
+        wide = torch.float32 if taps.dtype in (torch.bfloat16, torch.float16) else taps.dtype
+        out = taps[:, 0:1, 0:h, 0:w].to(wide, copy=True)
+        for t in range(1, k):
+            dy, dx = divmod(t, 3)
+            out.add_(taps[:, t : t + 1, dy : dy + h, dx : dx + w])
+        ctx.taps_shape, ctx.taps_dtype = taps.shape, taps.dtype
+        return out
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> Tensor:  # type: ignore[override]
+        b, k, hp, wp = ctx.taps_shape
+        h, w = hp - 2, wp - 2
+        grad_taps = grad.new_zeros((b, k, hp, wp), dtype=ctx.taps_dtype)
+        for t in range(k):
+            dy, dx = divmod(t, 3)
+            grad_taps[:, t : t + 1, dy : dy + h, dx : dx + w] = grad
+        return grad_taps
+
+
+class OutputHead(nn.Conv2d):
+    """The 3x3 distance head, C -> 1 channel on a padded map: ``nn.Conv2d(C, 1, 3)`` computed as
+    a 1x1 convolution to its 9 taps and their shifted sum (_TapSum).
+
+    Same parameters (``weight`` [1, C, 3, 3], ``bias`` [1]: checkpoints load unchanged) and the
+    same values up to float rounding; oneDNN runs a 1-output-channel 3x3 convolution at a few
+    GFLOP/s, so at full resolution the head cost more than the 16-channel block before it
+    (fwd+bwd 37 ms against 13 ms at 6x16x128x256, one EPYC core; benchmarks/results/train_speed.json).
+    ONNX export traces the plain convolution.
+    """
+
+    def __init__(self, in_ch: int) -> None:
+        super().__init__(in_ch, 1, kernel_size=3, padding=0)
+
+    def forward(self, x: Tensor) -> Tensor:
+        if torch.onnx.is_in_onnx_export() or torch.jit.is_tracing() or torch.jit.is_scripting():
+            return F.conv2d(x, self.weight, self.bias)
+        c = self.in_channels
+        taps = F.conv2d(x, self.weight.reshape(c, 9).t().reshape(9, c, 1, 1))
+        out = _TapSum.apply(taps)
+        return out + self.bias.to(out.dtype).view(1, 1, 1, 1)
 
 
 class ConvBlock(nn.Module):
@@ -151,8 +206,7 @@ class DistanceDecoder(nn.Module):
             self.upsamplers.append(SubPixelUpsample(out_ch) if upsample == "pixelshuffle" else NearestUpsample())
             in_ch = out_ch + (num_ch_enc[i - 1] if i > 0 else 0)
             self.blocks1.append(ConvBlock(in_ch, out_ch, deformable, norm))
-        self.heads = nn.ModuleDict({str(s): nn.Conv2d(self.num_ch_dec[s], 1, kernel_size=3, padding=0)
-                                    for s in scales})
+        self.heads = nn.ModuleDict({str(s): OutputHead(self.num_ch_dec[s]) for s in scales})
 
     def forward(self, features: Sequence[Tensor]) -> dict[int, Tensor]:
         if len(features) != 5:

@@ -21,6 +21,7 @@ import torch
 from torch import Tensor, nn
 
 from .deform import DeformConv2d
+from .pool import StemMaxPool
 
 __all__ = ["ResNetEncoder", "make_norm", "group_count", "count_deformable"]
 
@@ -165,7 +166,7 @@ class ResNetEncoder(nn.Module):
         self.conv1 = nn.Conv2d(in_channels, 64, kernel_size=7, stride=2, padding=3, bias=False)
         self.norm1 = make_norm(norm, 64, groups_gn)
         self.relu = nn.ReLU(inplace=True)
-        self.maxpool = nn.MaxPool2d(kernel_size=3, stride=2, padding=1)
+        self.maxpool = StemMaxPool()  # nn.MaxPool2d(3, 2, 1) through fdn's C++ kernel (fdn/nn/pool.py)
         stages = []
         in_ch = 64
         for index, count in enumerate(counts):
