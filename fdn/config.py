@@ -135,6 +135,12 @@ class LossConfig:
     # resized: the coarse scales widen the photometric loss's basin, the paper's reason for
     # 4 scales) | "input" (every map upsampled to the input size first, monodepth2)
     scale_resolution: str = "own"
+    # the largest frame offset |t' - t| of a source at each scale (entry s for scale s, the last
+    # entry for the scales beyond), e.g. [1, 1, 2, 2] with 5-frame snippets: the +-2 frames
+    # (twice the parallax of the far range) only where a pixel is 4-8 input pixels wide, so
+    # the near road's larger motion stays within the coarse scales' reach (issue 17's lever);
+    # [] = every frame of the snippet at every scale (the paper)
+    max_offset_by_scale: list[int] = field(default_factory=list)
 
 
 @dataclass
@@ -234,6 +240,7 @@ RULES: dict[tuple[str, str], Field] = {
     ("loss", "percentile"): Float(0.0, 100.0, lo_open=True),
     ("loss", "num_scales"): Int(1, len(NUM_CH_DEC)),  # one distance head per decoder stage
     ("loss", "scale_resolution"): Choice(*SCALE_RESOLUTIONS),
+    ("loss", "max_offset_by_scale"): List(Int(1)),
     ("optim", "lr"): Float(0.0, lo_open=True),
     ("optim", "lr_final"): Float(0.0, lo_open=True),
     ("optim", "final_fraction"): Float(0.0, 1.0, hi_open=True),
@@ -345,6 +352,9 @@ def validate(cfg: Config, origin: str = "config") -> None:
          f"{m.max_distance!r}) (got {m.init_distance!r})")
     need(not d.crop or (d.crop[2] > 0 and d.crop[3] > 0), "data.crop",
          f"needs width, height > 0 in [x0, y0, width, height] (got {d.crop})")
+    need(not cfg.loss.max_offset_by_scale or max(cfg.loss.max_offset_by_scale) <= d.snippet_length // 2,
+         "loss.max_offset_by_scale", f"offsets beyond the snippet's reach: data.snippet_length = {d.snippet_length} "
+         f"holds frames up to {d.snippet_length // 2} from the target (got {cfg.loss.max_offset_by_scale})")
     need(t.epochs >= 1 or t.time_budget_s > 0 or t.max_steps > 0, "train.epochs",
          "must be >= 1 unless train.time_budget_s or train.max_steps bounds the run (got 0)")
 

@@ -103,17 +103,31 @@ class ObjectiveOptions:
     csdcl: bool = True
     mean_over_scales: bool = True  # Eq. (13) "averaged over scale"
     scale_resolution: str = "own"  # "own": scale s at H/2^s x W/2^s; "input": upsampled to H x W (monodepth2)
+    # largest |t' - t| of a source at scale s (entry s, the last for the scales beyond); () = all
+    max_offset_by_scale: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         if self.scale_resolution not in SCALE_RESOLUTIONS:
             raise ValueError(f"fdn.objective.objective: scale_resolution must be one of {SCALE_RESOLUTIONS}, "
                              f"got {self.scale_resolution!r}")
+        if any(int(k) < 1 for k in self.max_offset_by_scale):
+            raise ValueError(f"fdn.objective.objective: max_offset_by_scale entries must be >= 1, "
+                             f"got {self.max_offset_by_scale!r}")
+
+    def frames_at(self, scale: int, n: int) -> list[int]:
+        """The frames of an n-frame snippet that scale ``scale``'s terms use (the target n // 2 always)."""
+        c = n // 2
+        if not self.max_offset_by_scale:
+            return list(range(n))
+        limit = self.max_offset_by_scale[min(scale, len(self.max_offset_by_scale) - 1)]
+        return [f for f in range(n) if abs(f - c) <= limit]
 
     @classmethod
     def from_config(cls, loss: LossConfig) -> "ObjectiveOptions":
         return cls(alpha=loss.alpha, beta=loss.beta, gamma=loss.gamma, percentile=loss.percentile,
                    automask=loss.automask, ego_mask=loss.ego_mask, backward_sequence=loss.backward_sequence,
-                   csdcl=loss.csdcl, scale_resolution=loss.scale_resolution)  # fmt: skip
+                   csdcl=loss.csdcl, scale_resolution=loss.scale_resolution,
+                   max_offset_by_scale=tuple(loss.max_offset_by_scale))  # fmt: skip
 
 
 @dataclass
@@ -296,18 +310,20 @@ def mask_at(mask: Tensor, size: tuple[int, int]) -> Tensor:
 def scale_terms(
     images: Tensor, distances: Mapping[int, Tensor], poses: Poses, camera: Cameras,
     options: ObjectiveOptions, output: str = "distance", keep: Masks | None = None,
-    defined: Masks | None = None, valid: Tensor | None = None,
+    defined: Masks | None = None, valid: Tensor | None = None, frames: Sequence[int] | None = None,
 ) -> tuple[dict[str, Tensor], dict[str, Any]]:  # fmt: skip
     """The terms of L_n for one scale (see the module docstring). Returns (terms, forward info).
 
     images [B,N,3,H,W] and ``camera`` at the resolution where the terms are computed;
     distances {frame: [B,1,h,w]} at that resolution or coarser (upsampled bilinearly to
     it for the photometric and consistency terms; the smoothness uses them as they are);
-    ``keep``, ``defined`` and ``valid`` (the field of view) at the images' resolution.
+    ``keep``, ``defined`` and ``valid`` (the field of view) at the images' resolution;
+    ``frames`` the snippet frames the terms use (default all; the target N // 2 always).
     """
     b, n, _, h, w = images.shape
     c = n // 2
-    sources = [s for s in range(n) if s != c]
+    frames = list(range(n)) if frames is None else sorted(set(frames) | {c})
+    sources = [s for s in frames if s != c]
     if valid is None:
         valid = pixel_valid(camera, b, images.device)
     full = upsample_distances(distances, (h, w), camera, output)
@@ -320,7 +336,7 @@ def scale_terms(
         terms["photometric_backward"] = photometric_backward(images, full, poses, camera, c, sources, options, keep,
                                                              grids)  # fmt: skip
     if options.csdcl and options.gamma > 0:
-        terms["distance_consistency"] = distance_consistency(full, poses, camera, range(n), keep, defined, grids)
+        terms["distance_consistency"] = distance_consistency(full, poses, camera, frames, keep, defined, grids)
     if options.beta > 0:
         targets = [c] + (sources if options.backward_sequence else [])
         terms["smoothness"] = smoothness(distances, images, targets, valid, defined)
@@ -351,15 +367,17 @@ def objective(
     info0: dict[str, Tensor] = {}
     for s in sorted(distances):
         maps = distances[s]
+        frames = options.frames_at(s, images.shape[1])
         size = tuple(next(iter(maps.values())).shape[-2:])
         if options.scale_resolution == "own" and size != tuple(images.shape[-2:]):
             cam_s = camera_at(camera, size)
             keep_s = None if keep is None else {f: mask_at(m, size) for f, m in keep.items()}
             defined_s = None if defined is None else {f: mask_at(m, size) for f, m in defined.items()}
             terms, info = scale_terms(images_at(images, size), maps, poses, cam_s, options, output, keep_s,
-                                      defined_s, pixel_valid(cam_s, b, images.device))  # fmt: skip
+                                      defined_s, pixel_valid(cam_s, b, images.device), frames)  # fmt: skip
         else:
-            terms, info = scale_terms(images, maps, poses, camera, options, output, keep, defined, valid_input)
+            terms, info = scale_terms(images, maps, poses, camera, options, output, keep, defined, valid_input,
+                                      frames)  # fmt: skip
         per_scale[s] = terms
         if not info0:
             info0 = info
