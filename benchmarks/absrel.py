@@ -44,6 +44,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
 import statistics
 import sys
 import time
@@ -604,13 +605,16 @@ def fresh_command(files: list[str]) -> int:
 
 
 def parse_variants(specs: list[str], parser: argparse.ArgumentParser) -> dict[str, list[str]]:
-    """``["base:", "hi:data.width=256,data.height=128"]`` -> {"base": [], "hi": ["data.width=256", ...]}."""
+    """``["base:", "hi:data.width=256,data.height=128"]`` -> {"base": [], "hi": ["data.width=256", ...]}.
+
+    Commas inside brackets belong to a list value: ``w:loss.max_offset_by_scale=[1,1,2,2],train.seed=0``.
+    """
     variants: dict[str, list[str]] = {}
     for spec in specs:
         label, sep, rest = spec.partition(":")
         if not sep or not label or label in variants:
             parser.error(f"--variant {spec!r}: expected a new LABEL:key=value,key=value")
-        flags = [f for f in rest.split(",") if f]
+        flags = [f for f in re.split(r",(?![^\[]*\])", rest) if f]
         bad = [f for f in flags if "=" not in f]
         if bad:
             parser.error(f"--variant {spec!r}: {bad[0]!r} is not key=value")

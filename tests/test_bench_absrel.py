@@ -14,6 +14,8 @@ def test_parse_variants_labels_and_overrides():
     parser = argparse.ArgumentParser()
     got = absrel.parse_variants(["base:", "hi:data.width=256,data.height=128"], parser)
     assert got == {"base": [], "hi": ["data.width=256", "data.height=128"]}
+    lists = absrel.parse_variants(["w:data.snippet_length=5,loss.max_offset_by_scale=[1,1,2,2],train.seed=1"], parser)
+    assert lists == {"w": ["data.snippet_length=5", "loss.max_offset_by_scale=[1,1,2,2]", "train.seed=1"]}
     for bad in (["nolabel"], ["a:", "a:x=1"], ["a:x"]):
         with pytest.raises(SystemExit):
             absrel.parse_variants(bad, parser)
