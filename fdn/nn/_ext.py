@@ -5,8 +5,9 @@ installed torch into fdn/nn/_build/ (scripts/setup.sh runs it, so `make setup`
 builds it); `load()` loads a build that matches the current sources and torch
 version and registers ``torch.ops.fdn.deform_im2col`` (+ backward), the
 deformable convolution's gather, ``torch.ops.fdn.fisheye_pixel_rays``,
-fdn.geometry.camera's per-pixel ray table, and ``torch.ops.fdn.photometric_error``
-(+ backward), the objective's per-pixel error of Eq. (8) (fdn.objective.losses).
+fdn.geometry.camera's per-pixel ray table, ``torch.ops.fdn.photometric_error``
+(+ backward), the objective's per-pixel error of Eq. (8) (fdn.objective.losses), and
+``torch.ops.fdn.max_pool3x3s2`` (+ backward), the ResNet stem's pooling (fdn.nn.pool).
 Anything missing (no compiler, a stale or absent build, a non-CPU torch
 without the headers) leaves the pure-torch path in place: `load()` returns
 False and `why_unavailable()` says why, once, in one line.

@@ -67,15 +67,15 @@ struct Image {
   const T* x;        // target [C, H, W]
   const T* y;        // reconstruction [C, H, W]
   const bool* mask;  // [H, W] or nullptr
-  int64_t C, H, W;
+  int64_t H, W;
   std::vector<T> inv_count;  // 1 / (valid pixels of the window), 0 for an empty window; 1/9 unmasked
   std::vector<T> ring;       // 3 slots x 5 rows (sums of x, y, x^2, y^2, xy) x W
   std::vector<T> quantities; // 5 rows x W
   int64_t ring_row[3] = {-1, -1, -1};
   int64_t ring_channel = -1;
 
-  Image(const T* x_, const T* y_, const bool* m_, int64_t C_, int64_t H_, int64_t W_)
-      : x(x_), y(y_), mask(m_), C(C_), H(H_), W(W_), inv_count(H_ * W_), ring(15 * W_), quantities(5 * W_) {
+  Image(const T* x_, const T* y_, const bool* m_, int64_t H_, int64_t W_)
+      : x(x_), y(y_), mask(m_), H(H_), W(W_), inv_count(H_ * W_), ring(15 * W_), quantities(5 * W_) {
     if (mask == nullptr) {
       std::fill(inv_count.begin(), inv_count.end(), T(1) / T(9));
       return;
@@ -132,18 +132,23 @@ struct Image {
   }
 };
 
-// SSIM terms of one pixel from its five window sums and the inverse count of its window.
+// SSIM terms of pixel j of an image row from the row-window sums (Image::sums) of the rows above
+// (u), at (m) and below (d) it, and the inverse count of its window: the forward and the backward
+// evaluate the same window statistics.
 template <typename T>
 struct Ssim {
   T mx, my, A1, A2, B1, B2, D, s;
 };
 
 template <typename T>
-inline Ssim<T> ssim_at(T sx, T sy, T sxx, T syy, T sxy, T inv, T c1, T c2) {
+inline Ssim<T> window_ssim(const T* __restrict__ u, const T* __restrict__ m, const T* __restrict__ d, int64_t j,
+                           int64_t W, T inv, T c1, T c2) {
   Ssim<T> r;
-  r.mx = sx * inv;
-  r.my = sy * inv;
-  const T exx = sxx * inv, eyy = syy * inv, exy = sxy * inv;
+  r.mx = (u[j] + m[j] + d[j]) * inv;
+  r.my = (u[W + j] + m[W + j] + d[W + j]) * inv;
+  const T exx = (u[2 * W + j] + m[2 * W + j] + d[2 * W + j]) * inv;
+  const T eyy = (u[3 * W + j] + m[3 * W + j] + d[3 * W + j]) * inv;
+  const T exy = (u[4 * W + j] + m[4 * W + j] + d[4 * W + j]) * inv;
   r.A1 = T(2) * r.mx * r.my + c1;
   r.A2 = T(2) * (exy - r.mx * r.my) + c2;
   r.B1 = r.mx * r.mx + r.my * r.my + c1;
@@ -189,7 +194,7 @@ at::Tensor photometric_error(const at::Tensor& target_in, const at::Tensor& pred
     const T a = T(alpha), k1 = T(c1), k2 = T(c2), per_channel = T(1) / T(C);
     at::parallel_for(0, B, 1, [&](int64_t begin, int64_t end) {
       for (int64_t b = begin; b < end; ++b) {
-        Image<T> im(xs + b * C * HW, ys + b * C * HW, ms == nullptr ? nullptr : ms + b * HW, C, H, W);
+        Image<T> im(xs + b * C * HW, ys + b * C * HW, ms == nullptr ? nullptr : ms + b * HW, H, W);
         std::vector<T> dssim(HW, T(0)), l1(HW, T(0));
         for (int64_t c = 0; c < C; ++c) {
           for (int64_t r = 0; r < H; ++r) {
@@ -203,10 +208,7 @@ at::Tensor photometric_error(const at::Tensor& target_in, const at::Tensor& pred
             T* __restrict__ l = l1.data() + r * W;
             const bool* mr = ms == nullptr ? nullptr : im.mask + r * W;
             for (int64_t j = 0; j < W; ++j) {
-              const auto st = ssim_at<T>(u[j] + m[j] + d[j], u[W + j] + m[W + j] + d[W + j],
-                                         u[2 * W + j] + m[2 * W + j] + d[2 * W + j],
-                                         u[3 * W + j] + m[3 * W + j] + d[3 * W + j],
-                                         u[4 * W + j] + m[4 * W + j] + d[4 * W + j], inv[j], k1, k2);
+              const auto st = window_ssim<T>(u, m, d, j, W, inv[j], k1, k2);
               T v = (T(1) - st.s) / T(2);
               v = v < T(0) ? T(0) : (v > T(1) ? T(1) : v);
               const bool keep = mr == nullptr || mr[j];
@@ -251,7 +253,7 @@ at::Tensor photometric_error_backward(const at::Tensor& grad_in, const at::Tenso
     const T ssim_scale = -a * per_channel / T(2), l1_scale = (T(1) - a) * per_channel;
     at::parallel_for(0, B, 1, [&](int64_t begin, int64_t end) {
       for (int64_t b = begin; b < end; ++b) {
-        Image<T> im(xs + b * C * HW, ys + b * C * HW, ms == nullptr ? nullptr : ms + b * HW, C, H, W);
+        Image<T> im(xs + b * C * HW, ys + b * C * HW, ms == nullptr ? nullptr : ms + b * HW, H, W);
         // dL/de where e has a gradient: nothing flows from the constant outside the mask
         std::vector<T> ge(HW);
         for (int64_t p = 0; p < HW; ++p) ge[p] = im.in(p) ? gs[b * HW + p] : T(0);
@@ -296,10 +298,7 @@ at::Tensor photometric_error_backward(const at::Tensor& grad_in, const at::Tenso
             T* __restrict__ g_eyy = g_my + W;
             T* __restrict__ g_exy = g_eyy + W;
             for (int64_t j = 0; j < W; ++j) {
-              const auto st = ssim_at<T>(u[j] + m[j] + d[j], u[W + j] + m[W + j] + d[W + j],
-                                         u[2 * W + j] + m[2 * W + j] + d[2 * W + j],
-                                         u[3 * W + j] + m[3 * W + j] + d[3 * W + j],
-                                         u[4 * W + j] + m[4 * W + j] + d[4 * W + j], inv[j], k1, k2);
+              const auto st = window_ssim<T>(u, m, d, j, W, inv[j], k1, k2);
               const T v = (T(1) - st.s) / T(2);
               const bool inside = v >= T(0) && v <= T(1);  // torch's clamp passes the gradient at the bounds
               const T coef = inside ? gr[j] * ssim_scale * inv[j] / st.D : T(0);
