@@ -141,6 +141,10 @@ class LossConfig:
     # the near road's larger motion stays within the coarse scales' reach (issue 17's lever);
     # [] = every frame of the snippet at every scale (the paper)
     max_offset_by_scale: list[int] = field(default_factory=list)
+    # a source k > 1 frames from the target counts at a pixel only where the predicted flow to it
+    # is below k times this many input pixels, i.e. the pixel moves less than this per frame (far:
+    # it gets the wider baseline; near pixels keep the +-1 sources); 0 = every source everywhere
+    wide_source_max_flow: float = 0.0
 
 
 @dataclass
@@ -241,6 +245,7 @@ RULES: dict[tuple[str, str], Field] = {
     ("loss", "num_scales"): Int(1, len(NUM_CH_DEC)),  # one distance head per decoder stage
     ("loss", "scale_resolution"): Choice(*SCALE_RESOLUTIONS),
     ("loss", "max_offset_by_scale"): List(Int(1)),
+    ("loss", "wide_source_max_flow"): Float(0.0),
     ("optim", "lr"): Float(0.0, lo_open=True),
     ("optim", "lr_final"): Float(0.0, lo_open=True),
     ("optim", "final_fraction"): Float(0.0, 1.0, hi_open=True),

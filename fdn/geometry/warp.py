@@ -19,7 +19,8 @@ from torch import Tensor
 from fdn.geometry.camera import CameraModel
 from fdn.geometry.camera_batch import Cameras, per_sample, pixel_valid
 
-__all__ = ["backproject", "project_points", "uv_to_grid", "sample_grid", "sample", "distance_in_source",
+__all__ = ["backproject", "project_points", "uv_to_grid", "sample_grid", "sample", "flow_magnitude",
+           "distance_in_source",
            "inverse_warp", "warp_distance", "transform_map"]
 
 
@@ -99,6 +100,22 @@ def sample_grid(distance: Tensor, T_source_target: Tensor, camera: Cameras) -> t
     valid = valid & pixel_valid(camera, distance.shape[0], distance.device, distance.dtype) & (distance > 0)
     grid = uv_to_grid(uv, valid, distance.shape[-1], distance.shape[-2])
     return grid, valid, points_source
+
+
+def flow_magnitude(grid: Tensor) -> Tensor:
+    """|optical flow| in pixels: a :func:`sample_grid` grid [B,H,W,2] -> [B,1,H,W].
+
+    The distance of each target pixel's sampling point in the source from the pixel itself
+    (pixel centres at integer coordinates, CONVENTIONS.md); an invalid sample lies outside
+    the image, so its flow is large. No gradient: it decides which pixels a term counts.
+    """
+    b, h, w, _ = grid.shape
+    grid = grid.detach()
+    half = grid.new_tensor([max(w - 1, 1) / 2.0, max(h - 1, 1) / 2.0])
+    v, u = torch.meshgrid(torch.arange(h, device=grid.device, dtype=grid.dtype),
+                          torch.arange(w, device=grid.device, dtype=grid.dtype), indexing="ij")  # fmt: skip
+    flow = (grid + 1.0) * half - torch.stack([u, v], dim=-1)
+    return flow.square().sum(-1).sqrt().unsqueeze(1)
 
 
 def sample(source: Tensor, grid: Tensor) -> Tensor:

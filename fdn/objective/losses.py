@@ -360,6 +360,13 @@ def percentile_clip(error: Tensor, valid: Tensor | None = None, q: float = 95.0)
     return torch.where(clip, tau.expand_as(error), error)
 
 
+def _counted(error: Tensor, count: Tensor | None) -> Tensor:
+    """The error where ``count`` holds, the sentinel (no gradient) elsewhere."""
+    if count is None:
+        return error
+    return torch.where(_as_mask("count", count, error), error, torch.full_like(error, INVALID_ERROR))
+
+
 def reprojection_loss(
     target: Tensor,
     warped: Sequence[Tensor],
@@ -367,13 +374,18 @@ def reprojection_loss(
     sources: Sequence[Tensor] | None = None,
     alpha: float = 0.85,
     clip_percentile: float | None = 95.0,
+    counts: Sequence[Tensor | None] | None = None,
 ) -> tuple[Tensor, dict[str, Tensor]]:
     """Photometric term of one target frame: Eq. (8) with Eq. (10) and clipping.
 
     ``target`` I_t ``[B,C,H,W]``; ``warped`` the reconstructions I^_{t'->t}
     (one per source t'), ``valid`` their ego masks M_{t->t'} ``[B,1,H,W]`` (or
     None); ``sources`` the unwarped source frames I_{t'} for the static-pixel
-    mask omega (None: no automask). Steps: per-source error with ego mask,
+    mask omega (None: no automask); ``counts`` (optional, one ``[B,1,H,W]`` bool or
+    None per source) where each source may count at all: elsewhere its warped and
+    its identity error are the sentinel. Unlike ``valid`` it is applied to the
+    finished error, so it does not change the SSIM window of a neighbouring pixel
+    (a choice of sources, not a hole in the warp). Steps: per-source error with ego mask,
     per-pixel minimum over sources, omega, percentile clipping over the pixels
     that count, mean over those pixels (0 if none).
 
@@ -387,11 +399,19 @@ def reprojection_loss(
         raise ValueError(
             f"fdn.objective.losses.reprojection_loss: {len(warped)} warped images but {len(valid)} masks"
         )
-    errors = [photometric_error(target, w, alpha, v) for w, v in zip(warped, valid)]
+    if counts is None:
+        counts = [None] * len(warped)
+    if len(counts) != len(warped):
+        raise ValueError(f"fdn.objective.losses.reprojection_loss: {len(warped)} warped images but "
+                         f"{len(counts)} count masks")
+    errors = [_counted(photometric_error(target, w, alpha, v), k) for w, v, k in zip(warped, valid, counts)]
     error = min_reprojection(errors)
     mask = is_valid_error(error)
     if sources is not None:
-        identity = [photometric_error(target, s, alpha) for s in sources]
+        if len(sources) != len(warped):
+            raise ValueError(f"fdn.objective.losses.reprojection_loss: {len(warped)} warped images but "
+                             f"{len(sources)} sources")
+        identity = [_counted(photometric_error(target, s, alpha), k) for s, k in zip(sources, counts)]
         omega = automask(errors, identity)
         mask = mask & (omega > 0)
     else:

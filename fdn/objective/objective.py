@@ -60,7 +60,7 @@ from fdn.config import SCALE_RESOLUTIONS, LossConfig
 from fdn.errors import UserError
 from fdn.geometry.camera import CameraModel
 from fdn.geometry.camera_batch import Cameras, depth_to_distance, pixel_valid
-from fdn.geometry.warp import distance_in_source, sample, sample_grid
+from fdn.geometry.warp import distance_in_source, flow_magnitude, sample, sample_grid
 from fdn.objective import losses
 
 __all__ = [
@@ -72,6 +72,7 @@ __all__ = [
     "log_l1_to_ground_truth",
     "images_at",
     "camera_at",
+    "wide_count",
     "photometric_forward",
     "photometric_backward",
     "distance_consistency",
@@ -105,6 +106,10 @@ class ObjectiveOptions:
     scale_resolution: str = "own"  # "own": scale s at H/2^s x W/2^s; "input": upsampled to H x W (monodepth2)
     # largest |t' - t| of a source at scale s (entry s, the last for the scales beyond); () = all
     max_offset_by_scale: tuple[int, ...] = ()
+    # a source k > 1 frames from its target counts at a pixel only where the predicted flow to
+    # it is below k times this many input pixels (the pixel is far: one frame gives it little
+    # parallax); 0 = everywhere (:func:`wide_counts`)
+    wide_source_max_flow: float = 0.0
 
     def __post_init__(self) -> None:
         if self.scale_resolution not in SCALE_RESOLUTIONS:
@@ -113,6 +118,9 @@ class ObjectiveOptions:
         if any(int(k) < 1 for k in self.max_offset_by_scale):
             raise ValueError(f"fdn.objective.objective: max_offset_by_scale entries must be >= 1, "
                              f"got {self.max_offset_by_scale!r}")
+        if not self.wide_source_max_flow >= 0.0:
+            raise ValueError(f"fdn.objective.objective: wide_source_max_flow must be >= 0, "
+                             f"got {self.wide_source_max_flow!r}")
 
     def frames_at(self, scale: int, n: int) -> list[int]:
         """The frames of an n-frame snippet that scale ``scale``'s terms use (the target n // 2 always)."""
@@ -127,7 +135,8 @@ class ObjectiveOptions:
         return cls(alpha=loss.alpha, beta=loss.beta, gamma=loss.gamma, percentile=loss.percentile,
                    automask=loss.automask, ego_mask=loss.ego_mask, backward_sequence=loss.backward_sequence,
                    csdcl=loss.csdcl, scale_resolution=loss.scale_resolution,
-                   max_offset_by_scale=tuple(loss.max_offset_by_scale))  # fmt: skip
+                   max_offset_by_scale=tuple(loss.max_offset_by_scale),
+                   wide_source_max_flow=loss.wide_source_max_flow)  # fmt: skip
 
 
 @dataclass
@@ -177,27 +186,48 @@ def _keep(valid: Tensor, keep: Masks | None, frame: int) -> Tensor:
     return valid if keep is None or frame not in keep else valid & keep[frame]
 
 
+def wide_count(grid: Tensor, offset: int, options: ObjectiveOptions, input_pixels: float = 1.0) -> Tensor | None:
+    """Where a source ``offset`` frames from its target counts in the photometric terms; None: everywhere.
+
+    ``grid``: the sample_grid of the target's pixels into that source [B,H,W,2] -> [B,1,H,W]
+    bool. ``input_pixels``: input pixels per pixel of the grid (2^s at scale s computed at its
+    own resolution). The +-1 sources count everywhere; with ``options.wide_source_max_flow`` =
+    m > 0 a source k > 1 frames away counts only where the predicted flow to it is below k m
+    input pixels, i.e. one frame's flow below m: far pixels, whose parallax over one frame is
+    sub-pixel, get the k-times wider baseline, near ones, whose motion over k frames would be
+    beyond the bilinear sampler's reach, keep the +-1 sources (README, "Where the wide baseline
+    acts"). The choice follows the prediction and carries no gradient. CSDCL, a geometric
+    term, keeps every pair.
+    """
+    k = abs(int(offset))
+    if k <= 1 or options.wide_source_max_flow <= 0:
+        return None
+    return flow_magnitude(grid) * input_pixels < k * options.wide_source_max_flow
+
+
 def photometric_forward(
     images: Tensor, distance: Tensor, poses: Poses, camera: Cameras, centre: int, sources: Sequence[int],
-    options: ObjectiveOptions, keep: Masks | None = None, grids: Grids | None = None,
+    options: ObjectiveOptions, keep: Masks | None = None, grids: Grids | None = None, input_pixels: float = 1.0,
 ) -> tuple[Tensor, dict[str, Tensor], list[Tensor]]:  # fmt: skip
     """^nL_p^f: I_c reconstructed from every source (Eq. 7-10, fdn.objective.losses.reprojection_loss).
 
     images [B,N,3,H,W]; distance of the centre [B,1,H,W]; uses poses[(s, c)] = T_s_c.
     ``keep[c]`` (optional) removes target pixels, e.g. moving objects for an oracle;
-    ``grids`` (optional) the scale's shared warp grids (:data:`Grids`).
+    ``grids`` (optional) the scale's shared warp grids (:data:`Grids`); a source beyond +-1
+    counts where :func:`wide_count` says (``input_pixels`` as there).
     Returns (loss, info of reprojection_loss, warped images).
     """
-    warped, valids = [], []
+    warped, valids, counts = [], [], []
     for s in sources:
         grid, valid, _ = _grid(grids, centre, s, distance, poses, camera)
         wimg = sample(images[:, s], grid)
         warped.append(wimg)
         valids.append(_keep(valid, keep, centre) if options.ego_mask else (None if keep is None else keep.get(centre)))
+        counts.append(wide_count(grid, s - centre, options, input_pixels))
     loss, info = losses.reprojection_loss(
         images[:, centre], warped, valids,
         sources=[images[:, s] for s in sources] if options.automask else None,
-        alpha=options.alpha, clip_percentile=options.percentile,
+        alpha=options.alpha, clip_percentile=options.percentile, counts=counts,
     )  # fmt: skip
     return loss, info, warped
 
@@ -205,10 +235,13 @@ def photometric_forward(
 def photometric_backward(
     images: Tensor, distances: Mapping[int, Tensor], poses: Poses, camera: Cameras, centre: int,
     targets: Sequence[int], options: ObjectiveOptions, keep: Masks | None = None, grids: Grids | None = None,
+    input_pixels: float = 1.0,
 ) -> Tensor:  # fmt: skip
     """^nL_p^b: each frame t of ``targets`` reconstructed from I_c (poses[(c, t)] = T_c_t), averaged.
 
     distances {frame: [B,1,H,W]} must hold every target's map; ``grids`` as photometric_forward's.
+    A target beyond +-1 counts only the pixels :func:`wide_count` admits (its term is the mean
+    over those, 0 when there are none; the average over the targets stays over all of them).
     """
     back = []
     for t in targets:
@@ -219,6 +252,7 @@ def photometric_backward(
             images[:, t], [wimg], [mask],
             sources=[images[:, centre]] if options.automask else None,
             alpha=options.alpha, clip_percentile=options.percentile,
+            counts=[wide_count(grid, t - centre, options, input_pixels)],
         )  # fmt: skip
         back.append(loss_b)
     return torch.stack(back).mean()
@@ -311,6 +345,7 @@ def scale_terms(
     images: Tensor, distances: Mapping[int, Tensor], poses: Poses, camera: Cameras,
     options: ObjectiveOptions, output: str = "distance", keep: Masks | None = None,
     defined: Masks | None = None, valid: Tensor | None = None, frames: Sequence[int] | None = None,
+    input_pixels: float = 1.0,
 ) -> tuple[dict[str, Tensor], dict[str, Any]]:  # fmt: skip
     """The terms of L_n for one scale (see the module docstring). Returns (terms, forward info).
 
@@ -318,7 +353,8 @@ def scale_terms(
     distances {frame: [B,1,h,w]} at that resolution or coarser (upsampled bilinearly to
     it for the photometric and consistency terms; the smoothness uses them as they are);
     ``keep``, ``defined`` and ``valid`` (the field of view) at the images' resolution;
-    ``frames`` the snippet frames the terms use (default all; the target N // 2 always).
+    ``frames`` the snippet frames the terms use (default all; the target N // 2 always);
+    ``input_pixels`` input pixels per pixel of this resolution (:func:`wide_count`).
     """
     b, n, _, h, w = images.shape
     c = n // 2
@@ -329,12 +365,13 @@ def scale_terms(
     full = upsample_distances(distances, (h, w), camera, output)
     grids: Grids = {}
     terms: dict[str, Tensor] = {}
-    loss_f, info, warped = photometric_forward(images, full[c], poses, camera, c, sources, options, keep, grids)
+    loss_f, info, warped = photometric_forward(images, full[c], poses, camera, c, sources, options, keep, grids,
+                                               input_pixels)  # fmt: skip
     terms["photometric_forward"] = loss_f
     info = {"error": info["error"], "mask": info["mask"], "automask": info["automask"], "warped": warped[0].detach()}
     if options.backward_sequence:
         terms["photometric_backward"] = photometric_backward(images, full, poses, camera, c, sources, options, keep,
-                                                             grids)  # fmt: skip
+                                                             grids, input_pixels)  # fmt: skip
     if options.csdcl and options.gamma > 0:
         terms["distance_consistency"] = distance_consistency(full, poses, camera, frames, keep, defined, grids)
     if options.beta > 0:
@@ -374,7 +411,8 @@ def objective(
             keep_s = None if keep is None else {f: mask_at(m, size) for f, m in keep.items()}
             defined_s = None if defined is None else {f: mask_at(m, size) for f, m in defined.items()}
             terms, info = scale_terms(images_at(images, size), maps, poses, cam_s, options, output, keep_s,
-                                      defined_s, pixel_valid(cam_s, b, images.device), frames)  # fmt: skip
+                                      defined_s, pixel_valid(cam_s, b, images.device), frames,
+                                      images.shape[-1] / size[1])  # fmt: skip
         else:
             terms, info = scale_terms(images, maps, poses, camera, options, output, keep, defined, valid_input,
                                       frames)  # fmt: skip
