@@ -106,6 +106,16 @@ DATASETS["paper_size"] = (DATASETS["full"].replace('name = "absrel"', 'name = "a
                           .replace('size = "320x240"', 'size = "640x480"')
                           .replace("# benchmarks/absrel.py: fixed", "# benchmarks/absrel.py --data paper_size: at 640x480, fixed"))  # fmt: skip
 
+# More training scenes (issue 17's lever "the number and variety of training scenes"): 8 seeds
+# of each preset instead of 2 (the full set's 6 among them), the same validation and test
+# scenes and render settings, so a run on it differs from one on the full set only in its data.
+DATASETS["scenes24"] = (DATASETS["full"].replace('name = "absrel"', 'name = "absrel_scenes24"')
+                        .replace("# benchmarks/absrel.py: fixed train set (6 scenes)",
+                                 "# benchmarks/absrel.py --data scenes24: 24 train scenes (the full set's 6 and 18 more)")
+                        .replace("[splits.train]\ncity = [1, 2]\nresidential = [1, 2]\nsuburban = [1, 2]",
+                                 "[splits.train]\n" + "".join(f"{p} = [1, 2, 3, 4, 5, 6, 7, 8]\n"
+                                                              for p in ("city", "residential", "suburban")).rstrip()))  # fmt: skip
+
 # Fresh test scenes (issue 17): seeds no benchmark or gate configuration trains, validates or
 # tests on, rendered exactly as the "full" set; only scored (--fresh), their baselines fitted
 # on the full set's training scenes.
@@ -628,7 +638,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--budget", type=float, default=1200.0, help="training seconds (default 20 min)")
     parser.add_argument("--preset", default="cpu", help="training preset (default: cpu)")
     parser.add_argument("--tiny", action="store_true", help="tiny render and network size: a quick pipeline check")
-    parser.add_argument("--data", choices=("full", "paper_size"), default="full",
+    parser.add_argument("--data", choices=("full", "paper_size", "scenes24"), default="full",
                         help="the benchmark's scenes at 320x240 (full, default) or 640x480 (paper_size: "
                              "the crop is 512x256 native pixels)")
     parser.add_argument("--ablation", action="store_true", help="also train once per ablation flag")

@@ -109,3 +109,23 @@ def test_a_complete_set_is_read_beside_a_render_lock_and_a_changed_config_render
             absrel.render_config_text(text.replace("frames = 2", "frames = 3"), config, out)
     finally:
         os.close(fd)
+
+
+def test_the_24_scene_set_is_the_full_set_with_more_training_scenes(tmp_path):
+    """--data scenes24 differs from the full set only in its training split (a superset)."""
+    from synth.dataset import load_config as load_dataset_config
+
+    configs = {}
+    for kind in ("full", "scenes24"):
+        path = tmp_path / f"{kind}.toml"
+        path.write_text(absrel.DATASETS[kind])
+        configs[kind] = load_dataset_config(path)
+    full, more = configs["full"], configs["scenes24"]
+    assert more["splits"]["val"] == full["splits"]["val"] and more["splits"]["test"] == full["splits"]["test"]
+    assert {k: v for k, v in more.items() if k not in ("splits", "name")} == \
+        {k: v for k, v in full.items() if k not in ("splits", "name")}  # fmt: skip
+    seeds = {preset: set(s) for preset, s in more["splits"]["train"].items()}
+    assert sum(len(s) for s in seeds.values()) == 24
+    assert all(set(full["splits"]["train"][p]) < seeds[p] for p in seeds)
+    held_out = {s for split in ("val", "test") for v in full["splits"][split].values() for s in v}
+    assert not held_out & set().union(*seeds.values())
