@@ -60,6 +60,7 @@ PRESETS_DIR = Path(__file__).resolve().parent / "configs"
 
 #: loss.scale_resolution: where each scale's terms are computed (fdn.objective.objective's module docstring).
 SCALE_RESOLUTIONS = ("own", "input")
+WIDE_SOURCES = ("beside", "instead")
 
 
 @dataclass
@@ -145,6 +146,10 @@ class LossConfig:
     # is below k times this many input pixels, i.e. the pixel moves less than this per frame (far:
     # it gets the wider baseline; near pixels keep the +-1 sources); 0 = every source everywhere
     wide_source_max_flow: float = 0.0
+    # where a wide source counts: "beside" the +-1 source on its side (both enter the per-pixel
+    # minimum) | "instead" of it (one source per side at every pixel: a distance that admits the
+    # wide source gets no more sources to take the minimum over than one that does not)
+    wide_sources: str = "beside"
 
 
 @dataclass
@@ -246,6 +251,7 @@ RULES: dict[tuple[str, str], Field] = {
     ("loss", "scale_resolution"): Choice(*SCALE_RESOLUTIONS),
     ("loss", "max_offset_by_scale"): List(Int(1)),
     ("loss", "wide_source_max_flow"): Float(0.0),
+    ("loss", "wide_sources"): Choice(*WIDE_SOURCES),
     ("optim", "lr"): Float(0.0, lo_open=True),
     ("optim", "lr_final"): Float(0.0, lo_open=True),
     ("optim", "final_fraction"): Float(0.0, 1.0, hi_open=True),

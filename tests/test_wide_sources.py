@@ -1,4 +1,5 @@
-"""loss.wide_source_max_flow: a source beyond +-1 counts only where the predicted flow to it is small.
+"""loss.wide_source_max_flow: a source beyond +-1 counts only where the predicted flow to it is small
+(beside the +-1 source on its side, or instead of it: loss.wide_sources).
 
 The flow of a warp grid is checked against a closed form (a rotation about the optical axis
 turns every pixel about the principal point); the gate's limits against the objectives it must
@@ -121,6 +122,35 @@ def test_the_far_pixels_see_four_sources_and_the_near_ones_two():
     torch.testing.assert_close(expected[..., near_rows, 8:56], near_pair[..., near_rows, 8:56], rtol=0, atol=0)
 
 
+def test_instead_one_source_per_side_counts_at_every_pixel():
+    """wide_sources = "instead": where the +-2 source counts the +-1 source on its side does not,
+    so every pixel takes its minimum over exactly one source per side."""
+    camera, images, maps, poses = _snippet(5)
+    distance = maps[0][2]
+    limit = 1.0
+    options = objective.ObjectiveOptions(wide_source_max_flow=limit, wide_sources="instead", automask=False,
+                                         percentile=None)  # fmt: skip
+    _, info, _ = objective.photometric_forward(images, distance, poses, camera, 2, [0, 1, 3, 4], options)
+    errors, far = {}, {}
+    for s in (0, 1, 3, 4):
+        grid, valid, _ = sample_grid(distance, poses[(s, 2)], camera)
+        errors[s] = losses.photometric_error(images[:, 2], sample(images[:, s], grid), options.alpha, valid)
+    for wide, near in ((0, 1), (4, 3)):
+        far[wide] = _flow_by_projection(distance, poses[(wide, 2)], camera) < 2 * limit
+        errors[near] = torch.where(far[wide], torch.full_like(errors[near], losses.INVALID_ERROR), errors[near])
+        errors[wide] = torch.where(far[wide], errors[wide], torch.full_like(errors[wide], losses.INVALID_ERROR))
+    expected = torch.minimum(torch.minimum(errors[0], errors[1]), torch.minimum(errors[3], errors[4]))
+    torch.testing.assert_close(info["error"], expected, rtol=1e-12, atol=0)
+    assert far[0][..., 4:20, :].all() and not far[0][..., 33:46, 8:56].any()
+    # without a limit every pixel takes the +-2 sources alone: the objective of frames 0, 2, 4
+    every = objective.ObjectiveOptions(wide_sources="instead", automask=False, percentile=None)
+    _, info_every, _ = objective.photometric_forward(images, distance, poses, camera, 2, [0, 1, 3, 4], every)
+    _, info_02, _ = objective.photometric_forward(images, distance, poses, camera, 2, [0, 4], every)
+    torch.testing.assert_close(info_every["error"], info_02["error"], rtol=0, atol=0)
+    with pytest.raises(ValueError, match="wide_sources"):
+        objective.ObjectiveOptions(wide_sources="both")
+
+
 def test_the_limit_is_in_input_pixels_at_every_scale():
     """At scale s computed at its own resolution a pixel spans 2^s input pixels: the same
     limit admits the same (far) part of the image at scale 0 and scale 1."""
@@ -155,6 +185,10 @@ def test_gradients_do_not_flow_through_the_choice():
 def test_config_key_and_its_bounds():
     cfg = load_config("cpu", ["data.snippet_length=5", "loss.wide_source_max_flow=1.5"])
     assert objective.ObjectiveOptions.from_config(cfg.loss).wide_source_max_flow == 1.5
+    cfg = load_config("cpu", ["data.snippet_length=5", "loss.wide_sources=instead"])
+    assert objective.ObjectiveOptions.from_config(cfg.loss).wide_sources == "instead"
+    with pytest.raises(ConfigError, match="loss.wide_sources"):
+        load_config("cpu", ["loss.wide_sources=both"])
     assert load_config("cpu").loss.wide_source_max_flow == 0.0
     with pytest.raises(ConfigError, match="loss.wide_source_max_flow"):
         load_config("cpu", ["loss.wide_source_max_flow=-1"])

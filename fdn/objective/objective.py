@@ -56,7 +56,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from fdn.config import SCALE_RESOLUTIONS, LossConfig
+from fdn.config import SCALE_RESOLUTIONS, WIDE_SOURCES, LossConfig
 from fdn.errors import UserError
 from fdn.geometry.camera import CameraModel
 from fdn.geometry.camera_batch import Cameras, depth_to_distance, pixel_valid
@@ -110,6 +110,7 @@ class ObjectiveOptions:
     # it is below k times this many input pixels (the pixel is far: one frame gives it little
     # parallax); 0 = everywhere (:func:`wide_counts`)
     wide_source_max_flow: float = 0.0
+    wide_sources: str = "beside"  # a counted wide source joins the +-1 one ("beside") or replaces it ("instead")
 
     def __post_init__(self) -> None:
         if self.scale_resolution not in SCALE_RESOLUTIONS:
@@ -118,6 +119,9 @@ class ObjectiveOptions:
         if any(int(k) < 1 for k in self.max_offset_by_scale):
             raise ValueError(f"fdn.objective.objective: max_offset_by_scale entries must be >= 1, "
                              f"got {self.max_offset_by_scale!r}")
+        if self.wide_sources not in WIDE_SOURCES:
+            raise ValueError(f"fdn.objective.objective: wide_sources must be one of {WIDE_SOURCES}, "
+                             f"got {self.wide_sources!r}")
         if not self.wide_source_max_flow >= 0.0:
             raise ValueError(f"fdn.objective.objective: wide_source_max_flow must be >= 0, "
                              f"got {self.wide_source_max_flow!r}")
@@ -136,7 +140,7 @@ class ObjectiveOptions:
                    automask=loss.automask, ego_mask=loss.ego_mask, backward_sequence=loss.backward_sequence,
                    csdcl=loss.csdcl, scale_resolution=loss.scale_resolution,
                    max_offset_by_scale=tuple(loss.max_offset_by_scale),
-                   wide_source_max_flow=loss.wide_source_max_flow)  # fmt: skip
+                   wide_source_max_flow=loss.wide_source_max_flow, wide_sources=loss.wide_sources)  # fmt: skip
 
 
 @dataclass
@@ -205,6 +209,21 @@ def wide_count(grid: Tensor, offset: int, options: ObjectiveOptions, input_pixel
     return flow_magnitude(grid) * input_pixels < k * options.wide_source_max_flow
 
 
+def _instead(counts: list[Tensor | None], offsets: Sequence[int], like: Tensor) -> list[Tensor]:
+    """wide_sources = "instead": a source counts only where no wider source on its side does.
+
+    counts: each source's :func:`wide_count` (None: everywhere); like: a [B,1,H,W] map of the target.
+    """
+    full = [torch.ones_like(like, dtype=torch.bool) if c is None else c for c in counts]
+    out = []
+    for count, k in zip(full, offsets):
+        for other, j in zip(full, offsets):
+            if j * k > 0 and abs(j) > abs(k):
+                count = count & ~other
+        out.append(count)
+    return out
+
+
 def photometric_forward(
     images: Tensor, distance: Tensor, poses: Poses, camera: Cameras, centre: int, sources: Sequence[int],
     options: ObjectiveOptions, keep: Masks | None = None, grids: Grids | None = None, input_pixels: float = 1.0,
@@ -214,7 +233,8 @@ def photometric_forward(
     images [B,N,3,H,W]; distance of the centre [B,1,H,W]; uses poses[(s, c)] = T_s_c.
     ``keep[c]`` (optional) removes target pixels, e.g. moving objects for an oracle;
     ``grids`` (optional) the scale's shared warp grids (:data:`Grids`); a source beyond +-1
-    counts where :func:`wide_count` says (``input_pixels`` as there).
+    counts where :func:`wide_count` says (``input_pixels`` as there), beside the nearer
+    sources on its side or, with ``options.wide_sources = "instead"``, in their place.
     Returns (loss, info of reprojection_loss, warped images).
     """
     warped, valids, counts = [], [], []
@@ -224,6 +244,8 @@ def photometric_forward(
         warped.append(wimg)
         valids.append(_keep(valid, keep, centre) if options.ego_mask else (None if keep is None else keep.get(centre)))
         counts.append(wide_count(grid, s - centre, options, input_pixels))
+    if options.wide_sources == "instead":
+        counts = _instead(counts, [s - centre for s in sources], distance)
     loss, info = losses.reprojection_loss(
         images[:, centre], warped, valids,
         sources=[images[:, s] for s in sources] if options.automask else None,
