@@ -359,7 +359,7 @@ def summarise_seeds(records: list[dict[str, Any]]) -> dict[str, Any]:
     {"full": {"seeds": [0, 1], "abs_rel": [..], "abs_rel_mean", "abs_rel_std", "abs_rel_ci95",
     "a1_mean", ..., "bands": {"by_theta": {"ranges": [...], "abs_rel_mean": [...]}, ...}}, ...};
     std is the sample standard deviation (0 with one seed), ci95 the half-width of the
-    Student t interval of the mean (NaN with one seed). A band's mean is None where a seed's
+    Student t interval of the mean (None with one seed: JSON has no NaN). A band's mean is None where a seed's
     band is empty or a run has no bands (records before bands were recorded).
     """
     groups: dict[str, dict[str, Any]] = {}
@@ -381,7 +381,7 @@ def summarise_seeds(records: list[dict[str, Any]]) -> dict[str, Any]:
     for config, g in groups.items():
         entry: dict[str, Any] = {k: v for k, v in g.items() if not k.startswith("_")}
         for key in ("abs_rel", "a1", "rmse", "scale", "steps"):
-            entry[f"{key}_mean"], entry[f"{key}_ci95"] = t_interval(g[key])
+            entry[f"{key}_mean"], entry[f"{key}_ci95"] = _interval(g[key])
             entry[f"{key}_std"] = statistics.stdev(g[key]) if len(g[key]) > 1 else 0.0
         entry["bands"] = {}
         for kind, per_seed in g["_bands"].items():
@@ -395,9 +395,15 @@ def summarise_seeds(records: list[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
-def _verdict(mean: float, half: float) -> str:
+def _interval(values: list[float]) -> tuple[float, float | None]:
+    """benchmarks.common.t_interval with None for the half-width of one value (a record stays valid JSON)."""
+    mean, half = t_interval(values)
+    return mean, None if math.isnan(half) else half
+
+
+def _verdict(mean: float, half: float | None) -> str:
     """The 95% interval of a difference (variant minus reference, lower is better) read as a word."""
-    if math.isnan(half):
+    if half is None or math.isnan(half):
         return "one seed"
     if mean + half < 0:
         return "better"
@@ -433,7 +439,7 @@ def compare_seeds(records: list[dict[str, Any]], reference: str) -> dict[str, An
         if not seeds:
             continue
         deltas = [runs[s]["metrics"]["40"]["abs_rel"] - ref[s]["metrics"]["40"]["abs_rel"] for s in seeds]
-        mean, half = t_interval(deltas)
+        mean, half = _interval(deltas)
         entry: dict[str, Any] = {"seeds": seeds, "delta_mean": mean, "delta_ci95": half, "verdict": _verdict(mean, half),
                                  "seeds_worse": sum(d > 0 for d in deltas), "bands": {}}  # fmt: skip
         for kind in BAND_KINDS:
@@ -446,7 +452,7 @@ def compare_seeds(records: list[dict[str, Any]], reference: str) -> dict[str, An
                 if len(d) != len(pairs):
                     bands.append(None)
                     continue
-                m, h = t_interval(d)
+                m, h = _interval(d)
                 bands.append({"delta_mean": m, "delta_ci95": h, "verdict": _verdict(m, h)})
             entry["bands"][kind] = bands
         out[config] = entry
@@ -474,8 +480,9 @@ def summary_markdown(summary: dict[str, Any], baselines: dict[str, Any],
                f"{e['scale_mean']:.3f} | {e['steps_mean']:.0f} |")  # fmt: skip
         if comparison is not None:
             c = comparison.get(config)
+            half = "" if c is None or c["delta_ci95"] is None else f" ± {c['delta_ci95']:.3f}"
             row += (" (reference) | | |" if c is None else
-                    f" {c['delta_mean']:+.3f} ± {c['delta_ci95']:.3f} | {c['verdict']} | "
+                    f" {c['delta_mean']:+.3f}{half} | {c['verdict']} | "
                     f"{c.get('seeds_worse', '')}/{len(c['seeds'])} |")  # fmt: skip
         lines.append(row)
     prior = baselines["prior"]["metrics"]["40"]

@@ -129,3 +129,23 @@ def test_the_24_scene_set_is_the_full_set_with_more_training_scenes(tmp_path):
     assert all(set(full["splits"]["train"][p]) < seeds[p] for p in seeds)
     held_out = {s for split in ("val", "test") for v in full["splits"][split].values() for s in v}
     assert not held_out & set().union(*seeds.values())
+
+
+def test_a_configuration_of_one_seed_has_no_interval_and_its_record_is_valid_json(tmp_path):
+    """A one-seed configuration (e.g. a supervised ceiling beside two-seed levers) reads "one seed",
+    its half-widths are None (JSON has no NaN: the writer refuses it) and the table prints no ±."""
+    from fdn.atomic import write_json
+
+    records = [{"runs": {"base_seed0": _banded(0.20, [0.1, 0.3, 0.4, 0.3], 0.0),
+                         "base_seed1": _banded(0.22, [0.1, 0.3, 0.4, 0.3], 0.0),
+                         "ceiling_seed0": _banded(0.15, [0.1, 0.2, 0.3, 0.3], 0.0)}}]  # fmt: skip
+    summary = absrel.summarise_seeds(records)
+    comparison = absrel.compare_seeds(records, "base")
+    assert summary["ceiling"]["abs_rel_ci95"] is None and summary["base"]["abs_rel_ci95"] > 0
+    assert comparison["ceiling"]["verdict"] == "one seed" and comparison["ceiling"]["delta_ci95"] is None
+    assert comparison["ceiling"]["delta_mean"] == pytest.approx(-0.05)
+    write_json(tmp_path / "merged.json", {"summary": summary, "comparison": comparison})
+    base = {"prior": {"metrics": {"40": {"abs_rel": 0.31, "a1": 0.79, "rmse": 5.6}}, "scale": {"40": 1.0}}}
+    row = next(r for r in absrel.summary_markdown(summary, base, comparison, "base").splitlines()
+               if r.startswith("| ceiling"))  # fmt: skip
+    assert "| -0.050 | one seed | 0/1 |" in row
