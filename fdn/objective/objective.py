@@ -108,7 +108,7 @@ class ObjectiveOptions:
     max_offset_by_scale: tuple[int, ...] = ()
     # a source k > 1 frames from its target counts at a pixel only where the predicted flow to
     # it is below k times this many input pixels (the pixel is far: one frame gives it little
-    # parallax); 0 = everywhere (:func:`wide_counts`)
+    # parallax); 0 = everywhere (:func:`wide_count`)
     wide_source_max_flow: float = 0.0
     wide_sources: str = "beside"  # a counted wide source joins the +-1 one ("beside") or replaces it ("instead")
 
@@ -198,10 +198,10 @@ def wide_count(grid: Tensor, offset: int, options: ObjectiveOptions, input_pixel
     own resolution). The +-1 sources count everywhere; with ``options.wide_source_max_flow`` =
     m > 0 a source k > 1 frames away counts only where the predicted flow to it is below k m
     input pixels, i.e. one frame's flow below m: far pixels, whose parallax over one frame is
-    sub-pixel, get the k-times wider baseline, near ones, whose motion over k frames would be
-    beyond the bilinear sampler's reach, keep the +-1 sources (README, "Where the wide baseline
-    acts"). The choice follows the prediction and carries no gradient. CSDCL, a geometric
-    term, keeps every pair.
+    sub-pixel, get the k-times wider baseline, near ones keep the +-1 sources. The choice
+    follows the prediction and carries no gradient; CSDCL, a geometric term, keeps every pair.
+    Measured (README, "The baseline per pixel"): it helps the far range and costs the near one
+    more the tighter m is.
     """
     k = abs(int(offset))
     if k <= 1 or options.wide_source_max_flow <= 0:
