@@ -73,14 +73,18 @@ def project_points(points: Tensor, camera: Cameras) -> tuple[Tensor, Tensor]:
     return uv, valid.unsqueeze(1)
 
 
+def _grid_scale(like: Tensor, width: int, height: int) -> Tensor:
+    """Grid units per pixel, (u, v): grid_sample's align_corners=True puts pixel centres 0 and W-1 at -1 and 1."""
+    return like.new_tensor([2.0 / max(width - 1, 1), 2.0 / max(height - 1, 1)])
+
+
 def uv_to_grid(uv: Tensor, valid: Tensor, width: int, height: int) -> Tensor:
     """Pixel coordinates [B,H,W,2] -> grid_sample grid (align_corners=True).
 
     Invalid samples are sent far outside [-1, 1] so that zero padding returns 0 and
     no NaN or inf from a degenerate projection reaches grid_sample.
     """
-    scale = uv.new_tensor([2.0 / max(width - 1, 1), 2.0 / max(height - 1, 1)])
-    grid = uv * scale - 1.0
+    grid = uv * _grid_scale(uv, width, height) - 1.0
     return torch.where(valid.squeeze(1).unsqueeze(-1), grid, torch.full_like(grid, -3.0))
 
 
@@ -109,12 +113,11 @@ def flow_magnitude(grid: Tensor) -> Tensor:
     (pixel centres at integer coordinates, CONVENTIONS.md); an invalid sample lies outside
     the image, so its flow is large. No gradient: it decides which pixels a term counts.
     """
-    b, h, w, _ = grid.shape
+    _, h, w, _ = grid.shape
     grid = grid.detach()
-    half = grid.new_tensor([max(w - 1, 1) / 2.0, max(h - 1, 1) / 2.0])
     v, u = torch.meshgrid(torch.arange(h, device=grid.device, dtype=grid.dtype),
                           torch.arange(w, device=grid.device, dtype=grid.dtype), indexing="ij")  # fmt: skip
-    flow = (grid + 1.0) * half - torch.stack([u, v], dim=-1)
+    flow = (grid + 1.0) / _grid_scale(grid, w, h) - torch.stack([u, v], dim=-1)  # uv_to_grid inverted
     return flow.square().sum(-1).sqrt().unsqueeze(1)
 
 
