@@ -180,8 +180,10 @@ def gradient_shares(batch: dict, cfg: Any, scale_resolution: str, seed: int = 0)
     sources = [s for s in range(n) if s != c]
     out = distance_net(images.reshape(b * n, 3, h, w))
     maps = {s: {f: d.reshape(b, n, 1, *d.shape[-2:])[:, f] for f in range(n)} for s, d in out.items()}
-    euler, trans = pose_net(*pose_pairs(images, c, sources, "temporal"))
-    poses = metric_snippet_poses(euler.reshape(b, len(sources), 3), trans.reshape(b, len(sources), 3), dx, c, sources)
+    order = cfg.model.pose_order
+    euler, trans = pose_net(*pose_pairs(images, c, sources, order))
+    poses = metric_snippet_poses(euler.reshape(b, len(sources), 3), trans.reshape(b, len(sources), 3), dx, c, sources,
+                                 order)  # fmt: skip
     options = dataclasses.replace(objective.ObjectiveOptions.from_config(cfg.loss), scale_resolution=scale_resolution)
     result = objective.objective(images, maps, poses, camera, options)
     weights = {"photometric_forward": 1.0, "photometric_backward": 1.0,

@@ -78,7 +78,8 @@ class ModelConfig:
     # (sigmoid 0.5: 50 m on 0.1-100 m), the paper's implicit choice
     init_distance: float = 0.0
     # PoseNet's input pairs: "temporal" (earlier, later; the past pair's transform is
-    # inverted, as monodepth2) | "target_first" (target, source for every source)
+    # inverted, as monodepth2) | "target_first" (target, source for every source) |
+    # "chain" (neighbouring frames, composed into the wider pairs; = "temporal" for 3 frames)
     pose_order: str = "temporal"
     # PoseNet's initial translation: "travel" (along the direction of travel in the camera
     # frame, from the extrinsic) | "random" (a fresh decoder's random direction)
@@ -269,7 +270,7 @@ RULES: dict[tuple[str, str], Field] = {
     ("train", "image_log_every"): Int(0),
     ("train", "threads"): Int(0),
     ("train", "precision"): Choice("auto", "float32", "bfloat16", "float16"),  # fdn.nn.precision.PRECISIONS
-    ("model", "pose_order"): Choice("temporal", "target_first"),  # fdn.nn.networks.PoseNet.snippet
+    ("model", "pose_order"): Choice("temporal", "target_first", "chain"),  # fdn.nn.networks.PoseNet.snippet
     ("model", "pose_init"): Choice("travel", "random"),
     ("train", "supervision"): Choice("self", "gt_pose", "gt_distance"),  # fdn.training.train: the oracle ladder
     ("train", "val_every"): Int(0),

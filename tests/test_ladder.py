@@ -81,7 +81,7 @@ def test_gt_distance_oracle_is_log_l1_on_the_ground_truth(tiny_sequence, tmp_pat
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in trainer.distance_net.parameters())
 
 
-@pytest.mark.parametrize("order", ["temporal", "target_first"])
+@pytest.mark.parametrize("order", ["temporal", "target_first", "chain"])
 def test_pose_order_feeds_pairs_and_inverts_the_past(tiny_sequence, tmp_path, order):
     trainer = Trainer(_cfg(tiny_sequence, f"model.pose_order={order}"), tmp_path / order)
     calls = []
@@ -103,7 +103,7 @@ def test_pose_order_feeds_pairs_and_inverts_the_past(tiny_sequence, tmp_path, or
         return torch.stack([images[:, a], images[:, b]], 1).reshape(-1, 3, 64, 96)
 
     M = pose_to_transform(euler[None], trans[None] / trans.norm() * 2.0)[0]
-    if order == "temporal":  # pairs (0, 1) and (1, 2); the past pair's output is T_1_0
+    if order in ("temporal", "chain"):  # pairs (0, 1) and (1, 2); the past pair's output is T_1_0 (3 frames: same)
         torch.testing.assert_close(first, pairs(0, 1))
         torch.testing.assert_close(second, pairs(1, 2))
         torch.testing.assert_close(poses[(0, 1)][0], invert_transform(M))

@@ -12,7 +12,8 @@
   image's camera to the second's (T_second_first). The trainer feeds pairs
   in temporal order (earlier, later) and inverts the past pair's transform,
   as monodepth2 does, so the network never has to read the sign of the
-  motion from the pixels.
+  motion from the pixels (or, ``model.pose_order = "chain"``, neighbouring
+  frames only, composed into the wider pairs).
 * `travel_direction`: the vehicle's direction of travel in a camera's frame,
   from its extrinsic; `PoseNet.set_initial_translation` starts the translation
   output along it (a front camera's points come closer, a rear camera's
@@ -176,21 +177,32 @@ class PoseDecoder(nn.Module):
 
 
 def pose_pairs(images: Tensor, centre: int, sources: Sequence[int],
-               order: Literal["temporal", "target_first"] = "temporal") -> tuple[Tensor, Tensor]:  # fmt: skip
-    """PoseNet's inputs for the (centre, source) pairs of snippets: (first, second), each [B * S, 3, H, W].
+               order: Literal["temporal", "target_first", "chain"] = "temporal") -> tuple[Tensor, Tensor]:  # fmt: skip
+    """PoseNet's inputs for the pairs of snippets: (first, second), each [B * S, 3, H, W].
 
-    images [B, N, 3, H, W], batch-major (sample b's sources are rows b*S .. b*S + S-1).
-    ``order = "target_first"``: each pair is (I_c, I_s), PoseNet's output is T_s_c;
-    ``"temporal"``: each pair is (earlier, later), the output is T_later_earlier, i.e.
-    T_s_c for a future source and T_c_s for a past one (the caller inverts those).
+    images [B, N, 3, H, W], batch-major (sample b's pairs are rows b*S .. b*S + S-1).
+    ``order = "target_first"``: each pair is (I_c, I_s) for the sources in order, PoseNet's
+    output is T_s_c; ``"temporal"``: each pair is (earlier, later) of (centre, source), the
+    output is T_later_earlier, i.e. T_s_c for a future source and T_c_s for a past one (the
+    caller inverts those); ``"chain"``: the N - 1 pairs of neighbouring frames (i, i + 1),
+    i = 0 .. N - 2, each giving T_{i+1}_i, which the caller composes into T_s_c
+    (fdn.objective.poses.metric_snippet_poses). A source k frames away then gets k
+    predictions of one frame's motion instead of one of a k times wider motion; for N = 3
+    "chain" feeds the same pairs as "temporal". ``sources`` (the N - 1 frames other than
+    the centre) fixes S in every order.
     """
-    if order not in ("temporal", "target_first"):
-        raise ValueError(f"{_WHERE}: pose_pairs: order must be 'temporal' or 'target_first', got {order!r}")
-    _, _, ch, h, w = images.shape
+    if order not in ("temporal", "target_first", "chain"):
+        raise ValueError(f"{_WHERE}: pose_pairs: order must be 'temporal', 'target_first' or 'chain', got {order!r}")
+    _, n, ch, h, w = images.shape
     if order == "target_first":
         first, second = [centre] * len(sources), list(sources)
-    else:
+    elif order == "temporal":
         first, second = [min(s, centre) for s in sources], [max(s, centre) for s in sources]
+    else:
+        if len(sources) != n - 1:
+            raise ValueError(f"{_WHERE}: pose_pairs: order 'chain' needs every other frame of the snippet as a source "
+                             f"({n - 1}), got {len(sources)}")
+        first, second = list(range(n - 1)), list(range(1, n))
     return images[:, first].reshape(-1, ch, h, w), images[:, second].reshape(-1, ch, h, w)
 
 
@@ -236,10 +248,11 @@ class PoseNet(nn.Module):
         return pose[:, :3], pose[:, 3:]
 
     def snippet(self, images: Tensor, centre: int, sources: Sequence[int],
-                order: Literal["temporal", "target_first"] = "temporal") -> tuple[Tensor, Tensor]:  # fmt: skip
-        """One batched pass over the (centre, source) pairs of a snippet (see :func:`pose_pairs`).
+                order: Literal["temporal", "target_first", "chain"] = "temporal") -> tuple[Tensor, Tensor]:  # fmt: skip
+        """One batched pass over the pairs of a snippet (see :func:`pose_pairs`).
 
-        images [B, N, 3, H, W]. Returns (euler, translation), each [B, S, 3], sources in the given order.
+        images [B, N, 3, H, W]. Returns (euler, translation), each [B, S, 3], the pairs in
+        :func:`pose_pairs`' order (the sources in the given order; for "chain" (i, i + 1)).
         """
         first, second = pose_pairs(images, centre, sources, order)
         euler, trans = self(first, second)

@@ -16,7 +16,8 @@ the target c = N // 2 (for N = 3: t-1, t, t+1 = 0, 1, 2):
    every source s != c. ``model.pose_order = "temporal"`` (default, monodepth2)
    feeds each pair in temporal order (earlier, later) and inverts the past pair's
    output, so the network never has to read the sign of the motion from the
-   pixels; ``"target_first"`` feeds (I_c, I_s). ``model.pose_init = "travel"``
+   pixels; ``"target_first"`` feeds (I_c, I_s); ``"chain"`` feeds neighbouring
+   frames only and composes the wider pairs from them. ``model.pose_init = "travel"``
    starts the translation output along the direction of travel in the camera
    frame (from the extrinsic: a rear camera travels backwards).
    The translation is made metric with fdn.geometry.pose.scale_translation(t, dx_{c,s})
