@@ -340,7 +340,7 @@ def check_against_record(args: argparse.Namespace, dataset: Path) -> int:
 
 
 #: The band families of a run's "bands" (fdn.evaluation.bands) that the seed summary averages.
-BAND_KINDS = {"by_theta": "theta_deg", "by_distance": "range"}  # family: the key of its span
+BAND_KINDS = {"by_theta": "theta_deg", "by_distance": "range", "by_motion": "motion"}  # family: the key of its span
 
 
 def _config_and_seed(name: str) -> tuple[str, int]:
@@ -459,7 +459,10 @@ def compare_seeds(records: list[dict[str, Any]], reference: str) -> dict[str, An
     return out
 
 
-def _band_label(kind: str, lo: float, hi: float) -> str:
+def _band_label(kind: str, span: Any) -> str:
+    if kind == "by_motion":  # "static" | "moving"
+        return {"static": "static scene", "moving": "moving objects"}.get(span, str(span))
+    lo, hi = span
     return f"{lo:g}-{hi:g}" + ("°" if kind == "by_theta" else " m")
 
 
@@ -488,12 +491,13 @@ def summary_markdown(summary: dict[str, Any], baselines: dict[str, Any],
     prior = baselines["prior"]["metrics"]["40"]
     lines.append(f"| per-pixel prior (image-blind) | | {prior['abs_rel']:.3f} | {prior['a1']:.3f} | {prior['rmse']:.2f} | "
                  f"{baselines['prior']['scale']['40']:.3f} | |" + (" | | |" if comparison is not None else ""))  # fmt: skip
-    for kind, what in (("by_theta", "incidence angle"), ("by_distance", "ground-truth distance")):
+    for kind, what in (("by_theta", "incidence angle"), ("by_distance", "ground-truth distance"),
+                       ("by_motion", "motion (the recorded motion mask)")):
         prior_bands = (baselines["prior"].get("bands") or {}).get(kind)
         banded = {k: e["bands"][kind] for k, e in summary.items() if kind in e.get("bands", {})}
         if not prior_bands or not banded:
             continue
-        labels = [_band_label(kind, *b[BAND_KINDS[kind]]) for b in prior_bands]
+        labels = [_band_label(kind, b[BAND_KINDS[kind]]) for b in prior_bands]
         lines += ["", f"Abs Rel (40 m) by {what}, mean over seeds; * = beats the prior in that band", "",
                   "| configuration | " + " | ".join(labels) + " |", "|---|" + "---|" * len(labels)]  # fmt: skip
         for config, b in banded.items():
@@ -508,11 +512,13 @@ def summary_markdown(summary: dict[str, Any], baselines: dict[str, Any],
 def breakdown_command(suffix: str, dataset: Path) -> int:
     """Where the recorded model's error is, beside the prior's: absrel<suffix>_breakdown.json.
 
-    Abs Rel and d<1.25 pooled per ground-truth distance band and per image band (top,
-    middle, bottom third) on the test split at 40 m (fdn.evaluation.metrics.error_breakdown), for
-    the recorded run's checkpoint and for the image-blind per-pixel prior.
+    Abs Rel and d<1.25 pooled per ground-truth distance band, per image band (top, middle,
+    bottom third), per incidence-angle band and for the static scene and the moving objects
+    (the renders' motion masks) on the test split at 40 m (fdn.evaluation.bands.error_breakdown),
+    for the recorded run's checkpoint (or, where this machine has not trained it, the published
+    model when it was published from that record) and for the image-blind per-pixel prior.
     """
-    from fdn.checkpoint import load_distance_net
+    from fdn.checkpoint import PUBLISHED, load_checkpoint, load_distance_net
     from fdn.config import load_config
     from fdn.evaluation.baselines import fit_baselines
     from fdn.evaluation.validation import HeldOutFrames
@@ -521,16 +527,26 @@ def breakdown_command(suffix: str, dataset: Path) -> int:
     run = record["runs"]["self"]
     cfg = load_config(record["preset"], [f"data.dataset={dataset}", *run["overrides"]])
     frames = HeldOutFrames(cfg, dataset, split="test")
-    net, _, _ = load_distance_net(WORK / "runs" / f"absrel{suffix}_self" / "checkpoints" / "last.pt")
+    checkpoint = WORK / "runs" / f"absrel{suffix}_self" / "checkpoints" / "last.pt"
+    if not checkpoint.is_file():
+        provenance = load_checkpoint(PUBLISHED).get("published") or {}
+        if provenance.get("benchmark") != f"benchmarks/results/absrel{suffix}.json" or provenance.get("commit") != record["commit"]:
+            raise SystemExit(f"{checkpoint}: not found, and the published model was not published from "
+                            f"absrel{suffix}.json at {record['commit'][:7]}: run `python -m benchmarks.absrel{' --tag ' + suffix if suffix else ''}` first")  # fmt: skip
+        checkpoint = PUBLISHED
+    net, _, _ = load_distance_net(checkpoint)
     out = {"commit": commit(), "machine": machine(), "record": f"absrel{suffix}.json", "record_commit": record["commit"],
+           "checkpoint": "published" if checkpoint == PUBLISHED else str(checkpoint.relative_to(ROOT)),
            "split": "test", "cap": 40.0, "frames": len(frames),
            "model": frames.breakdown(net), "prior": frames.breakdown(fit_baselines(cfg, dataset).net("prior"))}  # fmt: skip
-    lines = ["| ground truth | share of pixels | Abs Rel model | Abs Rel prior | d<1.25 model | d<1.25 prior |",
+    lines = ["| band | share of pixels | Abs Rel model | Abs Rel prior | d<1.25 model | d<1.25 prior |",
              "|---|---|---|---|---|---|"]
-    for key, label in (("by_distance", "range"), ("by_rows", "rows")):
-        for m, b in zip(out["model"][key], out["prior"][key]):
-            lo, hi = m[label]
-            name = f"{lo:g}-{hi:g} m" if label == "range" else f"image rows {lo:.2f}-{hi:.2f}"
+    for key, label in (("by_distance", "range"), ("by_rows", "rows"), ("by_theta", "theta_deg"), ("by_motion", "motion")):
+        for m, b in zip(out["model"].get(key, []), out["prior"].get(key, [])):
+            if key == "by_rows":
+                name = f"image rows {m[label][0]:.2f}-{m[label][1]:.2f}"
+            else:
+                name = _band_label(key, m[label])
             cells = [f"{m['fraction']:.2f}"] + [("–" if v is None else f"{v:.3f}")
                                                 for v in (m["abs_rel"], b["abs_rel"], m["a1"], b["a1"])]  # fmt: skip
             lines.append(f"| {name} | " + " | ".join(cells) + " |")

@@ -107,3 +107,45 @@ def test_error_panel_is_large_and_black_where_nothing_is_scored():
     tile = err[32:62, 42:82]  # second row, second tile: the Abs Rel map at 1x (below a 30-row first row and a gap)
     assert np.all(tile[18:, :5] == 0) and np.all(tile[18:, -5:] == 0)  # below the label: no ground truth / not scored: black
     assert tile[20, 20].any()  # Abs Rel 0.2 is coloured
+
+
+def test_motion_bands_split_the_static_scene_from_moving_objects():
+    gt = np.array([[2.0, 4.0, 8.0], [16.0, 30.0, 0.0]])  # 0: no ground truth, never counted
+    moving = np.array([[True, False, False], [True, False, True]])
+    pred = gt * np.array([[3.0, 1.1, 1.2], [2.0, 0.9, 1.0]])  # moving pixels off by 2x-3x, static within 20%
+    acc = BandAccumulator(cap=40.0)
+    acc.add(pred, gt, moving=moving)
+    acc.add(pred, gt)  # a frame without a motion mask: distance and row bands only
+    res = acc.results()
+    static, moved = res["by_motion"]
+    assert (static["motion"], moved["motion"]) == ("static", "moving")
+    assert static["pixels"] == 3 and moved["pixels"] == 2  # the gt-less moving pixel is not scored
+    assert static["abs_rel"] == pytest.approx((0.1 + 0.2 + 0.1) / 3) and static["a1"] == 1.0
+    assert moved["abs_rel"] == pytest.approx((2.0 + 1.0) / 2) and moved["a1"] == 0.0
+    assert static["fraction"] == pytest.approx(3 / 10) and sum(b["pixels"] for b in res["by_distance"]) == 10
+    prior = BandAccumulator()
+    prior.add(gt * 1.5, gt, moving=moving)
+    assert band_verdicts(res, prior.results())["by_motion"] == [True, False]
+    assert band_verdicts(res, {"by_distance": []})["by_motion"] == []  # a record from before the kind
+    text = bands_markdown(res, {"prior": {"bands": prior.results()}})
+    assert "| static scene | 30% | 0.133 | 1.000 | 0.444 | yes |" in text  # 45 m clamped to the 40 m cap
+    assert "| moving objects | 20% | 1.500 | 0.000 | 0.500 | no |" in text
+    old_prior = {k: v for k, v in prior.results().items() if k != "by_motion"}
+    assert "| moving objects | 20% | 1.500 | 0.000 | – | – |" in bands_markdown(res, {"prior": {"bands": old_prior}})
+    with pytest.raises(ValueError, match="moving mask"):
+        acc.add(pred, gt, moving=moving[:, :2])
+
+
+def test_the_engine_passes_motion_masks_and_names_the_frame_of_a_bad_one():
+    gt = np.full((4, 8), 12.0)
+    moving = np.zeros((4, 8), bool)
+    moving[:, :2] = True
+    pred = torch.from_numpy(np.where(moving, 36.0, 12.0)).float()
+    tally = run(lambda batch: [pred for _ in batch], [EvalFrame("f", torch.zeros(3, 4, 8), None, gt, None, moving=moving)],
+                Protocol("t", resample="none"))  # fmt: skip
+    static, moved = tally.bands.results()["by_motion"]
+    assert (static["pixels"], static["abs_rel"], moved["pixels"]) == (24, 0.0, 8)
+    assert moved["abs_rel"] == pytest.approx(2.0)
+    with pytest.raises(ValueError, match="^seq/000003: .*moving mask"):
+        run(lambda batch: [pred for _ in batch],
+            [EvalFrame("seq/000003", torch.zeros(3, 4, 8), None, gt, None, moving=moving[:3])], Protocol("t", resample="none"))

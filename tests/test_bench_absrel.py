@@ -86,6 +86,24 @@ def test_compare_seeds_pairs_by_seed_and_reads_the_interval():
         absrel.compare_seeds(records, "full")
 
 
+def test_the_motion_bands_are_summarised_and_tabled_by_name():
+    """by_motion's spans are names ("static", "moving"), not ranges: averaged over seeds and labelled as such."""
+    def run(static: float, moving: float) -> dict:
+        r = _run(static, 0.7, 100)
+        r["bands"] = {"by_motion": [{"motion": "static", "abs_rel": static}, {"motion": "moving", "abs_rel": moving}]}
+        return r
+
+    records = [{"runs": {f"base_seed{s}": run(0.18 + 0.01 * s, 1.2 + 0.1 * s)}} for s in (0, 1)]
+    summary = absrel.summarise_seeds(records)
+    assert summary["base"]["bands"]["by_motion"]["ranges"] == ["static", "moving"]
+    assert summary["base"]["bands"]["by_motion"]["abs_rel_mean"] == pytest.approx([0.185, 1.25])
+    base = {"prior": {"metrics": {"40": {"abs_rel": 0.31, "a1": 0.79, "rmse": 5.6}}, "scale": {"40": 1.0},
+                      "bands": {"by_motion": [{"motion": "static", "abs_rel": 0.2}, {"motion": "moving", "abs_rel": 2.8}]}}}
+    table = absrel.summary_markdown(summary, base)
+    assert "| configuration | static scene | moving objects |" in table
+    assert "| base | 0.185* | 1.250* |" in table
+
+
 @pytest.mark.slow
 def test_a_complete_set_is_read_beside_a_render_lock_and_a_changed_config_renders(tmp_path):
     """Two benchmarks started together on one finished set must both start: the second used to

@@ -33,6 +33,10 @@ def setup(tmp_path_factory, front_json_path):
             d = rng.uniform(1.0, 90.0, (H, W)).astype(np.float32)
             d[rng.random((H, W)) < 0.2] = 0.0  # pixels without ground truth
             np.save(seq / "distance" / f"{f:06d}.npy", d)
+            if name == "seq_a":  # a motion mask; seq_b records none (its frames stay out of the motion bands)
+                cv2.imwrite(str(seq / "dynamic" / f"{f:06d}.png"), np.where(rng.random((H, W)) < 0.3, 255, 0).astype(np.uint8))
+            else:
+                (seq / "dynamic" / f"{f:06d}.png").unlink()
     (root / "ds" / "manifest.json").write_text(json.dumps({"splits": {"test": ["seq_a", "seq_b"], "train": []}}))
     cfg = load_config("smoke", ["model.deformable=false"])
     torch.manual_seed(1)
@@ -82,6 +86,26 @@ def test_metrics_json_matches_fdn_metrics(setup, tmp_path):
             mean = np.mean([m[key] for m in images])
             assert result["metrics"][f"{cap:g}"][key] == pytest.approx(mean, rel=1e-5)
     assert result["scale_ratio"] == pytest.approx(np.median(ratios), rel=1e-5)
+    # the motion bands at 40 m, by hand: seq_a's masks cropped, seq_b (no masks) left out
+    sums = {False: [0, 0.0], True: [0, 0.0]}
+    for record in result["per_image"]:
+        seq, frame = record["name"].split("/")
+        if seq != "seq_a":
+            continue
+        pred = np.load(out / "predictions" / f"{seq}_{frame}.npy")
+        gt = np.load(root / "ds" / seq / "distance" / f"{frame}.npy")[y0 : y0 + ch, x0 : x0 + cw]
+        moving = cv2.imread(str(root / "ds" / seq / "dynamic" / f"{frame}.png"), 0)[y0 : y0 + ch, x0 : x0 + cw] > 127
+        sel = valid & (gt > 1e-3) & (gt <= 40)
+        rel = np.abs(gt - np.clip(pred, 1e-3, 40)) / np.where(sel, gt, 1)
+        for flag in (False, True):
+            m = sel & (moving == flag)
+            sums[flag][0] += int(m.sum())
+            sums[flag][1] += float(rel[m].sum())
+    static, moved = result["bands"]["by_motion"]
+    assert (static["pixels"], moved["pixels"]) == (sums[False][0], sums[True][0]) and moved["pixels"] > 0
+    assert static["abs_rel"] == pytest.approx(sums[False][1] / sums[False][0], rel=1e-6)
+    assert moved["abs_rel"] == pytest.approx(sums[True][1] / sums[True][0], rel=1e-6)
+    assert sum(b["pixels"] for b in result["bands"]["by_distance"]) > static["pixels"] + moved["pixels"]  # + seq_b
     md = (out / "metrics.md").read_text()
     assert "Paper (WoodScape)" in md and "0.152" in md and "40 m" in md
     assert len(list((out / "pictures").glob("*.png"))) == 2

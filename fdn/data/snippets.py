@@ -177,6 +177,13 @@ class _Sequence(Clip):
         d = self.raw_distance(frame)
         return None if d is None else self._clean(self._cropped(d))
 
+    def moving_full(self, frame: int) -> np.ndarray | None:
+        """The motion mask (bool [H_crop, W_crop], True on moving objects) at the recorded resolution, cropped;
+        None where the sequence records none (no ``dynamic/`` file, or a source without motion masks)."""
+        reader = getattr(self.folder, "dynamic", None)
+        m = None if reader is None else self._read_optional(reader, frame)
+        return None if m is None else self._cropped(np.asarray(m, dtype=bool))
+
     def depth_full(self, frame: int) -> np.ndarray | None:
         """Ground-truth depth z [H_crop, W_crop] at the recorded resolution, cropped, 0 = none.
 

@@ -11,6 +11,11 @@ bands say where:
 * ``by_theta``: the pixel's angle of incidence in [edges[i], edges[i+1]) degrees,
   default 0-30, 30-60, 60-90 and 90-180 (beyond the hemisphere: fisheye only). Frames
   without a theta map (None) do not count in these bands.
+* ``by_motion``: the static scene and the moving objects (a sequence's ``dynamic/`` mask,
+  the WoodScape schema's motion mask). The method's photometric objective assumes a
+  static world; a car moving with the camera explains its pixels best at a far
+  distance, so its error is of another kind and the two are reported apart. Frames
+  without a motion mask (None) do not count in these bands.
 
 Every band is pooled over its pixels (a band is a set of pixels, not a mean of
 per-image means), with pixels selected as fdn.evaluation.metrics selects them
@@ -25,16 +30,18 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from fdn.evaluation.metrics import _match, _to_numpy, evaluation_mask
+from fdn.evaluation.metrics import _match, _to_bool, _to_numpy, evaluation_mask
 from fdn.viz import theta_map
 
-__all__ = ["DISTANCE_EDGES", "THETA_EDGES", "BandAccumulator", "band_verdicts", "camera_view", "error_breakdown",
+__all__ = ["DISTANCE_EDGES", "MOTION_BANDS", "THETA_EDGES", "BandAccumulator", "band_verdicts", "camera_view", "error_breakdown",
            "theta_degrees"]
 
 #: Default distance bands (metres) and incidence-angle bands (degrees).
 DISTANCE_EDGES: tuple[float, ...] = (0.0, 5.0, 10.0, 20.0, 40.0)
 THETA_EDGES: tuple[float, ...] = (0.0, 30.0, 60.0, 90.0, 180.0)
-_KINDS = (("by_distance", "range"), ("by_rows", "rows"), ("by_theta", "theta_deg"))
+_KINDS = (("by_distance", "range"), ("by_rows", "rows"), ("by_theta", "theta_deg"), ("by_motion", "motion"))
+#: The two bands of ``by_motion``, in order (index 0: not in the motion mask).
+MOTION_BANDS: tuple[str, ...] = ("static", "moving")
 
 
 def camera_view(camera: Any) -> tuple[np.ndarray, np.ndarray]:
@@ -52,11 +59,12 @@ def theta_degrees(camera: Any) -> np.ndarray:
 class BandAccumulator:
     """Pooled Abs Rel and d<1.25 per band, over many images (module docstring).
 
-    ``add(pred, gt, valid=None, theta=None)``: [H, W] each, the prediction at the ground
-    truth's resolution, theta in degrees. ``results()``: {"cap", "by_distance":
-    [{"range": [lo, hi], "pixels", "fraction", "abs_rel", "a1"}], "by_rows": [{"rows":
-    [r0, r1], ...}], "by_theta": [{"theta_deg": [lo, hi], ...}]} (abs_rel / a1 None for an
-    empty band).
+    ``add(pred, gt, valid=None, theta=None, moving=None)``: [H, W] each, the prediction at
+    the ground truth's resolution, theta in degrees, moving bool (pixels of moving objects).
+    ``results()``: {"cap", "by_distance": [{"range": [lo, hi], "pixels", "fraction",
+    "abs_rel", "a1"}], "by_rows": [{"rows": [r0, r1], ...}], "by_theta": [{"theta_deg": [lo,
+    hi], ...}], "by_motion": [{"motion": "static", ...}, {"motion": "moving", ...}]}
+    (abs_rel / a1 None for an empty band).
     """
 
     def __init__(self, cap: float = 40.0, distance_edges: Sequence[float] = DISTANCE_EDGES, row_bands: int = 3,
@@ -71,7 +79,7 @@ class BandAccumulator:
         self.theta_edges = np.asarray(theta_edges, float)
         # per band: pixels, sum of |g - p| / g, count of max ratio < 1.25
         self._sums = {"by_distance": np.zeros((len(distance_edges) - 1, 3)), "by_rows": np.zeros((row_bands, 3)),
-                      "by_theta": np.zeros((len(theta_edges) - 1, 3))}  # fmt: skip
+                      "by_theta": np.zeros((len(theta_edges) - 1, 3)), "by_motion": np.zeros((len(MOTION_BANDS), 3))}  # fmt: skip
 
     @staticmethod
     def _band_of(values: np.ndarray, edges: np.ndarray) -> np.ndarray:
@@ -82,7 +90,7 @@ class BandAccumulator:
             sel = mask & (band == k)
             self._sums[kind][k] += (sel.sum(), rel[sel].sum(), good[sel].sum())
 
-    def add(self, pred: Any, gt: Any, valid: Any = None, theta: Any = None) -> None:
+    def add(self, pred: Any, gt: Any, valid: Any = None, theta: Any = None, moving: Any = None) -> None:
         g = _to_numpy("gt", gt)
         p = _match("pred", _to_numpy("pred", pred), g.shape)
         mask = evaluation_mask(g, self.cap, self.min_distance, valid)
@@ -96,6 +104,11 @@ class BandAccumulator:
             t = _match("theta", _to_numpy("theta", theta), g.shape)
             known = np.isfinite(t)
             self._pool("by_theta", self._band_of(np.where(known, t, 0.0), self.theta_edges), mask & known, rel, good)
+        if moving is not None:
+            m = _to_bool("moving", moving)
+            if m.shape != g.shape:  # a mask is not resampled: it must be at the ground truth's resolution
+                raise ValueError(f"fdn.evaluation.bands: moving mask {m.shape} does not match the ground truth {g.shape}")
+            self._pool("by_motion", m.astype(np.int64), mask, rel, good)
 
     def results(self) -> dict[str, Any]:
         total = max(self._sums["by_distance"][:, 0].sum(), 1.0)
@@ -103,6 +116,7 @@ class BandAccumulator:
             "by_distance": [[float(a), float(b)] for a, b in zip(self.distance_edges, self.distance_edges[1:])],
             "by_rows": [[k / self.row_bands, (k + 1) / self.row_bands] for k in range(self.row_bands)],
             "by_theta": [[float(a), float(b)] for a, b in zip(self.theta_edges, self.theta_edges[1:])],
+            "by_motion": list(MOTION_BANDS),
         }
         out: dict[str, Any] = {"cap": self.cap}
         for kind, key in _KINDS:
@@ -117,7 +131,8 @@ class BandAccumulator:
 def band_verdicts(model: dict[str, Any], reference: dict[str, Any]) -> dict[str, list[bool | None]]:
     """Per band: does ``model`` have a lower Abs Rel than ``reference`` (both :meth:`BandAccumulator.results`)?
 
-    None where either band is empty. Returns {"by_distance": [...], "by_rows": [...], "by_theta": [...]}.
+    None where either band is empty. Returns {"by_distance": [...], "by_rows": [...], "by_theta": [...],
+    "by_motion": [...]} (a kind that either side lacks, e.g. a record from before it existed: []).
     """
     out: dict[str, list[bool | None]] = {}
     for kind, _ in _KINDS:
@@ -137,10 +152,12 @@ def error_breakdown(
     min_distance: float = 1e-3,
     thetas: Sequence[Any] | None = None,
     theta_edges: Sequence[float] = THETA_EDGES,
+    movings: Sequence[Any] | None = None,
 ) -> dict[str, Any]:
     """:class:`BandAccumulator` over whole lists: per image [H, W] predictions (at the ground
-    truth's resolution), ground truths, valid masks and (optionally) theta maps in degrees."""
+    truth's resolution), ground truths, valid masks and (optionally) theta maps in degrees and
+    motion masks (an entry None: that image has none)."""
     acc = BandAccumulator(cap, edges, row_bands, theta_edges, min_distance)
     for k, (pred, gt, valid) in enumerate(zip(preds, gts, valids)):
-        acc.add(pred, gt, valid, None if thetas is None else thetas[k])
+        acc.add(pred, gt, valid, None if thetas is None else thetas[k], None if movings is None else movings[k])
     return acc.results()

@@ -49,7 +49,9 @@ class EvalFrame:
     bool pixels that may be scored (field of view, Eigen crop; None = all); group:
     the per-group table it also counts in (None = none); theta: [H, W] angle of
     incidence in degrees (fdn.evaluation.bands; None: no incidence bands for this
-    frame); meta: what the caller's hooks need (the source's item).
+    frame); moving: [H, W] bool, the pixels of moving objects (the sequence's motion
+    mask; None: none recorded, no motion bands for this frame); meta: what the caller's
+    hooks need (the source's item).
     """
 
     name: str
@@ -60,6 +62,7 @@ class EvalFrame:
     group: str | None = None
     theta: np.ndarray | None = None
     meta: Any = None
+    moving: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -166,7 +169,10 @@ def run(
                 raise ValueError(f"{frame.name}: {err}") from None
             record = result.accumulator.add(compared, frame.gt, valid=frame.valid, name=frame.name)
             if result.bands is not None:
-                result.bands.add(compared, frame.gt, frame.valid, frame.theta)
+                try:
+                    result.bands.add(compared, frame.gt, frame.valid, frame.theta, frame.moving)
+                except ValueError as err:  # e.g. a motion mask of another size than the ground truth
+                    raise ValueError(f"{frame.name}: {err}") from None
             if frame.group is not None:
                 result.groups.setdefault(frame.group, make()).add(compared, frame.gt, valid=frame.valid, name=frame.name)
             entry = record.get(top) if isinstance(record, dict) else None

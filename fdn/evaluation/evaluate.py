@@ -91,8 +91,11 @@ def _sequence_frames(frames: FrameDataset, order: Sequence[int], quantity: str, 
             valid, theta = fov[si, "net"]
         if eigen_crop:
             valid = valid & eigen_crop_mask(*gt.shape)
+        moving = seq.moving_full(frame)
+        if moving is not None and compare_at != "gt":
+            moving = resample_nearest(moving.astype(np.float32), width, height) > 0.5
         yield EvalFrame(f"{seq.path.name}/{frame:06d}", item["image"], item["camera"], gt, valid, theta=theta,
-                        meta=(k, item, seq, frame))  # fmt: skip
+                        meta=(k, item, seq, frame), moving=moving)  # fmt: skip
 
 
 def evaluate(

@@ -104,7 +104,9 @@ def metrics_markdown(results: dict[str, Any], title: str = "This checkpoint", cu
     return "\n".join(lines) + "\n" + extra
 
 
-def _band_label(kind: str, span: list[float]) -> str:
+def _band_label(kind: str, span: Any) -> str:
+    if kind == "by_motion":
+        return {"static": "static scene", "moving": "moving objects"}.get(span, str(span))
     lo, hi = span
     if kind == "by_distance":
         return f"{lo:g}-{hi:g} m"
@@ -125,17 +127,18 @@ def bands_markdown(bands: dict[str, Any], baselines: dict[str, Any] | None = Non
         head.append("Beats the prior")
     lines = [f"Error by band at {bands['cap']:g} m (pooled over the band's pixels):", "",
              "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]  # fmt: skip
-    spans = {"by_distance": "range", "by_rows": "rows", "by_theta": "theta_deg"}
+    spans = {"by_distance": "range", "by_rows": "rows", "by_theta": "theta_deg", "by_motion": "motion"}
     for kind, key in spans.items():
         for k, b in enumerate(bands.get(kind, [])):
             if not b["pixels"]:
                 continue
             cells = [_band_label(kind, b[key]), f"{100 * b['fraction']:.0f}%", f"{b['abs_rel']:.3f}", f"{b['a1']:.3f}"]
             for name in names:
-                ref = baselines[name]["bands"][kind][k]
+                refs = baselines[name]["bands"].get(kind, [])  # a baseline from before the kind existed: none
+                ref = refs[k] if k < len(refs) else {"abs_rel": None}
                 cells.append("–" if ref["abs_rel"] is None else f"{ref['abs_rel']:.3f}")
             if verdicts is not None:
-                v = verdicts[kind][k]
+                v = verdicts[kind][k] if k < len(verdicts[kind]) else None
                 cells.append("–" if v is None else ("yes" if v else "no"))
             lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"

@@ -108,6 +108,7 @@ class HeldOutFrames:
         frames = FrameDataset(sequences_for_split(data_cfg, split), data_cfg)
         order = evenly_spaced(len(frames), max_frames)
         images, self.gt, self.valid, self.theta, self.names, self.cameras = [], [], [], [], [], []
+        self.moving: list[np.ndarray | None] = []
         fov: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         for idx in order:
             si, frame = frames.items[idx]
@@ -121,6 +122,7 @@ class HeldOutFrames:
             self.gt.append(gt)
             self.valid.append(fov[si][0])
             self.theta.append(fov[si][1])
+            self.moving.append(seq.moving_full(frame))
             self.names.append(f"{seq.path.name}/{frame:06d}")
             self.cameras.append(seq.camera)
         if not images:
@@ -131,8 +133,9 @@ class HeldOutFrames:
         return len(self.gt)
 
     def _frames(self) -> list[EvalFrame]:
-        return [EvalFrame(name, image, camera, gt, valid, theta=theta) for name, image, camera, gt, valid, theta
-                in zip(self.names, self.images, self.cameras, self.gt, self.valid, self.theta)]  # fmt: skip
+        return [EvalFrame(name, image, camera, gt, valid, theta=theta, moving=moving)
+                for name, image, camera, gt, valid, theta, moving
+                in zip(self.names, self.images, self.cameras, self.gt, self.valid, self.theta, self.moving)]  # fmt: skip
 
     def _predictor(self, net: torch.nn.Module) -> DistancePredictor:
         return DistancePredictor(net, self.cfg.model.output)
@@ -164,7 +167,8 @@ class HeldOutFrames:
 
     def breakdown(self, net: torch.nn.Module, cap: float = 40.0, batch_size: int = 8, **bands: Any) -> dict[str, Any]:
         """fdn.evaluation.bands.error_breakdown of ``net`` on these frames: Abs Rel per distance, image and theta band."""
-        return error_breakdown(self.predict_upsampled(net, batch_size), self.gt, self.valid, cap, thetas=self.theta, **bands)
+        return error_breakdown(self.predict_upsampled(net, batch_size), self.gt, self.valid, cap, thetas=self.theta,
+                               movings=self.moving, **bands)  # fmt: skip
 
 
 class HeldOutSnippets:
