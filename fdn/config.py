@@ -151,6 +151,12 @@ class LossConfig:
     # minimum) | "instead" of it (one source per side at every pixel: a distance that admits the
     # wide source gets no more sources to take the minimum over than one that does not)
     wide_sources: str = "beside"
+    # leave the recorded moving objects (the sequences' dynamic/ masks, WoodScape's motion
+    # annotation) out of the photometric and consistency terms of their target frames: the
+    # static-world objective then never sees a car that travels with the camera (best explained
+    # by a far surface). Needs the masks; an oracle of what moving objects cost the method
+    # (the paper trains without it)
+    motion_mask: bool = False
 
 
 @dataclass

@@ -8,7 +8,7 @@ a pair of the WoodScape release is a clip of two frames (fdn.data.release).
 (``data.static_speed_kmh``), thins them (``data.max_snippets``) and builds the sample dict
 that fdn.data.snippets documents (images, images_aug, dx, dx_consecutive, speed_kmh,
 camera, sequence, frames, index, distance, has_distance, T_gt, T_world_camera, has_pose,
-plus a clip's own ``extra`` keys).
+with ``load_moving`` also moving [N, 1, h, w] bool and has_moving, plus a clip's own ``extra`` keys).
 """
 
 from __future__ import annotations
@@ -72,6 +72,10 @@ class Clip(ABC):
     def pose(self, frame: int) -> np.ndarray | None:
         """float64 [4, 4] camera -> world of ``frame``, or None."""
 
+    def raw_moving(self, frame: int) -> np.ndarray | None:
+        """Recorded motion mask bool [H, W] (uncropped; True on moving objects), or None (none recorded)."""
+        return None
+
     def windows(self, n: int, stride: int) -> list[list[int]]:
         """Positions (into ``frames``) of every N-frame snippet, ``stride`` frames apart."""
         span = (n - 1) * stride
@@ -101,6 +105,17 @@ class Clip(ABC):
         d = self._clean(resample_nearest(self._cropped(d), width, height))
         return torch.from_numpy(np.ascontiguousarray(d))[None]
 
+    def moving(self, frame: int, width: int, height: int) -> torch.Tensor | None:
+        """bool [1, height, width] motion mask at the network size, or None. A network pixel is moving
+        where any recorded pixel under it is (area resampling > 0): a mask errs on the side of leaving out."""
+        import cv2
+
+        m = self.raw_moving(frame)
+        if m is None:
+            return None
+        area = cv2.resize(self._cropped(np.asarray(m, dtype=np.float32)), (width, height), interpolation=cv2.INTER_AREA)
+        return torch.from_numpy(np.ascontiguousarray(area > 0))[None]
+
 
 class ClipDataset(Dataset):
     """N-frame snippets of clips (the sample dict of fdn.data.snippets); call :meth:`set_epoch` each epoch.
@@ -110,10 +125,11 @@ class ClipDataset(Dataset):
     """
 
     def _index_clips(self, clips: list[Clip], cfg: DataConfig, augment: bool, seed: int, load_distance: bool,
-                     load_pose: bool, n: int, stride: int) -> None:  # fmt: skip
+                     load_pose: bool, n: int, stride: int, load_moving: bool = False) -> None:  # fmt: skip
         """Set the dataset up: the snippets of ``clips`` that move, thinned to data.max_snippets."""
         self.cfg = cfg
         self.load_pose = load_pose
+        self.load_moving = load_moving
         self.augment = bool(augment and cfg.color_augmentation)
         self.seed = int(seed)
         self.epoch = 0
@@ -177,6 +193,11 @@ class ClipDataset(Dataset):
         else:
             sample["distance"] = torch.zeros(n, 1, cfg.height, cfg.width)
             sample["has_distance"] = False
+        if self.load_moving:  # only then: the default sample keeps its keys
+            masks = [clip.moving(f, cfg.width, cfg.height) for f in frames]
+            sample["has_moving"] = all(m is not None for m in masks)
+            sample["moving"] = (torch.stack(masks) if sample["has_moving"]
+                                else torch.zeros(n, 1, cfg.height, cfg.width, dtype=torch.bool))  # fmt: skip
         poses = [clip.pose(f) for f in frames] if self.load_pose else [None]
         if all(p is not None for p in poses):
             T = np.stack(poses)  # T_world_camera [N, 4, 4]

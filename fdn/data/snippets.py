@@ -177,11 +177,15 @@ class _Sequence(Clip):
         d = self.raw_distance(frame)
         return None if d is None else self._clean(self._cropped(d))
 
+    def raw_moving(self, frame: int) -> np.ndarray | None:
+        """The recorded motion mask bool [H, W] (``dynamic/``), uncropped; None where none is recorded."""
+        reader = getattr(self.folder, "dynamic", None)
+        return None if reader is None else self._read_optional(reader, frame)
+
     def moving_full(self, frame: int) -> np.ndarray | None:
         """The motion mask (bool [H_crop, W_crop], True on moving objects) at the recorded resolution, cropped;
         None where the sequence records none (no ``dynamic/`` file, or a source without motion masks)."""
-        reader = getattr(self.folder, "dynamic", None)
-        m = None if reader is None else self._read_optional(reader, frame)
+        m = self.raw_moving(frame)
         return None if m is None else self._cropped(np.asarray(m, dtype=bool))
 
     def depth_full(self, frame: int) -> np.ndarray | None:
@@ -235,12 +239,14 @@ class SnippetDataset(ClipDataset):
         seed: int = 0,
         load_distance: bool = True,
         load_pose: bool = True,
+        load_moving: bool = False,
     ):
         if not sequences:
             raise DataError("data: no sequence folders given")
         cams: dict[str, Any] = {}
         clips = [_Sequence(Path(s), cfg, cams) for s in sequences]
-        self._index_clips(clips, cfg, augment, seed, load_distance, load_pose, cfg.snippet_length, cfg.frame_stride)
+        self._index_clips(clips, cfg, augment, seed, load_distance, load_pose, cfg.snippet_length, cfg.frame_stride,
+                          load_moving)  # fmt: skip
 
     @classmethod
     def from_config(
@@ -250,15 +256,19 @@ class SnippetDataset(ClipDataset):
         augment: bool | None = None,
         load_distance: bool = True,
         load_pose: bool = True,
+        load_moving: bool = False,
     ) -> "SnippetDataset":
-        """The snippets of ``split`` (default data.split); jitter on for the training split by default."""
+        """The snippets of ``split`` (default data.split); jitter on for the training split by default.
+        ``load_moving``: also the frames' motion masks (``moving``, ``has_moving``; sequence folders only)."""
         if cfg.data.format == "woodscape-release":  # pairs, not sequences
+            if load_moving:
+                raise DataError("loss.motion_mask: the WoodScape release's pairs have no motion masks")
             return ReleasePairDataset.from_config(cfg, split, augment, load_distance, load_pose)  # type: ignore[return-value]
         split = split or cfg.data.split
         if augment is None:
             augment = split == cfg.data.split
         return cls(sequences_for_split(cfg.data, split), cfg.data, augment=augment, seed=cfg.train.seed,
-                   load_distance=load_distance, load_pose=load_pose)  # fmt: skip
+                   load_distance=load_distance, load_pose=load_pose, load_moving=load_moving)  # fmt: skip
 
     @property
     def cameras(self) -> list[Any]:

@@ -413,9 +413,10 @@ def objective(
     at every scale, and every frame when the backward sequence or CSDCL is on; poses
     {(a, b): T_a_b [B,4,4]}; ``camera`` at the input size. Scale s is computed at its own
     resolution or at the input's (``options.scale_resolution``, module docstring). Two
-    optional masks {frame: [B,1,H,W] bool}, never used in training (the networks' maps are
-    defined everywhere and nothing is known to move): ``keep`` removes target pixels from
-    the photometric and consistency terms (e.g. moving objects), ``defined`` says where a
+    optional masks {frame: [B,1,H,W] bool}: ``keep`` removes target pixels from the
+    photometric and consistency terms (the recorded moving objects under loss.motion_mask;
+    otherwise training passes none), ``defined`` (never in training: the networks' maps are
+    defined everywhere) says where a
     frame's distance is defined (ground truth: > 0) for CSDCL's source samples and the
     smoothness term. At a coarser resolution a pixel is kept or defined when all of its
     input pixels are. ``info`` of the result is the finest scale's.

@@ -178,7 +178,8 @@ class Trainer:
         sup = t.supervision
         self.dataset = (dataset if dataset is not None
                         else SnippetDataset.from_config(config, augment=True, load_distance=sup == "gt_distance",
-                                                        load_pose=sup == "gt_pose"))  # fmt: skip
+                                                        load_pose=sup == "gt_pose",
+                                                        load_moving=config.loss.motion_mask))  # fmt: skip
         if config.model.pose_init == "travel" and not resume:
             direction = _mean_travel_direction(self.dataset.cameras)
             if direction is not None:
@@ -271,7 +272,8 @@ class Trainer:
     def compute_losses(self, batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Eq. (13) for one batch (fdn.objective.objective on the networks' outputs). Returns (total loss, detached logs).
 
-        Reads only images, images_aug, dx and camera: never the ground truth.
+        Reads only images, images_aug, dx and camera (and, under loss.motion_mask, the recorded motion
+        masks): never the ground truth.
         """
         dev = self.device
         images = batch["images"].to(dev)  # [B, N, 3, H, W], un-augmented (loss)
@@ -304,8 +306,15 @@ class Trainer:
         else:
             poses, trans = self.predict_poses(net_in, dx)
 
-        # 3. Eq. (13)
-        result = objective.objective(images, dist, poses, camera, self.objective_options, output=self.cfg.model.output)
+        # 3. Eq. (13), without the recorded moving objects' target pixels under loss.motion_mask
+        keep = None
+        if lc.motion_mask:
+            if "moving" not in batch or not bool(torch.as_tensor(batch["has_moving"]).all()):
+                raise UserError(f"loss.motion_mask needs the sequences' dynamic/ masks: {self._describe_batch(batch)}")
+            moving = batch["moving"].to(dev)
+            keep = {f: ~moving[:, f] for f in range(n)}
+        result = objective.objective(images, dist, poses, camera, self.objective_options, output=self.cfg.model.output,
+                                     keep=keep)  # fmt: skip
         logs = dict(result.logs)
         if trans is not None:
             logs["translation_norm"] = trans.detach().norm(dim=-1).mean()
