@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import time
 from pathlib import Path
 
@@ -94,8 +95,10 @@ def run_demo(
     if resume:
         print(f"           resuming from {run_dir / 'checkpoints' / 'last.pt'}")
     summary = Trainer(cfg, run_dir, resume=resume).train()
-    print(f"           {summary['step']} steps over {summary['snippets']} snippets, "
-          f"final loss {summary['final_loss']:.4f} ({summary['reason']})")  # fmt: skip
+    loss = summary["final_loss"]
+    # a resumed run whose budget was already spent takes no step now: it has no loss of this call to show
+    last = f"final loss {loss:.4f}" if math.isfinite(loss) else "no step left to take"
+    print(f"           {summary['step']} steps over {summary['snippets']} snippets, {last} ({summary['reason']})")
     _done(t0)
 
     t0 = _stage(4, "evaluate: the held-out scene against exact rendered distance")
