@@ -403,7 +403,7 @@ def _interval(values: list[float]) -> tuple[float, float | None]:
 
 def _verdict(mean: float, half: float | None) -> str:
     """The 95% interval of a difference (variant minus reference, lower is better) read as a word."""
-    if half is None or math.isnan(half):
+    if half is None:  # _interval's one value
         return "one seed"
     if mean + half < 0:
         return "better"
@@ -461,7 +461,9 @@ def compare_seeds(records: list[dict[str, Any]], reference: str) -> dict[str, An
 
 def _band_label(kind: str, span: Any) -> str:
     if kind == "by_motion":  # "static" | "moving"
-        return {"static": "static scene", "moving": "moving objects"}.get(span, str(span))
+        from fdn.evaluation.bands import MOTION_LABELS
+
+        return MOTION_LABELS.get(span, str(span))
     lo, hi = span
     return f"{lo:g}-{hi:g}" + ("°" if kind == "by_theta" else " m")
 

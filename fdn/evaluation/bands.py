@@ -33,7 +33,7 @@ import numpy as np
 from fdn.evaluation.metrics import _match, _to_bool, _to_numpy, evaluation_mask
 from fdn.viz import theta_map
 
-__all__ = ["DISTANCE_EDGES", "MOTION_BANDS", "THETA_EDGES", "BandAccumulator", "band_verdicts", "camera_view", "error_breakdown",
+__all__ = ["DISTANCE_EDGES", "MOTION_BANDS", "MOTION_LABELS", "THETA_EDGES", "BandAccumulator", "band_verdicts", "camera_view", "error_breakdown",
            "theta_degrees"]
 
 #: Default distance bands (metres) and incidence-angle bands (degrees).
@@ -42,6 +42,8 @@ THETA_EDGES: tuple[float, ...] = (0.0, 30.0, 60.0, 90.0, 180.0)
 _KINDS = (("by_distance", "range"), ("by_rows", "rows"), ("by_theta", "theta_deg"), ("by_motion", "motion"))
 #: The two bands of ``by_motion``, in order (index 0: not in the motion mask).
 MOTION_BANDS: tuple[str, ...] = ("static", "moving")
+#: How tables name them (fdn.evaluation.report, benchmarks.absrel).
+MOTION_LABELS: dict[str, str] = {"static": "static scene", "moving": "moving objects"}
 
 
 def camera_view(camera: Any) -> tuple[np.ndarray, np.ndarray]:

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 from typing import Any, Iterable
 
-from fdn.evaluation.bands import band_verdicts
+from fdn.evaluation.bands import MOTION_LABELS, band_verdicts
 from fdn.evaluation.baselines import BASELINE_NAMES
 from fdn.evaluation.kitti_eigen import MAX_DEPTH, MIN_DEPTH
 from fdn.evaluation.metrics import METRIC_NAMES, MetricAccumulator
@@ -106,7 +106,7 @@ def metrics_markdown(results: dict[str, Any], title: str = "This checkpoint", cu
 
 def _band_label(kind: str, span: Any) -> str:
     if kind == "by_motion":
-        return {"static": "static scene", "moving": "moving objects"}.get(span, str(span))
+        return MOTION_LABELS.get(span, str(span))
     lo, hi = span
     if kind == "by_distance":
         return f"{lo:g}-{hi:g} m"
