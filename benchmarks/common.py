@@ -172,6 +172,34 @@ def time_alternating(fns: dict[str, Callable[[], Any]], repeats: int, warmup: in
     return {name: timing_record(wall[name], cpu[name]) for name in fns}
 
 
+def _register_kernel_flops() -> None:
+    """Teach torch's flop counter the fused deformable ops (fdn/nn/csrc/deform_im2col.cpp).
+
+    Their matrix products run inside the C++ kernel, below the dispatcher level the counter
+    watches: counted as the GEMMs they do, 2 * pixels * (K*C_in) * C_out each (the same
+    work as the pure-torch path's bmm, so the two paths' rooflines agree).
+    """
+    import torch
+    from torch.utils.flop_counter import flop_registry, register_flop_formula
+
+    from fdn.nn import _ext
+
+    if not _ext.available() or torch.ops.fdn.deform_conv2d_forward in flop_registry:
+        return
+
+    @register_flop_formula(torch.ops.fdn.deform_conv2d_forward)
+    def _forward(input_shape, offset_shape, mask_shape, matrix_shape, *args, out_shape=None, **kwargs) -> int:
+        batch, _, out_h, out_w = offset_shape
+        out_ch, row = matrix_shape
+        return 2 * batch * out_h * out_w * row * out_ch
+
+    @register_flop_formula(torch.ops.fdn.deform_conv2d_backward)
+    def _backward(grad_rows_shape, input_shape, offset_shape, mask_shape, matrix_shape, *args, out_shape=None,
+                  **kwargs) -> int:
+        rows, out_ch = grad_rows_shape
+        return 2 * rows * out_ch * matrix_shape[1]
+
+
 def count_flops(fn: Callable[[], Any]) -> dict[str, Any]:
     """Floating-point operations of one call of ``fn``, counted by torch.utils.flop_counter.
 
@@ -181,6 +209,7 @@ def count_flops(fn: Callable[[], Any]) -> dict[str, Any]:
     """
     from torch.utils.flop_counter import FlopCounterMode
 
+    _register_kernel_flops()
     with FlopCounterMode(display=False) as counter:
         fn()
     by_op = {str(op).removeprefix("aten."): n / 1e9 for op, n in counter.get_flop_counts().get("Global", {}).items()}

@@ -481,6 +481,117 @@ def test_kernel_bfloat16_autocast_close_to_float32():
     assert (out.float() - ref).abs().max() <= 0.02 * ref.abs().max()
 
 
+def _fused_forward(image, offset, mask, matrix, bias, padding, tile_rows, keep_columns):
+    return torch.ops.fdn.deform_conv2d_forward(image, offset, mask, matrix, bias, 3, 3, 1, 1, padding, padding,
+                                               1, 1, tile_rows, keep_columns)
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+@pytest.mark.parametrize("tile_rows", [1, 7, 64, 10_000])
+def test_fused_kernels_tiles_equal_full_im2col_and_reference_gradients(tile_rows, threads):
+    """fdn::deform_conv2d_forward and _backward, any tile size (a remainder tile included) and thread count."""
+    if not _ext.available():
+        pytest.skip(f"C++ deformable kernel unavailable: {_ext.why_unavailable()}")
+    gen = torch.Generator().manual_seed(16)
+    x = torch.randn(2, 8, 9, 11, generator=gen, dtype=torch.float64)
+    w = torch.randn(5, 8, 3, 3, generator=gen, dtype=torch.float64)
+    b = torch.randn(5, generator=gen, dtype=torch.float64)
+    offset = 6 * torch.rand(2, 18, 9, 11, generator=gen, dtype=torch.float64) - 3
+    mask = torch.rand(2, 9, 9, 11, generator=gen, dtype=torch.float64)
+    image = x.permute(0, 2, 3, 1).contiguous()
+    matrix = w.permute(0, 2, 3, 1).reshape(5, 72).contiguous()
+    columns = torch.ops.fdn.deform_im2col(image, offset, mask, 3, 3, 1, 1, 1, 1, 1, 1)
+    expected = (columns.view(-1, 72) @ matrix.t() + b).view(2, 9, 11, 5)
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        out, kept = _fused_forward(image, offset, mask, matrix, b, 1, tile_rows, True)
+        out_local, nothing = _fused_forward(image, offset, mask, matrix, None, 1, tile_rows, False)
+    finally:
+        torch.set_num_threads(before)
+    assert torch.equal(kept, columns)  # the same gather, tile by tile
+    assert nothing.numel() == 0
+    torch.testing.assert_close(out, expected)
+    torch.testing.assert_close(out_local + b, expected)
+    torch.testing.assert_close(out.permute(0, 3, 1, 2), _reference_deform_conv2d(x, offset, w, b, 1, 1, 1, mask))
+    # The input-side backward, tile by tile: the gradients of <grad_out, reference(x, offset, mask)>.
+    grad_out = torch.randn(2, 9, 11, 5, generator=gen, dtype=torch.float64)
+    leaves = [t.clone().requires_grad_(True) for t in (x, offset, mask)]
+    ref = _reference_deform_conv2d(leaves[0], leaves[1], w, None, 1, 1, 1, leaves[2])
+    want = torch.autograd.grad((ref * grad_out.permute(0, 3, 1, 2)).sum(), leaves)
+    torch.set_num_threads(threads)
+    try:
+        got = torch.ops.fdn.deform_conv2d_backward(grad_out.view(-1, 5), image, offset, mask, matrix, 3, 3, 1, 1,
+                                                   1, 1, 1, 1, tile_rows)
+    finally:
+        torch.set_num_threads(before)
+    torch.testing.assert_close(got[0], want[0].permute(0, 2, 3, 1))  # the image gradient is channels-last
+    torch.testing.assert_close(got[1], want[1])
+    torch.testing.assert_close(got[2], want[2])
+
+
+def test_fused_forward_rejects_a_mismatched_weight():
+    if not _ext.available():
+        pytest.skip(f"C++ deformable kernel unavailable: {_ext.why_unavailable()}")
+    image, offset, mask = torch.rand(1, 4, 4, 3), torch.zeros(1, 18, 4, 4), torch.ones(1, 9, 4, 4)
+    with pytest.raises(RuntimeError, match="matrix must be"):
+        _fused_forward(image, offset, mask, torch.rand(2, 26), None, 1, 8, False)
+    with pytest.raises(RuntimeError, match="disagree"):
+        _fused_forward(image, offset, torch.ones(1, 8, 4, 4), torch.rand(2, 27), None, 1, 8, False)
+
+
+def test_offsets_and_mask_are_read_in_place_from_a_channels_last_branch():
+    """The offset branch's channels-last output, split into offsets and mask logits, without copies:
+    the same values and gradients as contiguous copies, with and without gradients."""
+    gen = torch.Generator().manual_seed(17)
+    x = torch.randn(2, 6, 7, 9, generator=gen, dtype=torch.float64).to(memory_format=torch.channels_last)
+    branch = torch.randn(27, 6, 3, 3, generator=gen, dtype=torch.float64)
+    w = torch.randn(4, 6, 3, 3, generator=gen, dtype=torch.float64)
+    x.requires_grad_(True)
+    branch.requires_grad_(True)
+    w.requires_grad_(True)
+
+    def run(contiguous: bool):
+        offset, logits = F.conv2d(x, branch, padding=1).split((18, 9), dim=1)
+        mask = 2 * torch.sigmoid(logits)
+        if contiguous:
+            offset, mask = offset.contiguous(), mask.contiguous()
+        else:
+            assert not offset.is_contiguous()
+        return deform_conv2d(x, offset, w, padding=1, mask=mask)
+
+    strided, copied = run(False), run(True)
+    torch.testing.assert_close(strided, copied)
+    grads = torch.autograd.grad(strided.square().sum(), (x, branch, w))
+    grads_copied = torch.autograd.grad(copied.square().sum(), (x, branch, w))
+    for got, want in zip(grads, grads_copied):
+        torch.testing.assert_close(got, want)
+    with torch.no_grad():
+        torch.testing.assert_close(run(False), copied)
+
+
+def test_kernel_bfloat16_autocast_gradients_close_to_float32():
+    """The training path (columns kept, explicit backward) under CPU autocast."""
+    if not _ext.available():
+        pytest.skip(f"C++ deformable kernel unavailable: {_ext.why_unavailable()}")
+    gen = torch.Generator().manual_seed(18)
+    x = torch.randn(2, 16, 10, 12, generator=gen)
+    w = 0.1 * torch.randn(8, 16, 3, 3, generator=gen)
+    offset = 2 * torch.randn(2, 18, 10, 12, generator=gen)
+    mask = torch.rand(2, 9, 10, 12, generator=gen)
+    leaves = [t.clone().requires_grad_(True) for t in (x, w, offset, mask)]
+    ref = deform_conv2d_reference(leaves[0], leaves[2], leaves[1], None, 1, 1, 1, leaves[3])
+    want = torch.autograd.grad(ref.sum(), leaves)
+    leaves = [t.clone().requires_grad_(True) for t in (x, w, offset, mask)]
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = deform_conv2d(leaves[0], leaves[2], leaves[1], None, 1, 1, 1, leaves[3])
+    assert out.dtype == torch.bfloat16
+    got = torch.autograd.grad(out.float().sum(), leaves)
+    for g, r in zip(got, want):
+        assert g.dtype == torch.float32
+        assert (g - r).abs().max() <= 0.03 * r.abs().max()
+
+
 def test_resolve_precision_and_autocast(monkeypatch):
     from fdn.nn import precision
 

@@ -3,8 +3,9 @@
 `python -m fdn.nn.build` compiles fdn/nn/csrc/*.cpp with g++ against the
 installed torch into fdn/nn/_build/ (scripts/setup.sh runs it, so `make setup`
 builds it); `load()` loads a build that matches the current sources and torch
-version and registers ``torch.ops.fdn.deform_im2col`` (+ backward), the
-deformable convolution's gather, ``torch.ops.fdn.fisheye_pixel_rays``,
+version and registers ``torch.ops.fdn.deform_conv2d_forward`` (+ backward), the
+deformable convolution's gather fused with its GEMM (``deform_im2col``: the gather
+alone), ``torch.ops.fdn.fisheye_pixel_rays``,
 fdn.geometry.camera's per-pixel ray table, ``torch.ops.fdn.photometric_error``
 (+ backward), the objective's per-pixel error of Eq. (8) (fdn.objective.losses), and
 ``torch.ops.fdn.max_pool3x3s2`` (+ backward), the ResNet stem's pooling (fdn.nn.pool).

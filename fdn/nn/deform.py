@@ -21,10 +21,11 @@ Two implementations, tested against the same independent references
 * CPU with the C++ kernel built (fdn/nn/csrc/deform_im2col.cpp, `python -m
   fdn.nn.build`): a bilinear im2col on the channels-last input, modulated by
   the mask, into columns [B, Ho, Wo, K, C] (sampling positions always in
-  float32/float64), one GEMM with the weight (bfloat16 under CPU autocast),
-  and an explicit backward (`_DeformIm2col`: the scatter into per-thread
-  buffers and the offset/mask gradients in one pass) instead of grid_sample's
-  slow backward;
+  float32/float64), multiplied with the weight a cache-sized tile of output
+  pixels at a time (bfloat16 under CPU autocast; without gradients the full
+  columns never exist), and an explicit backward (`_DeformConv2dGemm`: the
+  GEMM's, then the scatter into per-thread buffers and the offset/mask
+  gradients in one pass) instead of grid_sample's slow backward;
 * `deform_conv2d_reference`, pure torch, any device, traceable (used while
   tracing or exporting to ONNX): one `grid_sample` call (bilinear, zeros
   padding, align_corners=True, x_norm = 2x/(W-1) - 1, the project's pixel
@@ -192,9 +193,9 @@ def deform_conv2d(
         [B, C_out, Ho, Wo] with Ho = (H + 2*pad_h - dil_h*(kh-1) - 1)//stride_h + 1.
 
     On CPU with the C++ kernel built (`python -m fdn.nn.build`, run by `make
-    setup`) the sampling is the kernel's bilinear im2col with an explicit
-    backward, and the contraction one GEMM (bfloat16 under autocast); the
-    output then has channels-last strides. Otherwise, and always while tracing
+    setup`) the sampling is the kernel's bilinear im2col, contracted with the
+    weight a cache-sized tile at a time (bfloat16 under autocast), with an
+    explicit backward; the output then has channels-last strides. Otherwise, and always while tracing
     or exporting to ONNX, it is `deform_conv2d_reference` (pure torch).
     """
     geo = _check(input, offset, weight, bias, stride, padding, dilation, mask)
@@ -240,22 +241,57 @@ def _use_kernel(input: Tensor) -> bool:
     return False
 
 
-class _DeformIm2col(torch.autograd.Function):
-    """columns [B, Ho, Wo, K, C] = bilinear taps of input [B, H, W, C] (C++ kernel), explicit backward."""
+#: Bytes of one thread's column tile: it stays in a core's L2 (512 KiB on Zen 2-4,
+#: 1-2 MiB on recent Xeons) between the gather and the GEMM.
+_TILE_BYTES = 384 * 1024
+#: Fewest output pixels per tile: thinner GEMMs lose more to packing the weight than the
+#: cache saves (2-core AMD EPYC, one thread: 64-row tiles of a 32-channel layer took 1.5x
+#: as long as 128-512-row ones, which all timed alike).
+_MIN_TILE_ROWS = 128
+
+
+def _tile_rows(pixels: int, row_values: int, element_size: int) -> int:
+    """Output pixels per tile of the fused im2col + GEMM (fdn::deform_conv2d_forward / _backward).
+
+    As many as fit in _TILE_BYTES, at least _MIN_TILE_ROWS, at most one tile per thread.
+    """
+    per_thread = -(-pixels // max(1, torch.get_num_threads()))
+    fit = _TILE_BYTES // max(1, row_values * element_size)
+    return max(1, min(per_thread, max(_MIN_TILE_ROWS, fit)))
+
+
+class _DeformConv2dGemm(torch.autograd.Function):
+    """out [B, Ho, Wo, C_out] = im2col(image [B, H, W, C]) @ matrix^T + bias (C++ kernel), explicit backward.
+
+    The forward keeps the columns [B, Ho, Wo, K, C] for the weight's gradient
+    (grad_matrix = grad_out^T @ cols, one GEMM); the input side computes grad_cols =
+    grad_out @ matrix a tile at a time and scatters each tile into the image, offset and
+    mask gradients while it is in the cache (fdn::deform_conv2d_backward).
+    """
 
     @staticmethod
-    def forward(ctx, image: Tensor, offset: Tensor, mask: Tensor, params: tuple[int, ...]) -> Tensor:  # type: ignore[override]
-        ctx.save_for_backward(image, offset, mask)
+    def forward(ctx, image: Tensor, offset: Tensor, mask: Tensor, matrix: Tensor,  # type: ignore[override]
+                bias: Tensor | None, params: tuple[int, ...], tile_rows: int) -> Tensor:
+        output, columns = torch.ops.fdn.deform_conv2d_forward(image, offset, mask, matrix, bias, *params,
+                                                              tile_rows, True)
+        ctx.save_for_backward(image, offset, mask, matrix, columns)
         ctx.params = params
-        return torch.ops.fdn.deform_im2col(image, offset, mask, *params)
+        ctx.tile_rows = tile_rows
+        ctx.has_bias = bias is not None
+        return output
 
     @staticmethod
     @once_differentiable
-    def backward(ctx, grad_columns: Tensor):  # type: ignore[override]
-        image, offset, mask = ctx.saved_tensors
-        grad_image, grad_offset, grad_mask = torch.ops.fdn.deform_im2col_backward(
-            grad_columns.contiguous(), image, offset, mask, *ctx.params)
-        return grad_image, grad_offset, grad_mask, None
+    def backward(ctx, grad_output: Tensor):  # type: ignore[override]
+        image, offset, mask, matrix, columns = ctx.saved_tensors
+        grad_rows = grad_output.reshape(-1, matrix.shape[0])  # [B*Ho*Wo, C_out]
+        grad_matrix = grad_rows.t().mm(columns.view(-1, matrix.shape[1])) if ctx.needs_input_grad[3] else None
+        grad_bias = grad_rows.sum(0) if ctx.has_bias and ctx.needs_input_grad[4] else None
+        grad_image = grad_offset = grad_mask = None
+        if any(ctx.needs_input_grad[:3]):  # grad_rows @ matrix a tile at a time, scattered while in cache
+            grad_image, grad_offset, grad_mask = torch.ops.fdn.deform_conv2d_backward(
+                grad_rows, image, offset, mask, matrix, *ctx.params, ctx.tile_rows)
+        return grad_image, grad_offset, grad_mask, grad_matrix, grad_bias, None, None
 
 
 def _deform_conv2d_kernel(input: Tensor, offset: Tensor, weight: Tensor, bias: Tensor | None,
@@ -264,19 +300,18 @@ def _deform_conv2d_kernel(input: Tensor, offset: Tensor, weight: Tensor, bias: T
     out_ch, in_per_group, kh, kw = weight.shape
     taps = kh * kw
     dtype = input.dtype
-    # Under CPU autocast the gather runs in bfloat16 too (half the memory
+    # Under CPU autocast the gather and the GEMM run in bfloat16 (half the memory
     # traffic); positions and the modulation stay in the accumulation type.
     if dtype == torch.float32 and torch.is_autocast_enabled("cpu") \
             and torch.get_autocast_dtype("cpu") == torch.bfloat16:
         dtype = torch.bfloat16
     acc = torch.float64 if dtype == torch.float64 else torch.float32
     image = input.to(dtype).permute(0, 2, 3, 1).contiguous()  # free when input is channels-last
-    offset = offset.to(acc).contiguous()
+    # Any strides: the kernel reads the offset branch's channels-last output in place.
+    offset = offset.to(acc)
     if mask is None:
         mask = torch.ones(batch, geo.offset_groups * taps, geo.out_h, geo.out_w, dtype=acc, device=input.device)
-    mask = mask.to(acc).contiguous()
-    params = (kh, kw, *geo.stride, *geo.padding, *geo.dilation)
-    columns = _DeformIm2col.apply(image, offset, mask, params)  # [B, Ho, Wo, K, C]
+    mask = mask.to(acc)
     # Weight as [C_out, K*C_in] in the columns' (tap, channel) order; conv
     # groups become a block-diagonal matrix (exact; groups are 1 in fdn's nets).
     if geo.groups == 1:
@@ -285,8 +320,17 @@ def _deform_conv2d_kernel(input: Tensor, offset: Tensor, weight: Tensor, bias: T
         blocks = weight.reshape(geo.groups, out_ch // geo.groups, in_per_group * taps)
         matrix = torch.block_diag(*blocks.unbind(0)).reshape(out_ch, in_ch, taps).transpose(1, 2)
         matrix = matrix.reshape(out_ch, taps * in_ch)
-    output = F.linear(columns.reshape(-1, taps * in_ch), matrix, bias)
-    return output.view(batch, geo.out_h, geo.out_w, out_ch).permute(0, 3, 1, 2)
+    matrix = matrix.to(dtype).contiguous()
+    bias = bias.to(dtype) if bias is not None else None
+    params = (kh, kw, *geo.stride, *geo.padding, *geo.dilation)
+    tile = _tile_rows(batch * geo.out_h * geo.out_w, taps * in_ch, image.element_size())
+    needs_grad = torch.is_grad_enabled() and any(
+        t is not None and t.requires_grad for t in (image, offset, mask, matrix, bias))
+    if needs_grad:
+        output = _DeformConv2dGemm.apply(image, offset, mask, matrix, bias, params, tile)
+    else:  # inference: the columns live one tile at a time
+        output, _ = torch.ops.fdn.deform_conv2d_forward(image, offset, mask, matrix, bias, *params, tile, False)
+    return output.permute(0, 3, 1, 2)  # [B, C_out, Ho, Wo] with channels-last strides
 
 
 def _deform_conv2d_grid_sample(input: Tensor, offset: Tensor, weight: Tensor, bias: Tensor | None,
