@@ -53,6 +53,7 @@ from typing import Any
 
 from benchmarks.common import RESULTS, ROOT, commit, machine, t_interval, write_json
 from fdn.atomic import atomic_write_text
+from fdn.evaluation.bands import BAND_FAMILIES, band_label
 from fdn.evaluation.report import PAPER_WOODSCAPE
 
 WORK = Path(__file__).resolve().parent / "work"
@@ -339,8 +340,13 @@ def check_against_record(args: argparse.Namespace, dataset: Path) -> int:
     return 1 if problems else 0
 
 
-#: The band families of a run's "bands" (fdn.evaluation.bands) that the seed summary averages.
-BAND_KINDS = {"by_theta": "theta_deg", "by_distance": "range", "by_motion": "motion"}  # family: the key of its span
+#: The band families of a run's "bands" (fdn.evaluation.bands) that the seed summary averages and tables, each
+#: with what its table is by (the static families: the distance and angle bands of the static scene alone).
+_BAND_TITLES = {"by_theta": "incidence angle", "by_distance": "ground-truth distance",
+                "by_motion": "motion (the recorded motion mask)",
+                "static_by_distance": "ground-truth distance on the static scene (the recorded motion mask's complement)",
+                "static_by_theta": "incidence angle on the static scene"}  # fmt: skip
+BAND_KINDS = {kind: BAND_FAMILIES[kind] for kind in _BAND_TITLES}  # family: the key of its span
 
 
 def _config_and_seed(name: str) -> tuple[str, int]:
@@ -459,15 +465,6 @@ def compare_seeds(records: list[dict[str, Any]], reference: str) -> dict[str, An
     return out
 
 
-def _band_label(kind: str, span: Any) -> str:
-    if kind == "by_motion":  # "static" | "moving"
-        from fdn.evaluation.bands import MOTION_LABELS
-
-        return MOTION_LABELS.get(span, str(span))
-    lo, hi = span
-    return f"{lo:g}-{hi:g}" + ("°" if kind == "by_theta" else " m")
-
-
 def summary_markdown(summary: dict[str, Any], baselines: dict[str, Any],
                      comparison: dict[str, Any] | None = None, reference: str = "") -> str:  # fmt: skip
     """The seeds table: mean ± sd over seeds at 40 m, the prior's row below; with ``comparison``
@@ -493,13 +490,12 @@ def summary_markdown(summary: dict[str, Any], baselines: dict[str, Any],
     prior = baselines["prior"]["metrics"]["40"]
     lines.append(f"| per-pixel prior (image-blind) | | {prior['abs_rel']:.3f} | {prior['a1']:.3f} | {prior['rmse']:.2f} | "
                  f"{baselines['prior']['scale']['40']:.3f} | |" + (" | | |" if comparison is not None else ""))  # fmt: skip
-    for kind, what in (("by_theta", "incidence angle"), ("by_distance", "ground-truth distance"),
-                       ("by_motion", "motion (the recorded motion mask)")):
+    for kind, what in _BAND_TITLES.items():
         prior_bands = (baselines["prior"].get("bands") or {}).get(kind)
         banded = {k: e["bands"][kind] for k, e in summary.items() if kind in e.get("bands", {})}
         if not prior_bands or not banded:
             continue
-        labels = [_band_label(kind, b[BAND_KINDS[kind]]) for b in prior_bands]
+        labels = [band_label(kind, b[BAND_KINDS[kind]]) for b in prior_bands]
         lines += ["", f"Abs Rel (40 m) by {what}, mean over seeds; * = beats the prior in that band", "",
                   "| configuration | " + " | ".join(labels) + " |", "|---|" + "---|" * len(labels)]  # fmt: skip
         for config, b in banded.items():
@@ -543,12 +539,9 @@ def breakdown_command(suffix: str, dataset: Path) -> int:
            "model": frames.breakdown(net), "prior": frames.breakdown(fit_baselines(cfg, dataset).net("prior"))}  # fmt: skip
     lines = ["| band | share of pixels | Abs Rel model | Abs Rel prior | d<1.25 model | d<1.25 prior |",
              "|---|---|---|---|---|---|"]
-    for key, label in (("by_distance", "range"), ("by_rows", "rows"), ("by_theta", "theta_deg"), ("by_motion", "motion")):
+    for key, label in BAND_FAMILIES.items():
         for m, b in zip(out["model"].get(key, []), out["prior"].get(key, [])):
-            if key == "by_rows":
-                name = f"image rows {m[label][0]:.2f}-{m[label][1]:.2f}"
-            else:
-                name = _band_label(key, m[label])
+            name = band_label(key, m[label])
             cells = [f"{m['fraction']:.2f}"] + [("–" if v is None else f"{v:.3f}")
                                                 for v in (m["abs_rel"], b["abs_rel"], m["a1"], b["a1"])]  # fmt: skip
             lines.append(f"| {name} | " + " | ".join(cells) + " |")

@@ -136,6 +136,35 @@ def test_motion_bands_split_the_static_scene_from_moving_objects():
         acc.add(pred, gt, moving=moving[:, :2])
 
 
+def test_static_bands_are_the_distance_and_angle_bands_of_the_static_pixels_alone():
+    gt = np.array([[2.0, 4.0, 8.0], [16.0, 30.0, 3.0]])
+    theta = np.array([[10.0, 40.0, 70.0], [100.0, 10.0, 40.0]])
+    moving = np.array([[True, False, False], [False, False, True]])
+    pred = gt * np.array([[3.0, 1.1, 1.2], [0.5, 0.9, 2.0]])  # static relative errors 0.1, 0.2, 0.5, 0.1
+    acc = BandAccumulator(cap=40.0)
+    acc.add(pred, gt, theta=theta, moving=moving)
+    acc.add(pred, gt, theta=theta)  # no motion mask: in every family but the motion and static ones
+    res = acc.results()
+    by_distance, by_theta = res["static_by_distance"], res["static_by_theta"]
+    assert [b["range"] for b in by_distance] == [[0.0, 5.0], [5.0, 10.0], [10.0, 20.0], [20.0, 40.0]]
+    assert [b["pixels"] for b in by_distance] == [1, 1, 1, 1] and [b["pixels"] for b in by_theta] == [1, 1, 1, 1]
+    assert [b["abs_rel"] for b in by_distance] == pytest.approx([0.1, 0.2, 0.5, 0.1])  # 4 m, 8 m, 16 m, 30 m
+    assert [b["a1"] for b in by_distance] == [1.0, 1.0, 0.0, 1.0]  # 16 m predicted at 8 m: ratio 2
+    assert [b["abs_rel"] for b in by_theta] == pytest.approx([0.1, 0.1, 0.2, 0.5])  # 10, 40, 70, 100 degrees
+    assert by_distance[0]["fraction"] == pytest.approx(1 / 12) and res["by_distance"][0]["pixels"] == 6
+    prior = BandAccumulator()
+    prior.add(gt * 1.15, gt, theta=theta, moving=moving)
+    v = band_verdicts(res, prior.results())
+    assert v["static_by_distance"] == [True, False, False, True] and v["static_by_theta"] == [True, True, False, False]
+    text = bands_markdown(res, {"prior": {"bands": prior.results()}})
+    assert "| static 0-5 m | 8% | 0.100 | 1.000 | 0.150 | yes |" in text
+    assert "| static θ 90-180° | 8% | 0.500 | 0.000 | 0.150 | no |" in text
+    before = acc.results()
+    with pytest.raises(ValueError, match="moving mask"):
+        acc.add(pred, gt, theta=theta, moving=moving[:, :2])
+    assert acc.results() == before  # a refused frame leaves every band as it was
+
+
 def test_the_engine_passes_motion_masks_and_names_the_frame_of_a_bad_one():
     gt = np.full((4, 8), 12.0)
     moving = np.zeros((4, 8), bool)

@@ -90,7 +90,9 @@ def test_the_motion_bands_are_summarised_and_tabled_by_name():
     """by_motion's spans are names ("static", "moving"), not ranges: averaged over seeds and labelled as such."""
     def run(static: float, moving: float) -> dict:
         r = _run(static, 0.7, 100)
-        r["bands"] = {"by_motion": [{"motion": "static", "abs_rel": static}, {"motion": "moving", "abs_rel": moving}]}
+        r["bands"] = {"by_motion": [{"motion": "static", "abs_rel": static}, {"motion": "moving", "abs_rel": moving}],
+                      "static_by_distance": [{"range": [0.0, 5.0], "abs_rel": static - 0.05},
+                                             {"range": [5.0, 10.0], "abs_rel": static + 0.05}]}  # fmt: skip
         return r
 
     records = [{"runs": {f"base_seed{s}": run(0.18 + 0.01 * s, 1.2 + 0.1 * s)}} for s in (0, 1)]
@@ -98,10 +100,15 @@ def test_the_motion_bands_are_summarised_and_tabled_by_name():
     assert summary["base"]["bands"]["by_motion"]["ranges"] == ["static", "moving"]
     assert summary["base"]["bands"]["by_motion"]["abs_rel_mean"] == pytest.approx([0.185, 1.25])
     base = {"prior": {"metrics": {"40": {"abs_rel": 0.31, "a1": 0.79, "rmse": 5.6}}, "scale": {"40": 1.0},
-                      "bands": {"by_motion": [{"motion": "static", "abs_rel": 0.2}, {"motion": "moving", "abs_rel": 2.8}]}}}
+                      "bands": {"by_motion": [{"motion": "static", "abs_rel": 0.2}, {"motion": "moving", "abs_rel": 2.8}],
+                                "static_by_distance": [{"range": [0.0, 5.0], "abs_rel": 0.15},
+                                                       {"range": [5.0, 10.0], "abs_rel": 0.22}]}}}  # fmt: skip
     table = absrel.summary_markdown(summary, base)
     assert "| configuration | static scene | moving objects |" in table
     assert "| base | 0.185* | 1.250* |" in table
+    assert summary["base"]["bands"]["static_by_distance"]["abs_rel_mean"] == pytest.approx([0.135, 0.235])
+    assert "by ground-truth distance on the static scene" in table
+    assert "| configuration | static 0-5 m | static 5-10 m |" in table and "| base | 0.135* | 0.235 |" in table
 
 
 @pytest.mark.slow

@@ -16,6 +16,9 @@ bands say where:
   static world; a car moving with the camera explains its pixels best at a far
   distance, so its error is of another kind and the two are reported apart. Frames
   without a motion mask (None) do not count in these bands.
+* ``static_by_distance``, ``static_by_theta``: the distance and incidence bands of the static
+  scene alone (frames with a motion mask only): the bands where the method's static-world
+  assumption holds, so a verdict there is about the method, not about the moving objects.
 
 Every band is pooled over its pixels (a band is a set of pixels, not a mean of
 per-image means), with pixels selected as fdn.evaluation.metrics selects them
@@ -33,17 +36,36 @@ import numpy as np
 from fdn.evaluation.metrics import _match, _to_bool, _to_numpy, evaluation_mask
 from fdn.viz import theta_map
 
-__all__ = ["DISTANCE_EDGES", "MOTION_BANDS", "MOTION_LABELS", "THETA_EDGES", "BandAccumulator", "band_verdicts", "camera_view", "error_breakdown",
-           "theta_degrees"]
+__all__ = ["BAND_FAMILIES", "DISTANCE_EDGES", "MOTION_BANDS", "MOTION_LABELS", "THETA_EDGES", "BandAccumulator", "band_label",
+           "band_verdicts", "camera_view", "error_breakdown", "theta_degrees"]
 
 #: Default distance bands (metres) and incidence-angle bands (degrees).
 DISTANCE_EDGES: tuple[float, ...] = (0.0, 5.0, 10.0, 20.0, 40.0)
 THETA_EDGES: tuple[float, ...] = (0.0, 30.0, 60.0, 90.0, 180.0)
-_KINDS = (("by_distance", "range"), ("by_rows", "rows"), ("by_theta", "theta_deg"), ("by_motion", "motion"))
+#: Every band family of :meth:`BandAccumulator.results`, in report order, with the key of its bands' span.
+BAND_FAMILIES: dict[str, str] = {"by_distance": "range", "by_rows": "rows", "by_theta": "theta_deg", "by_motion": "motion",
+                                 "static_by_distance": "range", "static_by_theta": "theta_deg"}  # fmt: skip
 #: The two bands of ``by_motion``, in order (index 0: not in the motion mask).
 MOTION_BANDS: tuple[str, ...] = ("static", "moving")
 #: How tables name them (fdn.evaluation.report, benchmarks.absrel).
 MOTION_LABELS: dict[str, str] = {"static": "static scene", "moving": "moving objects"}
+
+
+def band_label(kind: str, span: Any) -> str:
+    """How tables name a band of family ``kind`` (:data:`BAND_FAMILIES`): "0-5 m", "θ 30-60°", "rows middle third",
+    "static scene", "static 0-5 m", ...; ``span`` as the band records it."""
+    if kind.startswith("static_"):
+        return "static " + band_label(kind[len("static_"):], span)
+    if kind == "by_motion":
+        return MOTION_LABELS.get(span, str(span))
+    lo, hi = span
+    if kind == "by_distance":
+        return f"{lo:g}-{hi:g} m"
+    if kind == "by_rows":
+        names = {(0.0, 1 / 3): "top third", (1 / 3, 2 / 3): "middle third", (2 / 3, 1.0): "bottom third"}
+        return "rows " + next((n for (a, b), n in names.items() if abs(a - lo) < 1e-9 and abs(b - hi) < 1e-9),
+                              f"{lo:.2f}-{hi:.2f}")  # fmt: skip
+    return f"θ {lo:g}-{hi:g}°"
 
 
 def camera_view(camera: Any) -> tuple[np.ndarray, np.ndarray]:
@@ -65,8 +87,10 @@ class BandAccumulator:
     the ground truth's resolution, theta in degrees, moving bool (pixels of moving objects).
     ``results()``: {"cap", "by_distance": [{"range": [lo, hi], "pixels", "fraction",
     "abs_rel", "a1"}], "by_rows": [{"rows": [r0, r1], ...}], "by_theta": [{"theta_deg": [lo,
-    hi], ...}], "by_motion": [{"motion": "static", ...}, {"motion": "moving", ...}]}
-    (abs_rel / a1 None for an empty band).
+    hi], ...}], "by_motion": [{"motion": "static", ...}, {"motion": "moving", ...}],
+    "static_by_distance": [...], "static_by_theta": [...]} (the static pixels of frames with a
+    motion mask; ``fraction`` is of all evaluated pixels, as for every family); abs_rel / a1
+    None for an empty band.
     """
 
     def __init__(self, cap: float = 40.0, distance_edges: Sequence[float] = DISTANCE_EDGES, row_bands: int = 3,
@@ -81,7 +105,9 @@ class BandAccumulator:
         self.theta_edges = np.asarray(theta_edges, float)
         # per band: pixels, sum of |g - p| / g, count of max ratio < 1.25
         self._sums = {"by_distance": np.zeros((len(distance_edges) - 1, 3)), "by_rows": np.zeros((row_bands, 3)),
-                      "by_theta": np.zeros((len(theta_edges) - 1, 3)), "by_motion": np.zeros((len(MOTION_BANDS), 3))}  # fmt: skip
+                      "by_theta": np.zeros((len(theta_edges) - 1, 3)), "by_motion": np.zeros((len(MOTION_BANDS), 3)),
+                      "static_by_distance": np.zeros((len(distance_edges) - 1, 3)),
+                      "static_by_theta": np.zeros((len(theta_edges) - 1, 3))}  # fmt: skip
 
     @staticmethod
     def _band_of(values: np.ndarray, edges: np.ndarray) -> np.ndarray:
@@ -99,18 +125,27 @@ class BandAccumulator:
         pc = np.clip(p, self.min_distance, self.cap)
         rel = np.where(mask, np.abs(g - pc) / np.where(mask, g, 1.0), 0.0)
         good = mask & (np.maximum(g / np.where(mask, pc, 1.0), pc / np.where(mask, g, 1.0)) < 1.25)
-        self._pool("by_distance", self._band_of(g, self.distance_edges), mask, rel, good)
-        rows = (np.arange(g.shape[0]) * self.row_bands // g.shape[0])[:, None].repeat(g.shape[1], 1)
-        self._pool("by_rows", rows, mask, rel, good)
-        if theta is not None:
-            t = _match("theta", _to_numpy("theta", theta), g.shape)
-            known = np.isfinite(t)
-            self._pool("by_theta", self._band_of(np.where(known, t, 0.0), self.theta_edges), mask & known, rel, good)
-        if moving is not None:
+        m = None
+        if moving is not None:  # checked before anything is pooled: a refused frame leaves every band as it was
             m = _to_bool("moving", moving)
             if m.shape != g.shape:  # a mask is not resampled: it must be at the ground truth's resolution
                 raise ValueError(f"fdn.evaluation.bands: moving mask {m.shape} does not match the ground truth {g.shape}")
+        distance_band = self._band_of(g, self.distance_edges)
+        self._pool("by_distance", distance_band, mask, rel, good)
+        rows = (np.arange(g.shape[0]) * self.row_bands // g.shape[0])[:, None].repeat(g.shape[1], 1)
+        self._pool("by_rows", rows, mask, rel, good)
+        theta_band = known = None
+        if theta is not None:
+            t = _match("theta", _to_numpy("theta", theta), g.shape)
+            known = np.isfinite(t)
+            theta_band = self._band_of(np.where(known, t, 0.0), self.theta_edges)
+            self._pool("by_theta", theta_band, mask & known, rel, good)
+        if m is not None:
             self._pool("by_motion", m.astype(np.int64), mask, rel, good)
+            static = mask & ~m
+            self._pool("static_by_distance", distance_band, static, rel, good)
+            if theta_band is not None:
+                self._pool("static_by_theta", theta_band, static & known, rel, good)
 
     def results(self) -> dict[str, Any]:
         total = max(self._sums["by_distance"][:, 0].sum(), 1.0)
@@ -120,8 +155,9 @@ class BandAccumulator:
             "by_theta": [[float(a), float(b)] for a, b in zip(self.theta_edges, self.theta_edges[1:])],
             "by_motion": list(MOTION_BANDS),
         }
+        spans["static_by_distance"], spans["static_by_theta"] = spans["by_distance"], spans["by_theta"]
         out: dict[str, Any] = {"cap": self.cap}
-        for kind, key in _KINDS:
+        for kind, key in BAND_FAMILIES.items():
             out[kind] = []
             for span, t in zip(spans[kind], self._sums[kind]):
                 n = int(t[0])
@@ -133,11 +169,11 @@ class BandAccumulator:
 def band_verdicts(model: dict[str, Any], reference: dict[str, Any]) -> dict[str, list[bool | None]]:
     """Per band: does ``model`` have a lower Abs Rel than ``reference`` (both :meth:`BandAccumulator.results`)?
 
-    None where either band is empty. Returns {"by_distance": [...], "by_rows": [...], "by_theta": [...],
-    "by_motion": [...]} (a kind that either side lacks, e.g. a record from before it existed: []).
+    None where either band is empty. Returns {family: [...]} for every family of :data:`BAND_FAMILIES` (a
+    family that either side lacks, e.g. a record from before it existed: []).
     """
     out: dict[str, list[bool | None]] = {}
-    for kind, _ in _KINDS:
+    for kind in BAND_FAMILIES:
         pairs = zip(model.get(kind, []), reference.get(kind, []))
         out[kind] = [None if m["abs_rel"] is None or r["abs_rel"] is None else bool(m["abs_rel"] < r["abs_rel"])
                      for m, r in pairs]  # fmt: skip

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 from typing import Any, Iterable
 
-from fdn.evaluation.bands import MOTION_LABELS, band_verdicts
+from fdn.evaluation.bands import BAND_FAMILIES, band_label, band_verdicts
 from fdn.evaluation.baselines import BASELINE_NAMES
 from fdn.evaluation.kitti_eigen import MAX_DEPTH, MIN_DEPTH
 from fdn.evaluation.metrics import METRIC_NAMES, MetricAccumulator
@@ -104,19 +104,6 @@ def metrics_markdown(results: dict[str, Any], title: str = "This checkpoint", cu
     return "\n".join(lines) + "\n" + extra
 
 
-def _band_label(kind: str, span: Any) -> str:
-    if kind == "by_motion":
-        return MOTION_LABELS.get(span, str(span))
-    lo, hi = span
-    if kind == "by_distance":
-        return f"{lo:g}-{hi:g} m"
-    if kind == "by_rows":
-        names = {(0.0, 1 / 3): "top third", (1 / 3, 2 / 3): "middle third", (2 / 3, 1.0): "bottom third"}
-        return "rows " + next((n for (a, b), n in names.items() if abs(a - lo) < 1e-9 and abs(b - hi) < 1e-9),
-                              f"{lo:.2f}-{hi:.2f}")  # fmt: skip
-    return f"θ {lo:g}-{hi:g}°"
-
-
 def bands_markdown(bands: dict[str, Any], baselines: dict[str, Any] | None = None, title: str = "This checkpoint") -> str:
     """The error per band (fdn.evaluation.bands): pooled Abs Rel and d<1.25 of the model and of each baseline,
     with the verdict "beats the prior" per band (bands without pixels are left out)."""
@@ -127,12 +114,11 @@ def bands_markdown(bands: dict[str, Any], baselines: dict[str, Any] | None = Non
         head.append("Beats the prior")
     lines = [f"Error by band at {bands['cap']:g} m (pooled over the band's pixels):", "",
              "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]  # fmt: skip
-    spans = {"by_distance": "range", "by_rows": "rows", "by_theta": "theta_deg", "by_motion": "motion"}
-    for kind, key in spans.items():
+    for kind, key in BAND_FAMILIES.items():
         for k, b in enumerate(bands.get(kind, [])):
             if not b["pixels"]:
                 continue
-            cells = [_band_label(kind, b[key]), f"{100 * b['fraction']:.0f}%", f"{b['abs_rel']:.3f}", f"{b['a1']:.3f}"]
+            cells = [band_label(kind, b[key]), f"{100 * b['fraction']:.0f}%", f"{b['abs_rel']:.3f}", f"{b['a1']:.3f}"]
             for name in names:
                 refs = baselines[name]["bands"].get(kind, [])  # a baseline from before the kind existed: none
                 ref = refs[k] if k < len(refs) else {"abs_rel": None}
