@@ -632,6 +632,72 @@ def fresh_command(files: list[str]) -> int:
     return 0
 
 
+#: ``--rescore`` refuses a checkpoint whose Abs Rel (40 m) now differs from the record's by more than this: it is
+#: not the checkpoint the record scored (retrained or overwritten since), so its new bands would not be the run's.
+RESCORE_TOLERANCE = 1e-4
+
+
+def rescore_record(record: dict[str, Any], evaluate_run: Any, baselines: Any) -> tuple[dict[str, Any], list[str]]:
+    """``record`` with every run's test-split score re-measured by today's evaluation engine (new band families).
+
+    ``evaluate_run(checkpoint) -> fdn.evaluation.evaluate's result`` and ``baselines() -> baseline_rows'`` (the
+    record's test baselines, fitted as the record fitted them) are the measurements (injected: tests pass their
+    own). A run's metrics must reproduce the record's (:data:`RESCORE_TOLERANCE`) or the record is refused,
+    naming the run; a run whose checkpoint is not on this machine keeps its recorded score and is named in the
+    returned list of skipped runs. A merged record (``--summarise``) gets its seed summary, comparison and
+    table again from the new bands.
+    """
+    out = {**record, "runs": {}}
+    skipped: list[str] = []
+    for name, run in record["runs"].items():
+        checkpoint = ROOT / run["checkpoint"]
+        if not checkpoint.is_file():
+            skipped.append(name)
+            out["runs"][name] = run
+            continue
+        res = evaluate_run(checkpoint)
+        was, now = run["metrics"]["40"]["abs_rel"], res["metrics"]["40"]["abs_rel"]
+        if abs(now - was) > RESCORE_TOLERANCE:
+            raise SystemExit(f"--rescore: run {name!r}: {run['checkpoint']} scores Abs Rel {now:.5f} at 40 m, the "
+                             f"record {was:.5f}: not the checkpoint the record scored (retrained since?)")  # fmt: skip
+        out["runs"][name] = {**run, "metrics": res["metrics"], "bands": res.get("bands"), "scale_ratio": res["scale_ratio"]}
+    out["baselines_test"] = baselines()
+    if "summary" in record:
+        reference = record.get("reference") or next(iter(record["summary"]))
+        out["summary"] = summarise_seeds([out])
+        out["comparison"] = compare_seeds([out], reference) if reference in out["summary"] else None
+        out["table_40"] = summary_markdown(out["summary"], out["baselines_test"], out["comparison"], reference)
+    return out, skipped
+
+
+def rescore_command(files: list[str]) -> int:
+    """Re-score the checkpoints of recorded runs on their test split with today's evaluation engine.
+
+    Writes ``<record>_rescored.json`` beside each record: the same record (training commit, curves, steps)
+    with each run's metrics, bands and scale and the test baselines measured again, so band families added
+    since (e.g. the static scene's distance and angle bands) are in it; ``rescored`` names this commit and
+    machine. The metrics themselves must come out as recorded (:func:`rescore_record`).
+    """
+    from fdn.evaluation.evaluate import evaluate
+
+    for name in files:
+        path = Path(name)
+        record = json.loads(path.read_text())
+        kind = next((k for k, text in DATASETS.items() if text == record.get("dataset")), None)
+        if kind is None:
+            raise SystemExit(f"{path}: field 'dataset' is none of benchmarks.absrel's sets ({', '.join(DATASETS)})")
+        dataset = render(kind)
+        overrides = list(record.get("overrides", []))  # the baselines were fitted with the record's common overrides
+        out, skipped = rescore_record(
+            record, lambda ckpt: evaluate(ckpt, dataset, "test", None, pictures=0, baselines=False),
+            lambda: baseline_rows(record["preset"], dataset, overrides, "test"))  # fmt: skip
+        for run_name in skipped:
+            print(f"{path.name}: {run_name}: no checkpoint at {record['runs'][run_name]['checkpoint']}: its recorded score kept")
+        out["rescored"] = {"commit": commit(), "machine": machine(), "skipped": skipped}
+        print(f"wrote {write_json(RESULTS / f'{path.stem}_rescored.json', out)}")
+    return 0
+
+
 def parse_variants(specs: list[str], parser: argparse.ArgumentParser) -> dict[str, list[str]]:
     """``["base:", "hi:data.width=256,data.height=128"]`` -> {"base": [], "hi": ["data.width=256", ...]}.
 
@@ -666,6 +732,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--summarise", nargs="+", metavar="JSON", default=[],
                         help="merge records of other seeds (e.g. two processes) into ablation<tag>.json, or with "
                              "--sweep NAME into sweep_NAME.json")
+    parser.add_argument("--rescore", nargs="+", metavar="JSON", default=None,
+                        help="re-score the recorded runs' checkpoints with today's evaluation (new bands): <record>_rescored.json")
     parser.add_argument("--fresh", nargs="*", metavar="JSON", default=None,
                         help="score the runs of these records (default absrel.json) and the published model on "
                              "freshly rendered scenes of unused seeds: <record>_fresh.json")
@@ -702,6 +770,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.summarise:  # merges records: nothing is rendered or trained
         out_name = f"sweep_{args.sweep}" if args.sweep else f"ablation{suffix}"
         return summarise_command(args.summarise, out_name, args.reference or ("base" if args.sweep else "full"))
+    if args.rescore is not None:  # re-scores recorded checkpoints: nothing is trained
+        return rescore_command(args.rescore)
     if args.fresh is not None:  # scores recorded checkpoints: nothing is trained
         return fresh_command(args.fresh)
     dataset = render(kind)

@@ -174,3 +174,31 @@ def test_a_configuration_of_one_seed_has_no_interval_and_its_record_is_valid_jso
     row = next(r for r in absrel.summary_markdown(summary, base, comparison, "base").splitlines()
                if r.startswith("| ceiling"))  # fmt: skip
     assert "| -0.050 | one seed | 0/1 |" in row
+
+
+def test_rescore_adds_the_new_bands_and_refuses_a_checkpoint_that_scores_otherwise(tmp_path):
+    """--rescore: the recorded runs' checkpoints scored again (new band families), their metrics as recorded."""
+    ckpt = tmp_path / "last.pt"
+    ckpt.write_bytes(b"weights")
+    run = {**_run(0.2, 0.7, 250), "checkpoint": str(ckpt), "curve": [{"step": 0}], "bands": {"by_theta": []}}
+    gone = {**_run(0.3, 0.6, 250), "checkpoint": str(tmp_path / "elsewhere.pt")}
+    record = {"runs": {"base_seed0": run, "lever_seed0": gone}, "reference": "base",
+              "summary": {"base": {}}, "baselines_test": {"old": True}}  # fmt: skip
+    static = [{"range": [0.0, 5.0], "abs_rel": 0.15}]
+    scored = {"metrics": {"40": {"abs_rel": 0.2 + 0.5 * absrel.RESCORE_TOLERANCE, "a1": 0.7, "rmse": 5.0}},
+              "bands": {"by_theta": [], "static_by_distance": static}, "scale_ratio": 1.02}  # fmt: skip
+    prior = {"prior": {"metrics": {"40": {"abs_rel": 0.31, "a1": 0.79, "rmse": 5.6}}, "scale": {"40": 1.0},
+                       "bands": {"static_by_distance": [{"range": [0.0, 5.0], "abs_rel": 0.2}]}}}  # fmt: skip
+    calls: list = []
+    out, skipped = absrel.rescore_record(record, lambda c: calls.append(c) or scored, lambda: prior)
+    assert calls == [ckpt] and skipped == ["lever_seed0"]
+    new = out["runs"]["base_seed0"]
+    assert new["bands"]["static_by_distance"] == static and new["scale_ratio"] == 1.02
+    assert new["curve"] == [{"step": 0}] and new["steps"] == 250  # the training's record kept
+    assert out["runs"]["lever_seed0"] is gone and out["baselines_test"] is prior
+    assert record["runs"]["base_seed0"]["bands"] == {"by_theta": []}  # the input record is not changed
+    assert out["summary"]["base"]["bands"]["static_by_distance"]["abs_rel_mean"] == [0.15]
+    assert "| base | 0.150* |" in out["table_40"]  # the summary's tables from the new bands
+    off = {**scored, "metrics": {"40": {"abs_rel": 0.2 + 2 * absrel.RESCORE_TOLERANCE}}}
+    with pytest.raises(SystemExit, match="run 'base_seed0': .* scores Abs Rel 0.20020 .* the record 0.20000"):
+        absrel.rescore_record(record, lambda c: off, lambda: prior)
