@@ -537,13 +537,14 @@ def breakdown_command(suffix: str, dataset: Path) -> int:
            "checkpoint": "published" if checkpoint == PUBLISHED else str(checkpoint.relative_to(ROOT)),
            "split": "test", "cap": 40.0, "frames": len(frames),
            "model": frames.breakdown(net), "prior": frames.breakdown(fit_baselines(cfg, dataset).net("prior"))}  # fmt: skip
-    lines = ["| band | share of pixels | Abs Rel model | Abs Rel prior | d<1.25 model | d<1.25 prior |",
-             "|---|---|---|---|---|---|"]
+    lines = ["| band | share of pixels | Abs Rel model | Abs Rel prior | d<1.25 model | d<1.25 prior | pred/gt model | "
+             "pred/gt prior |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for key, label in BAND_FAMILIES.items():
         for m, b in zip(out["model"].get(key, []), out["prior"].get(key, [])):
             name = band_label(key, m[label])
             cells = [f"{m['fraction']:.2f}"] + [("–" if v is None else f"{v:.3f}")
                                                 for v in (m["abs_rel"], b["abs_rel"], m["a1"], b["a1"])]  # fmt: skip
+            cells += ["–" if v is None else f"{v:.2f}" for v in (m.get("bias"), b.get("bias"))]
             lines.append(f"| {name} | " + " | ".join(cells) + " |")
     out["table"] = "\n".join(lines)
     print(out["table"])

@@ -80,8 +80,9 @@ def test_verdicts_and_the_band_table():
     v = band_verdicts(m, p)
     assert v["by_distance"] == [True, None, True, False] and v["by_theta"] == [True, None, False, None]
     text = bands_markdown(m, {"prior": {"bands": p}, "constant": {"bands": p}})
-    assert "| 0-5 m | 25% | 0.100 | 1.000 | 0.300 | 0.300 | yes |" in text
-    assert "| θ 60-90° | 50% | 0.333 | 0.000 | 0.200 | 0.200 | no |" in text  # 45 m clamped to the 40 m cap
+    assert "| 0-5 m | 25% | 0.100 | 1.000 | 1.10 | 0.300 | 0.300 | yes |" in text
+    assert "| θ 60-90° | 50% | 0.333 | 0.000 | 1.33 | 0.200 | 0.200 | no |" in text  # 45 m clamped to the 40 m cap
+    assert m["by_distance"][0]["bias"] == pytest.approx(1.1) and m["by_theta"][2]["bias"] == pytest.approx(40 / 30)
     assert "θ 30-60°" not in text  # an empty band has no row
 
 
@@ -128,10 +129,10 @@ def test_motion_bands_split_the_static_scene_from_moving_objects():
     assert band_verdicts(res, prior.results())["by_motion"] == [True, False]
     assert band_verdicts(res, {"by_distance": []})["by_motion"] == []  # a record from before the kind
     text = bands_markdown(res, {"prior": {"bands": prior.results()}})
-    assert "| static scene | 30% | 0.133 | 1.000 | 0.444 | yes |" in text  # 45 m clamped to the 40 m cap
-    assert "| moving objects | 20% | 1.500 | 0.000 | 0.500 | no |" in text
+    assert "| static scene | 30% | 0.133 | 1.000 | 1.06 | 0.444 | yes |" in text  # (1.1 x 1.2 x 0.9) ** (1 / 3)
+    assert "| moving objects | 20% | 1.500 | 0.000 | 2.45 | 0.500 | no |" in text  # sqrt(3 x 2)
     old_prior = {k: v for k, v in prior.results().items() if k != "by_motion"}
-    assert "| moving objects | 20% | 1.500 | 0.000 | – | – |" in bands_markdown(res, {"prior": {"bands": old_prior}})
+    assert "| moving objects | 20% | 1.500 | 0.000 | 2.45 | – | – |" in bands_markdown(res, {"prior": {"bands": old_prior}})
     with pytest.raises(ValueError, match="moving mask"):
         acc.add(pred, gt, moving=moving[:, :2])
 
@@ -157,8 +158,9 @@ def test_static_bands_are_the_distance_and_angle_bands_of_the_static_pixels_alon
     v = band_verdicts(res, prior.results())
     assert v["static_by_distance"] == [True, False, False, True] and v["static_by_theta"] == [True, True, False, False]
     text = bands_markdown(res, {"prior": {"bands": prior.results()}})
-    assert "| static 0-5 m | 8% | 0.100 | 1.000 | 0.150 | yes |" in text
-    assert "| static θ 90-180° | 8% | 0.500 | 0.000 | 0.150 | no |" in text
+    assert "| static 0-5 m | 8% | 0.100 | 1.000 | 1.10 | 0.150 | yes |" in text
+    assert "| static θ 90-180° | 8% | 0.500 | 0.000 | 0.50 | 0.150 | no |" in text  # 16 m predicted at 8 m
+    assert [b["bias"] for b in by_distance] == pytest.approx([1.1, 1.2, 0.5, 0.9])
     before = acc.results()
     with pytest.raises(ValueError, match="moving mask"):
         acc.add(pred, gt, theta=theta, moving=moving[:, :2])

@@ -23,7 +23,9 @@ bands say where:
 Every band is pooled over its pixels (a band is a set of pixels, not a mean of
 per-image means), with pixels selected as fdn.evaluation.metrics selects them
 (ground truth in (min_distance, cap], ``valid``) and predictions clamped to
-[min_distance, cap]. ``fraction`` is a band's share of the evaluated pixels.
+[min_distance, cap]. ``fraction`` is a band's share of the evaluated pixels; ``bias`` the
+geometric mean of prediction / ground truth over the band (1: unbiased, 0.5: predicted at
+half the distance on the typical pixel), which says the direction of an error Abs Rel hides.
 :func:`band_verdicts` says, per band, whether a model beats a reference (the prior).
 """
 
@@ -86,11 +88,11 @@ class BandAccumulator:
     ``add(pred, gt, valid=None, theta=None, moving=None)``: [H, W] each, the prediction at
     the ground truth's resolution, theta in degrees, moving bool (pixels of moving objects).
     ``results()``: {"cap", "by_distance": [{"range": [lo, hi], "pixels", "fraction",
-    "abs_rel", "a1"}], "by_rows": [{"rows": [r0, r1], ...}], "by_theta": [{"theta_deg": [lo,
+    "abs_rel", "a1", "bias"}], "by_rows": [{"rows": [r0, r1], ...}], "by_theta": [{"theta_deg": [lo,
     hi], ...}], "by_motion": [{"motion": "static", ...}, {"motion": "moving", ...}],
     "static_by_distance": [...], "static_by_theta": [...]} (the static pixels of frames with a
-    motion mask; ``fraction`` is of all evaluated pixels, as for every family); abs_rel / a1
-    None for an empty band.
+    motion mask; ``fraction`` is of all evaluated pixels, as for every family); abs_rel / a1 /
+    bias None for an empty band.
     """
 
     def __init__(self, cap: float = 40.0, distance_edges: Sequence[float] = DISTANCE_EDGES, row_bands: int = 3,
@@ -103,20 +105,21 @@ class BandAccumulator:
         self.cap, self.min_distance, self.row_bands = float(cap), float(min_distance), int(row_bands)
         self.distance_edges = np.asarray(distance_edges, float)
         self.theta_edges = np.asarray(theta_edges, float)
-        # per band: pixels, sum of |g - p| / g, count of max ratio < 1.25
-        self._sums = {"by_distance": np.zeros((len(distance_edges) - 1, 3)), "by_rows": np.zeros((row_bands, 3)),
-                      "by_theta": np.zeros((len(theta_edges) - 1, 3)), "by_motion": np.zeros((len(MOTION_BANDS), 3)),
-                      "static_by_distance": np.zeros((len(distance_edges) - 1, 3)),
-                      "static_by_theta": np.zeros((len(theta_edges) - 1, 3))}  # fmt: skip
+        # per band: pixels, sum of |g - p| / g, count of max ratio < 1.25, sum of log(p / g)
+        counts = {"by_distance": len(distance_edges) - 1, "by_rows": row_bands, "by_theta": len(theta_edges) - 1,
+                  "by_motion": len(MOTION_BANDS), "static_by_distance": len(distance_edges) - 1,
+                  "static_by_theta": len(theta_edges) - 1}  # fmt: skip
+        self._sums = {kind: np.zeros((counts[kind], 4)) for kind in BAND_FAMILIES}
 
     @staticmethod
     def _band_of(values: np.ndarray, edges: np.ndarray) -> np.ndarray:
         return np.clip(np.searchsorted(edges, values, side="right") - 1, 0, len(edges) - 2)
 
-    def _pool(self, kind: str, band: np.ndarray, mask: np.ndarray, rel: np.ndarray, good: np.ndarray) -> None:
+    def _pool(self, kind: str, band: np.ndarray, mask: np.ndarray, rel: np.ndarray, good: np.ndarray,
+              log_ratio: np.ndarray) -> None:  # fmt: skip
         for k in range(self._sums[kind].shape[0]):  # a handful of bands, vectorised over pixels
             sel = mask & (band == k)
-            self._sums[kind][k] += (sel.sum(), rel[sel].sum(), good[sel].sum())
+            self._sums[kind][k] += (sel.sum(), rel[sel].sum(), good[sel].sum(), log_ratio[sel].sum())
 
     def add(self, pred: Any, gt: Any, valid: Any = None, theta: Any = None, moving: Any = None) -> None:
         g = _to_numpy("gt", gt)
@@ -125,27 +128,29 @@ class BandAccumulator:
         pc = np.clip(p, self.min_distance, self.cap)
         rel = np.where(mask, np.abs(g - pc) / np.where(mask, g, 1.0), 0.0)
         good = mask & (np.maximum(g / np.where(mask, pc, 1.0), pc / np.where(mask, g, 1.0)) < 1.25)
+        log_ratio = np.where(mask, np.log(np.where(mask, pc, 1.0) / np.where(mask, g, 1.0)), 0.0)
+        pool = (rel, good, log_ratio)
         m = None
         if moving is not None:  # checked before anything is pooled: a refused frame leaves every band as it was
             m = _to_bool("moving", moving)
             if m.shape != g.shape:  # a mask is not resampled: it must be at the ground truth's resolution
                 raise ValueError(f"fdn.evaluation.bands: moving mask {m.shape} does not match the ground truth {g.shape}")
         distance_band = self._band_of(g, self.distance_edges)
-        self._pool("by_distance", distance_band, mask, rel, good)
+        self._pool("by_distance", distance_band, mask, *pool)
         rows = (np.arange(g.shape[0]) * self.row_bands // g.shape[0])[:, None].repeat(g.shape[1], 1)
-        self._pool("by_rows", rows, mask, rel, good)
+        self._pool("by_rows", rows, mask, *pool)
         theta_band = known = None
         if theta is not None:
             t = _match("theta", _to_numpy("theta", theta), g.shape)
             known = np.isfinite(t)
             theta_band = self._band_of(np.where(known, t, 0.0), self.theta_edges)
-            self._pool("by_theta", theta_band, mask & known, rel, good)
+            self._pool("by_theta", theta_band, mask & known, *pool)
         if m is not None:
-            self._pool("by_motion", m.astype(np.int64), mask, rel, good)
+            self._pool("by_motion", m.astype(np.int64), mask, *pool)
             static = mask & ~m
-            self._pool("static_by_distance", distance_band, static, rel, good)
+            self._pool("static_by_distance", distance_band, static, *pool)
             if theta_band is not None:
-                self._pool("static_by_theta", theta_band, static & known, rel, good)
+                self._pool("static_by_theta", theta_band, static & known, *pool)
 
     def results(self) -> dict[str, Any]:
         total = max(self._sums["by_distance"][:, 0].sum(), 1.0)
@@ -162,7 +167,7 @@ class BandAccumulator:
             for span, t in zip(spans[kind], self._sums[kind]):
                 n = int(t[0])
                 out[kind].append({key: span, "pixels": n, "fraction": n / total, "abs_rel": t[1] / n if n else None,
-                                  "a1": t[2] / n if n else None})  # fmt: skip
+                                  "a1": t[2] / n if n else None, "bias": float(np.exp(t[3] / n)) if n else None})  # fmt: skip
         return out
 
 

@@ -105,10 +105,11 @@ def metrics_markdown(results: dict[str, Any], title: str = "This checkpoint", cu
 
 
 def bands_markdown(bands: dict[str, Any], baselines: dict[str, Any] | None = None, title: str = "This checkpoint") -> str:
-    """The error per band (fdn.evaluation.bands): pooled Abs Rel and d<1.25 of the model and of each baseline,
-    with the verdict "beats the prior" per band (bands without pixels are left out)."""
+    """The error per band (fdn.evaluation.bands): pooled Abs Rel, d<1.25 and bias (geometric mean of pred / gt)
+    of the model and Abs Rel of each baseline, with the verdict "beats the prior" per band (bands without
+    pixels are left out)."""
     names = [key for key in BASELINE_NAMES if baselines and baselines.get(key, {}).get("bands")]
-    head = ["Band", "Pixels", f"{title} Abs Rel", "δ<1.25", *(f"{BASELINE_NAMES[k]} Abs Rel" for k in names)]
+    head = ["Band", "Pixels", f"{title} Abs Rel", "δ<1.25", "pred/gt", *(f"{BASELINE_NAMES[k]} Abs Rel" for k in names)]
     verdicts = band_verdicts(bands, baselines["prior"]["bands"]) if "prior" in names else None
     if verdicts is not None:
         head.append("Beats the prior")
@@ -118,7 +119,9 @@ def bands_markdown(bands: dict[str, Any], baselines: dict[str, Any] | None = Non
         for k, b in enumerate(bands.get(kind, [])):
             if not b["pixels"]:
                 continue
-            cells = [band_label(kind, b[key]), f"{100 * b['fraction']:.0f}%", f"{b['abs_rel']:.3f}", f"{b['a1']:.3f}"]
+            bias = b.get("bias")  # None: a record from before bands had it
+            cells = [band_label(kind, b[key]), f"{100 * b['fraction']:.0f}%", f"{b['abs_rel']:.3f}", f"{b['a1']:.3f}",
+                     "–" if bias is None else f"{bias:.2f}"]  # fmt: skip
             for name in names:
                 refs = baselines[name]["bands"].get(kind, [])  # a baseline from before the kind existed: none
                 ref = refs[k] if k < len(refs) else {"abs_rel": None}
