@@ -56,7 +56,7 @@ CHECKPOINT_VERSION = 2  # 2: tensors and plain types only (weights_only); 1 stor
 # Options that change the networks' parameters (or what their outputs mean): a checkpoint
 # trained with one value cannot be resumed with another.
 ARCHITECTURE_KEYS: tuple[str, ...] = (
-    "model.num_layers", "model.norm", "model.deformable", "model.upsample", "model.output",
+    "model.num_layers", "model.norm", "model.deformable", "model.upsample", "model.output", "model.output_mapping",
     "model.min_distance", "model.max_distance", "loss.num_scales",
 )  # fmt: skip
 
@@ -79,6 +79,7 @@ def build_networks(cfg: Config) -> tuple[DistanceNet, PoseNet]:
         output=m.output, min_value=m.min_distance, max_value=m.max_distance,
         scales=tuple(range(cfg.loss.num_scales)),
         init_value=m.init_distance if m.init_distance > 0 else None,
+        mapping=None if m.output_mapping == "auto" else m.output_mapping,
     )  # fmt: skip
     pose_net = PoseNet(num_layers=m.num_layers, norm=m.norm, deformable=m.deformable)
     return distance_net, pose_net

@@ -74,6 +74,10 @@ class ModelConfig:
     min_distance: float = 0.1  # D = a sigma + b constrained to [min, max]
     max_distance: float = 100.0
     output: str = "distance"  # "distance" (fisheye) | "depth" (pinhole, D = 1/(a sigma + b))
+    # How the sigmoid maps to the output: "auto" (the paper's: linear for distance, inverse for
+    # depth) | "linear" (D = a sigma + b) | "inverse" (D = 1/(a sigma + b); on a distance network a
+    # lever, fdn.nn.networks.DistanceNet)
+    output_mapping: str = "auto"
     # > 0: initial output of the distance heads in metres (bias init); 0 = zero biases
     # (sigmoid 0.5: 50 m on 0.1-100 m), the paper's implicit choice
     init_distance: float = 0.0
@@ -232,6 +236,7 @@ RULES: dict[tuple[str, str], Field] = {
     ("model", "norm"): Choice(*typing.get_args(NormKind)),
     ("model", "upsample"): Choice(*typing.get_args(_DECODER_HINTS["upsample"])),
     ("model", "output"): Choice(*typing.get_args(_NET_HINTS["output"])),
+    ("model", "output_mapping"): Choice("auto", *typing.get_args(typing.get_args(_NET_HINTS["mapping"])[0])),
     ("model", "min_distance"): Float(0.0, lo_open=True),
     ("model", "max_distance"): Float(0.0, lo_open=True),
     ("model", "init_distance"): Float(0.0),

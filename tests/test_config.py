@@ -204,7 +204,7 @@ def test_training_config_file_errors(tmp_path):
     bad = tmp_path / "bad.toml"
     cases = {
         "[model]\nnum_layerz = 18": "model.num_layerz: unknown key (known: deformable, init_distance, "
-                                    "max_distance, min_distance, norm, num_layers, output, pose_init, pose_order, upsample)",
+                                    "max_distance, min_distance, norm, num_layers, output, output_mapping, pose_init, pose_order, upsample)",
         "[modle]\nnorm = 'group'": "modle: unknown section (known: model, data, loss, optim, train)",
         "[train]\nbatch_size = 'four'": 'train.batch_size: must be an integer >= 1 (got "four")',
         "[loss]\npercentile = 0": "loss.percentile: must be a number in (0, 100] (got 0)",

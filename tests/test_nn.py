@@ -387,18 +387,46 @@ def test_gradients_reach_every_parameter(net_kind):
     assert not zero, zero
 
 
-@pytest.mark.parametrize("output,value", [("distance", 10.0), ("distance", 0.5), ("depth", 10.0), ("depth", 2.0)])
-def test_initial_output_value(output, value):
+def test_an_inverse_distance_head_is_one_over_a_linear_map_of_the_sigmoid():
+    """model.output_mapping = inverse on a distance network: D = 1 / (a sigma + b), a = 1/min - 1/max, b = 1/max."""
+    net = DistanceNet(deformable=False, output="distance", mapping="inverse", min_value=0.5, max_value=40.0)
+    sigma = torch.tensor([0.0, 0.25, 1.0], dtype=torch.float64)
+    a, b = 1 / 0.5 - 1 / 40.0, 1 / 40.0
+    torch.testing.assert_close(net.to_output(sigma), 1.0 / (a * sigma + b))  # 40 m at sigma 0, 0.5 m at 1
+    assert (net.output, net.mapping) == ("distance", "inverse")
+    assert DistanceNet(deformable=False, output="distance").mapping == "linear"  # the paper's choices
+    assert DistanceNet(deformable=False, output="depth").mapping == "inverse"
+    with pytest.raises(ValueError, match="'mapping' must be"):
+        DistanceNet(deformable=False, mapping="log")
+
+
+def test_output_mapping_reaches_the_network_and_a_resume_refuses_a_change():
+    from fdn.checkpoint import architecture_changes, build_networks
+    from fdn.config import ConfigError, load_config
+
+    inverse = load_config("smoke", ["model.output_mapping=inverse"])
+    net, _ = build_networks(inverse)
+    assert (net.output, net.mapping) == ("distance", "inverse")
+    assert build_networks(load_config("smoke"))[0].mapping == "linear"  # "auto": the paper's
+    assert architecture_changes(load_config("smoke"), inverse) == ["model.output_mapping ('auto' -> 'inverse')"]
+    with pytest.raises(ConfigError, match="model.output_mapping: must be one of"):
+        load_config("smoke", ["model.output_mapping=log"])
+
+
+@pytest.mark.parametrize("output,value,mapping", [("distance", 10.0, None), ("distance", 0.5, None), ("depth", 10.0, None),
+                                                  ("depth", 2.0, None), ("distance", 6.0, "inverse"),
+                                                  ("depth", 6.0, "linear")])  # fmt: skip
+def test_initial_output_value(output, value, mapping):
     # The head biases map a zero pre-activation to `value`; with the heads' weights
     # zeroed too, every output pixel at every scale must equal it exactly.
-    net = DistanceNet(deformable=False, output=output, init_value=value)
+    net = DistanceNet(deformable=False, output=output, init_value=value, mapping=mapping)
     for head in net.decoder.heads.values():
         torch.nn.init.zeros_(head.weight)
     out = net(torch.rand(1, 3, 64, 64))
     for scale, d in out.items():
         torch.testing.assert_close(d, torch.full_like(d, value), rtol=1e-5, atol=1e-5)
     with pytest.raises(ValueError, match="init_value"):
-        DistanceNet(deformable=False, output=output, init_value=200.0)
+        DistanceNet(deformable=False, output=output, init_value=200.0, mapping=mapping)
 
 
 # --- the C++ kernel against the pure-torch reference; dispatch; precision ----

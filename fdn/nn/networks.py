@@ -75,8 +75,14 @@ class DistanceNet(nn.Module):
         norm: "group" (paper, G = 32) or "batch", encoder and decoder.
         deformable: DCNv2 in encoder conv3-conv5 and the decoder conv blocks.
         upsample: "pixelshuffle" (sub-pixel conv, ICNR) or "nearest" (ablation).
-        output: "distance" (fisheye, linear map) or "depth" (pinhole, inverse map).
+        output: "distance" (fisheye) or "depth" (pinhole): the quantity the network predicts.
         min_value, max_value: range of the output, metres.
+        mapping: how the sigmoid becomes the output: "linear" (D = a sigma + b, the paper's
+            fisheye head), "inverse" (D = 1 / (a sigma + b), the paper's pinhole head and
+            monodepth2's disparity) or None: the paper's choice for ``output``. "inverse" on a
+            distance network is a lever, not the paper: the photometric error's sensitivity to
+            D falls as 1 / D^2, which an inverse map's dD / dsigma ~ D^2 balances, so far
+            pixels move as fast, in parallax, as near ones.
         scales: output scales (default 0..3).
         init_value: optional initial output (metres) of every head at initialisation:
             the heads' biases are set so that sigmoid(bias) maps to it. None keeps
@@ -102,12 +108,16 @@ class DistanceNet(nn.Module):
         max_value: float = 100.0,
         scales: tuple[int, ...] = (0, 1, 2, 3),
         init_value: float | None = None,
+        mapping: Literal["linear", "inverse"] | None = None,
     ) -> None:
         super().__init__()
         if output not in ("distance", "depth"):
             raise ValueError(f"{_WHERE}: DistanceNet: 'output' must be 'distance' or 'depth', got {output!r}")
+        if mapping not in (None, "linear", "inverse"):
+            raise ValueError(f"{_WHERE}: DistanceNet: 'mapping' must be 'linear', 'inverse' or None, got {mapping!r}")
         _check_range(min_value, max_value, "min_value", "max_value", "DistanceNet")
         self.output = output
+        self.mapping: str = mapping or ("linear" if output == "distance" else "inverse")
         self.min_value = float(min_value)
         self.max_value = float(max_value)
         self.scales = tuple(scales)
@@ -122,9 +132,9 @@ class DistanceNet(nn.Module):
         if not self.min_value < value < self.max_value:
             raise ValueError(f"{_WHERE}: DistanceNet: 'init_value' must lie in ({self.min_value}, "
                              f"{self.max_value}), got {value!r}")
-        if self.output == "distance":
+        if self.mapping == "linear":
             sigma = (value - self.min_value) / (self.max_value - self.min_value)
-        else:  # depth = 1 / (a sigma + b), a = 1/min - 1/max, b = 1/max
+        else:  # D = 1 / (a sigma + b), a = 1/min - 1/max, b = 1/max
             sigma = (1.0 / value - 1.0 / self.max_value) / (1.0 / self.min_value - 1.0 / self.max_value)
         logit = math.log(sigma / (1.0 - sigma))
         with torch.no_grad():
@@ -132,8 +142,8 @@ class DistanceNet(nn.Module):
                 head.bias.fill_(logit)
 
     def to_output(self, sigma: Tensor) -> Tensor:
-        """Sigmoid -> distance (linear) or depth (inverse), in [min_value, max_value]."""
-        if self.output == "distance":
+        """Sigmoid -> distance or depth through the net's mapping (linear or inverse), in [min_value, max_value]."""
+        if self.mapping == "linear":
             return sigmoid_to_distance(sigma, self.min_value, self.max_value)
         return sigmoid_to_depth(sigma, self.min_value, self.max_value)
 
