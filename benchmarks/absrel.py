@@ -340,6 +340,20 @@ def check_against_record(args: argparse.Namespace, dataset: Path) -> int:
     return 1 if problems else 0
 
 
+def read_record(path: str | Path, option: str) -> dict[str, Any]:
+    """A benchmark record named on the command line; one line naming the option and the file where it cannot be read."""
+    path = Path(path)
+    try:
+        record = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise SystemExit(f"{option} {path}: no such record") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise SystemExit(f"{option} {path}: not a readable JSON record ({exc})") from None
+    if not isinstance(record, dict) or not isinstance(record.get("runs"), dict):
+        raise SystemExit(f"{option} {path}: field 'runs' is missing: not a benchmarks.absrel record")
+    return record
+
+
 #: The band families of a run's "bands" (fdn.evaluation.bands) that the seed summary averages and tables, each
 #: with what its table is by (the static families: the distance and angle bands of the static scene alone).
 _BAND_TITLES = {"by_theta": "incidence angle", "by_distance": "ground-truth distance",
@@ -558,7 +572,7 @@ def summarise_command(files: list[str], out_name: str, reference: str) -> int:
     Adds the per-configuration summary over seeds (:func:`summarise_seeds`), each
     configuration against ``reference`` paired by seed (:func:`compare_seeds`) and the table.
     """
-    records = [json.loads(Path(f).read_text()) for f in files]
+    records = [read_record(f, "--summarise") for f in files]
     names = [name for r in records for name in r["runs"]]
     if len(set(names)) != len(names):
         raise SystemExit(f"--summarise: a run appears in two records: {sorted({n for n in names if names.count(n) > 1})}")
@@ -608,7 +622,7 @@ def fresh_command(files: list[str]) -> int:
 
     for name in files or [str(RESULTS / "absrel.json")]:
         path = Path(name)
-        record = json.loads(path.read_text())
+        record = read_record(path, "--fresh")
         out: dict[str, Any] = {"commit": commit(), "machine": machine(), "record": path.name,
                                "record_commits": sorted({record.get("commit", "")} | set(record.get("commits", []))),
                                "dataset": DATASETS["fresh"], "fresh_frames": count_frames(fresh, "test"),
@@ -683,7 +697,7 @@ def rescore_command(files: list[str]) -> int:
 
     for name in files:
         path = Path(name)
-        record = json.loads(path.read_text())
+        record = read_record(path, "--rescore")
         kind = next((k for k, text in DATASETS.items() if text == record.get("dataset")), None)
         if kind is None:
             raise SystemExit(f"{path}: field 'dataset' is none of benchmarks.absrel's sets ({', '.join(DATASETS)})")

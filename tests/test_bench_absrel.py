@@ -202,3 +202,16 @@ def test_rescore_adds_the_new_bands_and_refuses_a_checkpoint_that_scores_otherwi
     off = {**scored, "metrics": {"40": {"abs_rel": 0.2 + 2 * absrel.RESCORE_TOLERANCE}}}
     with pytest.raises(SystemExit, match="run 'base_seed0': .* scores Abs Rel 0.20020 .* the record 0.20000"):
         absrel.rescore_record(record, lambda c: off, lambda: prior)
+
+
+def test_a_record_that_cannot_be_read_is_one_line_naming_the_option_and_the_file(tmp_path):
+    with pytest.raises(SystemExit, match=r"^--rescore .*missing\.json: no such record$"):
+        absrel.read_record(tmp_path / "missing.json", "--rescore")
+    (tmp_path / "bad.json").write_text("{not json")
+    with pytest.raises(SystemExit, match=r"^--summarise .*bad\.json: not a readable JSON record"):
+        absrel.read_record(tmp_path / "bad.json", "--summarise")
+    (tmp_path / "other.json").write_text('{"commit": "abc"}')
+    with pytest.raises(SystemExit, match="field 'runs' is missing"):
+        absrel.read_record(tmp_path / "other.json", "--fresh")
+    (tmp_path / "ok.json").write_text('{"runs": {}}')
+    assert absrel.read_record(tmp_path / "ok.json", "--fresh") == {"runs": {}}
