@@ -89,8 +89,8 @@ class ExportError(UserError):
 class DistanceHead(nn.Module):
     """The exported graph: DistanceNet at scale 0 with its output mapping.
 
-    forward(image [B, 3, H, W] float32 RGB in [0, 1]) -> [B, 1, H, W] distance
-    (D = a*sigma + b) or depth (D = 1 / (a*sigma + b)) in metres, in
+    forward(image [B, 3, H, W] float32 RGB in [0, 1]) -> [B, 1, H, W] distance or depth through the
+    net's mapping (linear D = a*sigma + b, inverse D = 1 / (a*sigma + b)) in metres, in
     [net.min_value, net.max_value]. The decoder's coarser heads (scales 1-3) are
     not outputs and are pruned from the ONNX graph.
     """
@@ -252,19 +252,21 @@ def build_sidecar(cfg: Config, net: DistanceNet, width: int, height: int, model:
     proto = onnx.load_from_string(model)
     opset = next(o.version for o in proto.opset_import if o.domain in ("", "ai.onnx"))
     d, m = cfg.data, cfg.model
+    mapping = {"linear": "D = a * sigmoid + b with a = max - min, b = min (inside the graph)",
+               "inverse": "D = 1 / (a * sigmoid + b) with a = 1/min - 1/max, b = 1/max (inside the graph)"}[net.mapping]
     if net.output == "distance":
         quantity = {
             "name": "distance",
             "meaning": "Euclidean distance from the camera centre to the surface seen by the pixel, along the "
                        "pixel's ray (the norm of the camera-frame point, not its depth z)",
-            "mapping": "D = a * sigmoid + b with a = max - min, b = min (inside the graph)",
+            "mapping": mapping,
         }
     else:
         quantity = {
             "name": "depth",
             "meaning": "depth z along the optical axis of the pinhole camera (distance = depth / cos(angle to "
                        "the axis) needs the calibration)",
-            "mapping": "D = 1 / (a * sigmoid + b) with a = 1/min - 1/max, b = 1/max (inside the graph)",
+            "mapping": mapping,
         }
     return {
         "format": SIDECAR_FORMAT,

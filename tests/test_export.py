@@ -55,11 +55,12 @@ def _randomise_offsets(net: torch.nn.Module, seed: int) -> int:
     return count
 
 
-@pytest.fixture(scope="module", params=["plain", "deformable"])
+@pytest.fixture(scope="module", params=["plain", "deformable", "inverse"])
 def exported(request, tmp_path_factory):
     deformable = request.param == "deformable"
+    mapping = "inverse" if request.param == "inverse" else "auto"  # a distance net with the inverse head
     cfg = load_config("smoke", [f"model.deformable={str(deformable).lower()}", "model.min_distance=0.5",
-                                "model.max_distance=80.0"])  # fmt: skip
+                                "model.max_distance=80.0", f"model.output_mapping={mapping}"])  # fmt: skip
     torch.manual_seed(3)
     net, _ = build_networks(cfg)
     if deformable:
@@ -138,6 +139,7 @@ def test_graph_and_sidecar(exported):
     assert side["output"]["name"] == "distance" and side["output"]["units"] == "metres"
     assert side["output"]["min"] == 0.5 and side["output"]["max"] == 80.0
     assert "Euclidean" in side["output"]["meaning"]
+    assert side["output"]["mapping"].startswith("D = 1 / (a * sigmoid + b)" if variant == "inverse" else "D = a * sigmoid + b")
     assert side["network"]["deformable"] == (variant == "deformable")
     assert side["preprocessing"]["crop"] == list(cfg.data.crop)
     assert side["verification"]["max_relative_error"] <= TOLERANCE

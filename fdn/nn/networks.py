@@ -82,7 +82,8 @@ class DistanceNet(nn.Module):
             monodepth2's disparity) or None: the paper's choice for ``output``. "inverse" on a
             distance network is a lever, not the paper: the photometric error's sensitivity to
             D falls as 1 / D^2, which an inverse map's dD / dsigma ~ D^2 balances, so far
-            pixels move as fast, in parallax, as near ones.
+            pixels move as fast, in parallax, as near ones (on the synthetic benchmark it did
+            not change the far range's error: README, "The static scene by distance and angle").
         scales: output scales (default 0..3).
         init_value: optional initial output (metres) of every head at initialisation:
             the heads' biases are set so that sigmoid(bias) maps to it. None keeps
