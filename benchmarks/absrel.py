@@ -708,8 +708,9 @@ def rescore_command(files: list[str]) -> int:
             lambda: baseline_rows(record["preset"], dataset, overrides, "test"))  # fmt: skip
         for run_name in skipped:
             print(f"{path.name}: {run_name}: no checkpoint at {record['runs'][run_name]['checkpoint']}: its recorded score kept")
-        out["rescored"] = {"commit": commit(), "machine": machine(), "skipped": skipped}
-        print(f"wrote {write_json(RESULTS / f'{path.stem}_rescored.json', out)}")
+        now = commit()
+        out["rescored"] = {"commit": now, "machine": machine(), "skipped": skipped}
+        print(f"wrote {write_json(RESULTS / f'{path.stem}_rescored.json', out, made_at=now)}")
     return 0
 
 

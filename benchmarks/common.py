@@ -4,8 +4,9 @@ Each benchmark writes ``benchmarks/results/<name>.json`` with at least
 ``{"commit": commit(), "machine": machine(), "results": {...}}`` through
 :func:`write_json`, which keeps two promises of a record:
 
-- **a clean, committed tree**: a record whose commit is "+dirty" (or unknown) is
-  not written to benchmarks/results/<name>.json; it goes to
+- **a clean, committed tree**: a record whose commit is "+dirty" (or unknown), or
+  whose measuring tree was (``made_at``: a re-scoring of runs trained at another
+  commit), is not written to benchmarks/results/<name>.json; it goes to
   ``<name>.dirty.json`` beside it (git ignores those) with a warning, so a
   trial run never overwrites a real record and is never mistaken for one;
 - **no machine paths**: every string that is an absolute path is written
@@ -68,17 +69,20 @@ def scrub_paths(value: Any) -> Any:
     return value
 
 
-def write_json(path: str | os.PathLike[str], payload: dict[str, Any]) -> Path:
+def write_json(path: str | os.PathLike[str], payload: dict[str, Any], made_at: str | None = None) -> Path:
     """Write a benchmark record atomically: paths scrubbed, dirty trees diverted (module docstring).
 
+    ``made_at``: the commit of the tree that measured the payload where that is not ``payload["commit"]``
+    (e.g. ``--rescore``: trained at one commit, scored at this one); either one dirty diverts the record.
     Returns the path actually written.
     """
     path = Path(path)
     payload = scrub_paths(payload)
-    recorded = str(payload.get("commit", "unknown"))
-    if path.resolve().parent == RESULTS.resolve() and (recorded.endswith("+dirty") or recorded == "unknown"):
+    commits = [str(payload.get("commit", "unknown")), *([] if made_at is None else [made_at])]
+    dirty = next((c for c in commits if c.endswith("+dirty") or c == "unknown"), None)
+    if path.resolve().parent == RESULTS.resolve() and dirty is not None:
         diverted = path.with_name(path.stem + ".dirty.json")
-        print(f"[bench] commit {recorded!r} is not a clean committed tree: not a record; wrote {diverted.name} "
+        print(f"[bench] commit {dirty!r} is not a clean committed tree: not a record; wrote {diverted.name} "
               "instead (commit, then re-run to record)")  # fmt: skip
         path = diverted
     atomic.write_json(path, payload)

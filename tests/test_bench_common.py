@@ -27,6 +27,10 @@ def test_dirty_record_is_diverted_and_clean_one_written(tmp_path, monkeypatch):
     assert json.loads(written.read_text())["p"] == "."
     written = common.write_json(tmp_path / "x.json", {"commit": "0" * 40})
     assert written == tmp_path / "x.json" and json.loads(written.read_text())["commit"] == "0" * 40
+    # trained at a clean commit, measured again in a dirty tree (--rescore): diverted all the same
+    written = common.write_json(tmp_path / "y.json", {"commit": "0" * 40}, made_at="1" * 40 + "+dirty")
+    assert written == tmp_path / "y.dirty.json" and not (tmp_path / "y.json").exists()
+    assert common.write_json(tmp_path / "y.json", {"commit": "0" * 40}, made_at="1" * 40) == tmp_path / "y.json"
 
 
 def test_scrub_paths_keeps_a_folder_linked_into_the_tree_relative(tmp_path, monkeypatch):
