@@ -117,6 +117,16 @@ DATASETS["scenes24"] = (DATASETS["full"].replace('name = "absrel"', 'name = "abs
                                  "[splits.train]\n" + "".join(f"{p} = [1, 2, 3, 4, 5, 6, 7, 8]\n"
                                                               for p in ("city", "residential", "suburban")).rstrip()))  # fmt: skip
 
+# Brighter renders (issue 17's lever "exposure and tone mapping of the renders": at the metered
+# exposure ~40-50% of a city or residential frame's pixels are below 30/255, the façades' shadows
+# where the photometric loss has little contrast): the full set's scenes, every split, one stop
+# brighter (the linear radiance doubled before the same tone curve). The ground truth is identical,
+# so a run on it differs from one on the full set only in its images.
+DATASETS["exposure_1ev"] = (DATASETS["full"].replace('name = "absrel"', 'name = "absrel_exposure_1ev"')
+                            .replace('shading = "path"\n', 'shading = "path"\nexposure_ev = 1.0\n')
+                            .replace("# benchmarks/absrel.py: fixed train set (6 scenes)",
+                                     "# benchmarks/absrel.py --data exposure_1ev: one stop brighter; fixed train set (6 scenes)"))  # fmt: skip
+
 # Fresh test scenes (issue 17): seeds no benchmark or gate configuration trains, validates or
 # tests on, rendered exactly as the "full" set; only scored (--fresh), their baselines fitted
 # on the full set's training scenes.
@@ -738,9 +748,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--budget", type=float, default=1200.0, help="training seconds (default 20 min)")
     parser.add_argument("--preset", default="cpu", help="training preset (default: cpu)")
     parser.add_argument("--tiny", action="store_true", help="tiny render and network size: a quick pipeline check")
-    parser.add_argument("--data", choices=("full", "paper_size", "scenes24"), default="full",
+    parser.add_argument("--data", choices=("full", "paper_size", "scenes24", "exposure_1ev"), default="full",
                         help="the benchmark's scenes at 320x240 (full, default) or 640x480 (paper_size: "
-                             "the crop is 512x256 native pixels)")
+                             "the crop is 512x256 native pixels), with 24 training scenes (scenes24) or one "
+                             "stop brighter (exposure_1ev)")
     parser.add_argument("--ablation", action="store_true", help="also train once per ablation flag")
     parser.add_argument("--ablation-only", action="store_true", help="run the ablation without the main benchmark")
     parser.add_argument("--ablation-budget", type=float, default=None, help="seconds per ablation run (default budget/3)")

@@ -23,6 +23,7 @@ from pathlib import Path
 from fdn.errors import UserError
 from synth.dataset import dataset_command, resolve_shard, verify_command
 from synth.release import main_release
+from synth.render import MAX_EXPOSURE_EV
 from synth.suite import render_suite
 from synth.sequence import (MAX_FPS, MAX_SEED, MAX_WORLD_DURATION_S, MIN_FPS, SequenceError, check_seed, parse_size,
                             render_sequence)
@@ -84,6 +85,9 @@ def _parser(prog: str) -> argparse.ArgumentParser:
                    help=f"frames per second, {MIN_FPS:g} to {MAX_FPS:g} (default 30)")
     r.add_argument("--spp", type=_positive_int, default=None, help="samples per pixel of path shading")
     r.add_argument("--shading", choices=("path", "albedo"), default="path")
+    r.add_argument("--exposure-ev", type=_float_in(-MAX_EXPOSURE_EV, MAX_EXPOSURE_EV), default=0.0,
+                   help="path shading: stops added to the metered exposure (default 0; +1 doubles the radiance "
+                        "before the tone curve)")
     r.add_argument("--albedo-samples", type=_positive_int, default=None,
                    help="albedo shading: sub-pixel rays averaged per pixel, a perfect square "
                         "(default 16; 1 = the pixel-centre ray only)")
@@ -168,6 +172,7 @@ def _run(args: argparse.Namespace, prog: str) -> int:
                 fps=args.fps,
                 spp=args.spp,
                 shading=args.shading,
+                exposure_ev=args.exposure_ev,
                 albedo_samples=args.albedo_samples,
                 calib=args.calib,
                 start_time=args.start_time,

@@ -7,6 +7,7 @@ Config (see synth/configs/small.toml)::
     fps = 30
     spp = 8                # path shading samples per pixel (omit: renderer default)
     shading = "path"       # or "albedo"
+    exposure_ev = 0.0      # path shading: stops added to the metered exposure (synth.render)
     calib = "front.json"   # optional WoodScape calibration, relative to the config file
     start_time = 0.0
 
@@ -42,6 +43,7 @@ from fdn.errors import UserError
 from fdn.schema import Bool, Choice, ConfigError, Dict, Field, Float, Int, List, Str, check, config_error, read_toml, show
 from fdn.sources.base import MIN_IMAGE_SIDE
 from synth.io import write_json
+from synth.render import MAX_EXPOSURE_EV
 from synth.presets import PRESETS, load_preset, preset_path
 from synth.sequence import MAX_SEED, SequenceError, frame_complete, parse_size, render_sequence
 
@@ -78,6 +80,7 @@ DATASET_SCHEMA: dict[str, Field] = {
     "start_time": Float(default=0.0),
     "max_depth": Int(1, default=3),  # path length of the path tracer
     "denoise": Bool(default=True),
+    "exposure_ev": Float(-MAX_EXPOSURE_EV, MAX_EXPOSURE_EV, default=0.0),  # path shading only
     # [splits.<split>] <preset> = [seeds]
     # seeds within 32 bits (synth.sequence.MAX_SEED): a larger one would render a smaller one's scene
     "splits": Dict(Dict(List(Int(0, MAX_SEED), min_length=1, unique=True)), keys=SPLITS, min_length=1),
@@ -102,6 +105,8 @@ def load_config(config_path: str | os.PathLike) -> dict[str, Any]:
     if cfg["name"] is None:
         cfg["name"] = path.stem
     cfg.pop("description")
+    if cfg["exposure_ev"] != 0.0 and cfg["shading"] != "path":
+        raise config_error(str(path), "exposure_ev", f"applies to path shading only (shading is {show(cfg['shading'])})")
     if cfg["calib"]:
         c = Path(cfg["calib"])
         c = c if c.is_absolute() else (path.parent / c)
@@ -258,6 +263,7 @@ def render_dataset_shard(
             progress=progress,
             max_depth=cfg["max_depth"],
             denoise=cfg["denoise"],
+            exposure_ev=cfg["exposure_ev"],
         )
     incomplete = [seq["dir"] for seq in manifest["sequences"] if _missing_frames(out_dir / seq["dir"], seq["frames"])]
     if not incomplete:

@@ -177,7 +177,7 @@ def render_release_dataset(
                         seq, world, seed, frames=cfg["frames"], size=tuple(cfg["size"]), fps=cfg["fps"],
                         spp=cfg["spp"], shading=cfg["shading"], calib=calib_paths[name],
                         start_time=cfg["start_time"], progress=progress, max_depth=cfg["max_depth"],
-                        denoise=cfg["denoise"], albedo_samples=albedo_samples,
+                        denoise=cfg["denoise"], albedo_samples=albedo_samples, exposure_ev=cfg["exposure_ev"],
                     )  # fmt: skip
                     for i in range(1, cfg["frames"]):
                         entries.append({"split": split, "sequence": rel, "camera": name, "frames": [i - 1, i],

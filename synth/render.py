@@ -41,7 +41,11 @@ brightness constancy between frames holds for the photometric loss) maps the
 radiance of a white horizontal Lambertian surface under this sun and sky to
 1.0 (like a photographer metering an incident-light reading in full sun);
 an albedo-a surface in full sun is then a, surfaces in shadow get their sky and
-bounce light only. The tone curve :func:`tonemap` is the identity up to
+bounce light only. ``exposure_ev`` offsets that metering by whole or fractional
+stops (linear radiance times 2^ev, before the tone curve), the same for every
+frame: +1 opens the shadows (a residential frame has ~half its pixels below
+30/255 at 0) at the cost of compressing more of the sunlit surfaces into the
+shoulder. The tone curve :func:`tonemap` is the identity up to
 TONE_KNEE = 0.6 and a C1 exponential shoulder towards 1 above it (sunlit
 highlights and the sky near the sun compress instead of clipping). Then the
 sRGB transfer function and rounding to 8 bits; ``rgb`` is exactly what is
@@ -72,6 +76,8 @@ __all__ = [
     "srgb_encode",
     "srgb_decode",
     "tonemap",
+    "check_exposure_ev",
+    "MAX_EXPOSURE_EV",
     "DEFAULT_SPP",
     "DEFAULT_ALBEDO_SAMPLES",
     "subpixel_offsets",
@@ -147,6 +153,21 @@ def srgb_decode(encoded: np.ndarray) -> np.ndarray:
     """Inverse sRGB transfer function: encoded [0, 1] -> linear [0, 1]."""
     x = np.clip(encoded, 0.0, 1.0)
     return np.where(x <= 0.04045, x / 12.92, np.power((x + 0.055) / 1.055, 2.4))
+
+
+#: The exposure offsets a render accepts, stops (2^8 = 256: beyond it a frame is black or white).
+MAX_EXPOSURE_EV = 8.0
+
+
+def check_exposure_ev(value: Any) -> float:
+    """``value`` as a float within +-MAX_EXPOSURE_EV stops, else ValueError saying so."""
+    try:
+        ev = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"exposure_ev must be a number of stops, got {value!r}") from None
+    if not math.isfinite(ev) or abs(ev) > MAX_EXPOSURE_EV:
+        raise ValueError(f"exposure_ev must be within +-{MAX_EXPOSURE_EV:g} stops, got {value!r}")
+    return ev
 
 
 #: Tone curve: identity up to this (exposed, linear) value, then an exponential
@@ -271,6 +292,8 @@ class Renderer:
         sensor: optional SensorEffects (off by default).
         variant: Mitsuba variant override (see select_variant).
         spheres: extra exact spheres (AnalyticSphere) for analytic validation scenes.
+        exposure_ev: path shading: stops added to the metered exposure (linear
+            radiance x 2^exposure_ev before the tone curve); 0 for albedo shading.
     """
 
     def __init__(
@@ -286,9 +309,14 @@ class Renderer:
         variant: str | None = None,
         spheres: Sequence[AnalyticSphere] = (),
         albedo_samples: int | None = None,
+        exposure_ev: float = 0.0,
     ) -> None:
         if shading not in ("path", "albedo"):
             raise ValueError(f"shading must be 'path' or 'albedo', got {shading!r}")
+        exposure_ev = check_exposure_ev(exposure_ev)
+        if exposure_ev != 0.0 and shading != "path":
+            raise ValueError(f"exposure_ev applies to path shading only (got {exposure_ev:g} with {shading!r} shading)")
+        self.exposure_ev = exposure_ev
         spp = DEFAULT_SPP if spp is None else int(spp)
         if spp < 1:
             raise ValueError(f"spp must be >= 1, got {spp}")
@@ -410,7 +438,7 @@ class Renderer:
         self._is_moving = np.array([s.moving is not None for s in specs] + [False] * (n_sph + 1), dtype=bool)
         self._object_ids = np.array([s.object_id for s in specs] + [0] * (n_sph + 1), dtype=np.int32)
         if self.shading == "path":
-            self._exposure = self._calibrate_exposure()
+            self._exposure = self._calibrate_exposure() * 2.0**self.exposure_ev
 
     def _sky_dict(self) -> dict:
         """Mitsuba's analytic sun and sky (Hosek-Wilkie sky + sun disk), towards world.sun_direction."""

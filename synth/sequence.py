@@ -59,8 +59,8 @@ from fdn.sources.base import MIN_IMAGE_SIDE
 from fdn.sources.woodscape import MAX_FRAME_INTERVAL_US, MIN_FRAME_INTERVAL_US
 from synth import scene
 from synth.io import write_json, write_npy, write_ply, write_png
-from synth.render import (DEFAULT_ALBEDO_SAMPLES, DEFAULT_SPP, Renderer, frame_memory_bytes, select_variant,
-                          subpixel_offsets)
+from synth.render import (DEFAULT_ALBEDO_SAMPLES, DEFAULT_SPP, Renderer, check_exposure_ev, frame_memory_bytes,
+                          select_variant, subpixel_offsets)
 
 __all__ = [
     "SequenceError",
@@ -327,6 +327,11 @@ def _build_world(preset: Any, seed: int, duration_s: float):
         raise SequenceError(f"scene preset {preset!r}: {e}") from None
 
 
+#: Render options meta.json gained within format version 1, by shading: the value a folder
+#: rendered before them was rendered with (so that it still resumes).
+_ADDED_OPTIONS = {"path": {"exposure_ev": 0.0}, "albedo": {"exposure_ev": None}}
+
+
 def render_sequence(
     out_dir: str | os.PathLike,
     preset: Any,
@@ -344,6 +349,7 @@ def render_sequence(
     sensor: Any = None,
     albedo_samples: int | None = None,
     max_memory_gb: float | None = None,
+    exposure_ev: float = 0.0,
 ) -> dict[str, Any]:
     """Render (or resume) one sequence folder; see the module docstring for the layout.
 
@@ -354,6 +360,7 @@ def render_sequence(
         square, default synth.render.DEFAULT_ALBEDO_SAMPLES; 1 = pixel-centre lookup).
     max_memory_gb: the memory limit of :func:`check_render_resources` (default $FDN_MAX_MEMORY_GB or
         75 % of the machine's memory, fdn.memory).
+    exposure_ev: path shading: stops added to the renderer's metered exposure (synth.render).
     Returns {"out_dir", "frames", "rendered": [indices], "skipped": [indices], "seconds"}.
     """
 
@@ -372,8 +379,11 @@ def render_sequence(
     albedo_samples_resolved = int(DEFAULT_ALBEDO_SAMPLES if albedo_samples is None else albedo_samples)
     try:
         subpixel_offsets(albedo_samples_resolved)
+        exposure_ev = check_exposure_ev(exposure_ev)
     except ValueError as e:
         raise SequenceError(str(e)) from None
+    if exposure_ev != 0.0 and shading != "path":
+        raise SequenceError(f"exposure_ev applies to path shading only (got {exposure_ev:g} with {shading!r} shading)")
     # before the calibration, the world or meta.json: a size the machine cannot render is refused first
     check_render_resources(out_dir, frames, (width, height), shading, spp_resolved, albedo_samples_resolved,
                            max_memory_gb)  # fmt: skip
@@ -386,7 +396,7 @@ def render_sequence(
             lock.acquire(out_dir)  # before meta.json is read: a killed run may have left its temp file
         return _render_locked(
             out_dir, lock, preset, seed, frames, (width, height), fps, spp_resolved, shading, calib_path, camera,
-            start_time, progress, max_depth, denoise, sensor, albedo_samples_resolved,
+            start_time, progress, max_depth, denoise, sensor, albedo_samples_resolved, exposure_ev,
         )  # fmt: skip
     finally:
         lock.close()
@@ -395,7 +405,7 @@ def render_sequence(
 def _render_locked(
     out_dir: Path, lock: _FolderLock, preset: Any, seed: int, frames: int, size: tuple[int, int], fps: float,
     spp_resolved: int, shading: str, calib_path: Path, camera: Any, start_time: float, progress: bool,
-    max_depth: int, denoise: bool, sensor: Any, albedo_samples_resolved: int,
+    max_depth: int, denoise: bool, sensor: Any, albedo_samples_resolved: int, exposure_ev: float,
 ) -> dict[str, Any]:  # fmt: skip
     """render_sequence after its arguments are checked; takes the folder lock once the folder exists."""
 
@@ -432,6 +442,7 @@ def _render_locked(
         "start_time": float(start_time),
         "max_depth": int(max_depth) if shading == "path" else None,
         "denoise": bool(denoise) if shading == "path" else None,
+        "exposure_ev": exposure_ev if shading == "path" else None,
         "calibration": calibration,
         "sensor": None if sensor is None or not sensor.active() else dataclasses.asdict(sensor),
         "format_version": SEQUENCE_FORMAT_VERSION,
@@ -442,6 +453,8 @@ def _render_locked(
         frames_total = max(frames, int(old_meta.get("frames", frames)))
         # compare through JSON so tuples / lists and int / float spellings agree
         new_options = json.loads(json.dumps(options))
+        # an option added after a folder was rendered reads as the value it was rendered with
+        old_options = {**_ADDED_OPTIONS.get(old_options.get("shading"), {}), **old_options}
         diff = sorted(k for k in set(old_options) | set(new_options) if old_options.get(k) != new_options.get(k))
         if diff:
             raise SequenceError(
@@ -495,7 +508,7 @@ def _render_locked(
     if todo:
         renderer = Renderer(
             world, camera, shading=shading, spp=spp_resolved, seed=seed_value, max_depth=max_depth, denoise=denoise, sensor=sensor,
-            albedo_samples=albedo_samples_resolved,
+            albedo_samples=albedo_samples_resolved, exposure_ev=exposure_ev,
         )
         bar = None
         if progress:

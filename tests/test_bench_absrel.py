@@ -156,6 +156,21 @@ def test_the_24_scene_set_is_the_full_set_with_more_training_scenes(tmp_path):
     assert not held_out & set().union(*seeds.values())
 
 
+def test_the_brighter_set_is_the_full_set_one_stop_up(tmp_path):
+    """--data exposure_1ev differs from the full set only in its exposure (and name)."""
+    from synth.dataset import load_config as load_dataset_config
+
+    configs = {}
+    for kind in ("full", "exposure_1ev"):
+        path = tmp_path / f"{kind}.toml"
+        path.write_text(absrel.DATASETS[kind])
+        configs[kind] = load_dataset_config(path)
+    full, bright = configs["full"], configs["exposure_1ev"]
+    assert full["exposure_ev"] == 0.0 and bright["exposure_ev"] == 1.0
+    assert {k: v for k, v in bright.items() if k not in ("exposure_ev", "name")} == \
+        {k: v for k, v in full.items() if k not in ("exposure_ev", "name")}  # fmt: skip
+
+
 def test_a_configuration_of_one_seed_has_no_interval_and_its_record_is_valid_json(tmp_path):
     """A one-seed configuration (e.g. a supervised ceiling beside two-seed levers) reads "one seed",
     its half-widths are None (JSON has no NaN: the writer refuses it) and the table prints no ±."""

@@ -222,7 +222,9 @@ def test_dataset_config_errors(tmp_path):
     bad = tmp_path / "bad.toml"
     cases = {
         "frame = 2": "frame: unknown key (known: name, description, frames, size, fps, spp, shading, calib, "
-                     "start_time, max_depth, denoise, splits)",
+                     "start_time, max_depth, denoise, exposure_ev, splits)",
+        "exposure_ev = 9": "exposure_ev: must be a number in [-8, 8] (got 9)",
+        'shading = "albedo"\nexposure_ev = 1': 'exposure_ev: applies to path shading only (shading is "albedo")',
         'frames = "two"': 'frames: must be an integer >= 1 (got "two")',
         "fps = 0": "fps: must be a number > 0 (got 0)",
         'shading = "flat"': 'shading: must be one of "path", "albedo" (got "flat")',

@@ -11,7 +11,8 @@ import pytest
 import torch
 
 from fdn.geometry.camera import FisheyeCamera
-from synth.render import AnalyticSphere, Renderer, SensorEffects, denoise_demodulated, srgb_decode, srgb_encode
+from synth.render import (AnalyticSphere, Renderer, SensorEffects, denoise_demodulated, srgb_decode, srgb_encode,
+                          tonemap)
 from synth.sequence import default_calibration_path
 from synth.trajectory import Centreline, EgoTrajectory, PathFollower, SpeedProfile
 from synth.world import MovingObject, Surface, World
@@ -385,6 +386,34 @@ def test_bad_options(front):
         Renderer(world, front.resized(32, 24), shading="phong")
     with pytest.raises(ValueError, match="spp"):
         Renderer(world, front.resized(32, 24), spp=0)
+    with pytest.raises(ValueError, match="exposure_ev applies to path shading only"):
+        Renderer(world, front.resized(32, 24), shading="albedo", exposure_ev=1.0)
+    for bad in (float("nan"), 9.0, "bright"):
+        with pytest.raises(ValueError, match="exposure_ev must be"):
+            Renderer(world, front.resized(32, 24), exposure_ev=bad)
+
+
+def test_exposure_ev_is_a_gain_on_linear_radiance(front):
+    """+1 / -1 stop doubles / halves the linear radiance of every pixel below the tone curve's knee
+    (same sampler seeds, so the same paths): checked through the sRGB decode of the 8-bit output,
+    and the shoulder compresses instead of clipping at +2 stops."""
+    cam = front.resized(64, 48)
+    world = _world([_quad("ground", [-300, -300, 0], [600, 0, 0], [0, 600, 0], 4.0, texture="grey", category="road"),
+                    trimesh_box(np.array([6.0, -3.0, 0.0]), np.array([8.0, 1.0, 5.0]))])
+    lin = {ev: srgb_decode(Renderer(world, cam, shading="path", spp=4, seed=3, exposure_ev=ev).frame(0.0, 0)["rgb"])
+           for ev in (-1.0, 0.0, 1.0, 2.0)}
+    valid = Renderer(world, cam, shading="albedo").valid
+    mid = valid[..., None] & (lin[0.0] > 0.03) & (lin[0.0] < 0.25)  # x2 stays below the knee (0.6)
+    assert mid.sum() > 300
+    # 8-bit sRGB steps are ~1% of linear value at these levels; a wrong gain (2^0.9, 2^1.1) is 7% off
+    assert np.median(lin[1.0][mid] / lin[0.0][mid]) == pytest.approx(2.0, rel=0.01)
+    assert np.abs(lin[1.0][mid] / lin[0.0][mid] - 2.0).max() < 0.1
+    assert np.median(lin[-1.0][mid] / lin[0.0][mid]) == pytest.approx(0.5, rel=0.02)
+    # at +2 stops much of the scene is past the knee: the tone curve's shoulder, not a clip at 1
+    lit = valid[..., None] & (lin[0.0] > 0.03) & (lin[0.0] < 0.3)  # 0.12-1.2 exposed
+    shoulder = lit & (lin[0.0] > 0.2)
+    assert shoulder.sum() > 50 and lin[2.0][shoulder].max() < 0.95
+    assert np.abs(lin[2.0][lit] - tonemap(4.0 * lin[0.0][lit])).max() < 0.03
 
 
 def test_sensor_effects(front):

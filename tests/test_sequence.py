@@ -103,6 +103,13 @@ def test_layout_readers_resume(tmp_path, monkeypatch):
         render_sequence(out, world, 0, **{**kw, "fps": 15})
     with pytest.raises(SequenceError, match="size"):
         render_sequence(out, world, 0, **{**kw, "size": (32, 24)})
+    with pytest.raises(SequenceError, match="exposure_ev applies to path shading only"):
+        render_sequence(out, world, 0, **{**kw, "exposure_ev": 1.0})
+    # a folder rendered before meta.json had exposure_ev resumes (it was rendered at 0)
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["options"].pop("exposure_ev") is None
+    (out / "meta.json").write_text(json.dumps(meta))
+    assert render_sequence(out, world, 0, **kw)["rendered"] == []
 
     # interrupted render: an exception at frame 2; the re-run completes the rest
     out2 = tmp_path / "interrupted"
@@ -388,3 +395,25 @@ def test_seeds_beyond_32_bits_are_refused(tmp_path, capsys):
         load_config(bad)
     bad.write_text('frames = 2\n[splits.train]\ncity = [1, 4294967295]\n')
     assert load_config(bad)["splits"]["train"]["city"] == [1, 4294967295]
+
+
+def test_exposure_is_a_render_option(tmp_path):
+    """exposure_ev is recorded in meta.json; a folder is resumed only at its own exposure, and one
+    rendered before the option existed reads as exposure 0."""
+    world = _small_world()
+    out = tmp_path / "path"
+    kw = dict(frames=1, size=(32, 24), fps=10, spp=1, progress=False)
+    render_sequence(out, world, 0, **kw)
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["options"]["exposure_ev"] == 0.0
+    meta["options"].pop("exposure_ev")
+    (out / "meta.json").write_text(json.dumps(meta))
+    assert render_sequence(out, world, 0, **kw)["rendered"] == []
+    with pytest.raises(SequenceError, match=r"different options \(exposure_ev\)"):
+        render_sequence(out, world, 0, **{**kw, "exposure_ev": 1.0})
+    with pytest.raises(SequenceError, match="exposure_ev must be within"):
+        render_sequence(tmp_path / "bad", world, 0, **{**kw, "exposure_ev": float("inf")})
+    brighter = tmp_path / "brighter"
+    render_sequence(brighter, world, 0, **{**kw, "exposure_ev": 1.0})
+    assert json.loads((brighter / "meta.json").read_text())["options"]["exposure_ev"] == 1.0
+    assert SequenceFolder(brighter).rgb(0).mean() > SequenceFolder(out).rgb(0).mean() + 10
