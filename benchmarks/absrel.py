@@ -590,6 +590,11 @@ def summarise_command(files: list[str], out_name: str, reference: str) -> int:
               "seeds": sorted({_config_and_seed(n)[1] for n in names}),
               "commits": sorted({r["commit"] for r in records}), "merged_from": [Path(f).name for f in files],
               "notes": [r.get("note") for r in records]}  # fmt: skip
+    datasets = {Path(f).name: r.get("dataset") for f, r in zip(files, records)}
+    if len(set(datasets.values())) > 1:  # e.g. a lever on the renders against runs on the full set
+        merged["datasets"] = datasets
+        print("--summarise: the records were trained on different datasets (their 'dataset' is in 'datasets'); "
+              f"the image-blind baselines are {Path(files[0]).name}'s")
     merged["summary"] = summarise_seeds(records)
     merged["reference"] = reference
     merged["comparison"] = compare_seeds(records, reference)

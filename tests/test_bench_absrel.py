@@ -230,3 +230,25 @@ def test_a_record_that_cannot_be_read_is_one_line_naming_the_option_and_the_file
         absrel.read_record(tmp_path / "other.json", "--fresh")
     (tmp_path / "ok.json").write_text('{"runs": {}}')
     assert absrel.read_record(tmp_path / "ok.json", "--fresh") == {"runs": {}}
+
+
+def test_summarise_names_each_records_dataset_where_they_differ(tmp_path, monkeypatch, capsys):
+    """A lever on the renders (another dataset) merged with runs on the full set keeps both datasets."""
+    import json
+
+    monkeypatch.setattr(absrel, "RESULTS", tmp_path)
+    monkeypatch.setattr(absrel, "write_json", lambda path, payload: (path.write_text(json.dumps(payload)), path)[1])
+    base = {"prior": {"metrics": {"40": {"abs_rel": 0.31, "a1": 0.79, "rmse": 5.6}}, "scale": {"40": 1.0}}}
+    files = []
+    for name, dataset, runs in (("a.json", "full", {"base_seed0": _run(0.22, 0.7, 250), "base_seed1": _run(0.23, 0.7, 250)}),
+                                ("b.json", "bright", {"ev1_seed0": _run(0.20, 0.7, 250), "ev1_seed1": _run(0.21, 0.7, 250)})):
+        (tmp_path / name).write_text(json.dumps({"commit": "c", "dataset": dataset, "baselines_test": base, "runs": runs}))
+        files.append(str(tmp_path / name))
+    assert absrel.summarise_command(files, "sweep_x", "base") == 0
+    merged = json.loads((tmp_path / "sweep_x.json").read_text())
+    assert merged["datasets"] == {"a.json": "full", "b.json": "bright"}
+    assert merged["comparison"]["ev1"]["delta_mean"] == pytest.approx(-0.02)
+    assert "trained on different datasets" in capsys.readouterr().out
+    # one dataset: no "datasets" key
+    assert absrel.summarise_command(files[:1], "sweep_y", "base") == 0
+    assert "datasets" not in json.loads((tmp_path / "sweep_y.json").read_text())
