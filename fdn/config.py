@@ -133,6 +133,10 @@ class LossConfig:
     gamma: float = 0.001  # cross-sequence distance consistency weight, Eq. (12)
     percentile: float = 95.0  # photometric errors above this percentile get zero gradient
     automask: bool = True  # static-pixel mask omega, Eq. (10)
+    # omega removes a pixel only where the unwarped sources also fit it to within this
+    # photometric error (it barely changes between frames: a car at the ego's speed, the sky);
+    # a far surface estimated too near then still counts (fdn.objective.losses.automask); 0 = Eq. (10)
+    automask_identity_limit: float = 0.0
     ego_mask: bool = True  # M_{t->t'}: pixels without a valid projection are ignored
     backward_sequence: bool = True  # warps I_t -> I_{t-1}, I_{t+1} (ablation: false)
     csdcl: bool = True  # Eq. (12) over every pair of the snippet (ablation: false)
@@ -257,6 +261,7 @@ RULES: dict[tuple[str, str], Field] = {
     ("data", "max_snippets"): Int(0),
     ("loss", "alpha"): Float(0.0, 1.0),
     ("loss", "beta"): Float(0.0),
+    ("loss", "automask_identity_limit"): Float(0.0),
     ("loss", "gamma"): Float(0.0),
     ("loss", "percentile"): Float(0.0, 100.0, lo_open=True),
     ("loss", "num_scales"): Int(1, len(NUM_CH_DEC)),  # one distance head per decoder stage

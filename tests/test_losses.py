@@ -154,6 +154,12 @@ def test_automask_constructed_case():
     assert torch.all(tie == 0)
     sentinel = L.automask([torch.full((1, 1, 1, 1), L.INVALID_ERROR)], [torch.full((1, 1, 1, 1), 1.0)])
     assert torch.all(sentinel == 0)
+    # identity_limit 0.1: pixel 1 (warped 0.5 worse than identity 0.2, which is above the limit) now counts;
+    # pixel 2 (identity 0.05: barely changes) is still removed; an invalid warp still never counts
+    limited = L.automask(warped, identity, identity_limit=0.1)
+    np.testing.assert_array_equal(limited.numpy().ravel(), [1.0, 1.0, 0.0, 1.0])
+    assert torch.all(L.automask([torch.full((1, 1, 1, 1), L.INVALID_ERROR)], [torch.full((1, 1, 1, 1), 1.0)],
+                                identity_limit=0.1) == 0)  # fmt: skip
     # optional tie noise is reproducible
     g1, g2 = torch.Generator().manual_seed(0), torch.Generator().manual_seed(0)
     n1 = L.automask([torch.full((1, 1, 8, 8), 0.3)], [torch.full((1, 1, 8, 8), 0.3)], 1e-5, g1)

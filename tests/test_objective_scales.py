@@ -17,6 +17,9 @@ one-pixel reach of the bilinear sampler's gradient, and 3 pixels at 1/8 of the r
    toward k = 1 from both sides and gradient descent on k from 0.6, 1.6 or 2.0 reaches the
    truth to within 10%; the same map upsampled to the input resolution (monodepth2,
    scale_resolution="input") stalls from 1.6 and 2.0.
+3. The static-pixel mask's limit (loss.automask_identity_limit): a far road estimated far too
+   near is partly removed by Eq. (10) and wholly kept with the limit, while a patch that
+   moves with the camera is removed either way.
 """
 
 from __future__ import annotations
@@ -179,3 +182,46 @@ def test_upsampled_to_the_input_the_coarse_scale_stalls_beyond_a_pixel(road, sta
     upsampled = _descend(road, start, "input")
     print(f"from k = {start}: upsampled -> {upsampled:.3f}")
     assert abs(upsampled - 1.0) > 0.15, upsampled
+
+
+
+
+def test_the_identity_limit_keeps_a_far_surface_estimated_too_near(road):
+    """Eq. (10) removes every pixel that the warp fits worse than no warp at all. A far surface
+    whose distance is far too small (the constant start: 6 m for 20-40 m) is often such a
+    pixel: removed, it gets no gradient and cannot learn (issue 17's far range). With
+    loss.automask_identity_limit it counts as long as it changes between frames, its gradient
+    that of no automask; a patch that moves with the camera (the same pixels in every frame,
+    a car at the ego's speed) is removed either way. Scale 0, the distance 0.3x the truth."""
+    cam, images, truth, poses, _ = road
+    images = images.clone()
+    far = (truth[1] > 8.0) & (truth[1] < 30.0)
+    rows, cols = torch.nonzero(far[0, 0], as_tuple=True)
+    r0, c0 = int(rows.float().median()), int(cols.float().median())
+    car = torch.zeros_like(far)
+    car[..., r0 - 3 : r0 + 3, c0 - 12 : c0 + 12] = True
+    images[0, 0][:, car[0, 0]] = images[0, 1][:, car[0, 0]]  # the same pixels in every frame
+    images[0, 2][:, car[0, 0]] = images[0, 1][:, car[0, 0]]
+    inside = torch.zeros_like(far)  # the car less a 2-px border (in the SSIM windows of counted pixels)
+    inside[..., r0 - 1 : r0 + 1, c0 - 10 : c0 + 10] = True
+    near_car = F.max_pool2d(car.float(), 9, 1, 4) > 0
+    road_far = far & ~near_car
+    assert int(road_far.sum()) > 500
+
+    def gradient(**options) -> torch.Tensor:
+        maps = {f: torch.where(d > 0, d, torch.full_like(d, 50.0)) * 0.3 for f, d in enumerate(truth)}
+        maps[1] = maps[1].clone().requires_grad_(True)
+        opts = objective.ObjectiveOptions(**{**OPTIONS, **options})
+        objective.objective(images, {0: maps}, poses, cam, opts, keep={f: d > 0 for f, d in enumerate(truth)}).total.backward()
+        return maps[1].grad
+
+    eq10, limit, none = gradient(automask=True), gradient(automask=True, automask_identity_limit=0.02), gradient()
+    counted = {name: float((g[road_far] != 0).float().mean()) for name, g in (("eq10", eq10), ("limit", limit))}
+    cosine = float(F.cosine_similarity(limit[road_far], none[road_far], dim=0))
+    print(f"far road counted: Eq. 10 {counted['eq10']:.2f}, with the limit {counted['limit']:.2f}; "
+          f"cosine to no automask's gradient {cosine:.4f}")
+    assert counted["eq10"] < 0.8 and counted["limit"] == 1.0  # measured 0.74
+    assert cosine > 0.999  # the far road's identity errors are all above the limit (median 0.35)
+    assert torch.all(limit[inside] == 0) and torch.all(eq10[inside] == 0)  # the car: removed by both
+    assert bool((none[inside] != 0).any())  # which without the automask it is not
+

@@ -280,6 +280,7 @@ def automask(
     identity_errors: Sequence[Tensor],
     tie_noise: float = 0.0,
     generator: torch.Generator | None = None,
+    identity_limit: float = 0.0,
 ) -> Tensor:
     """Static-pixel mask omega of Eq. (10), float {0, 1} ``[B, 1, H, W]``.
 
@@ -293,6 +294,15 @@ def automask(
     ``tie_noise`` > 0 adds ``tie_noise * N(0, 1)`` to the identity errors before
     the comparison, as monodepth2 does (1e-5) to break ties; it is off by
     default, and reproducible with ``generator``.
+
+    ``identity_limit`` > 0 removes a pixel only where the unwarped sources fit it
+    this well too (its minimum identity error is below the limit): the pixels the
+    paper means, which "do not change their appearance from one frame to the
+    other" (a car at the ego's speed, the sky, a stopped ego), are still removed;
+    a pixel that does change but is warped worse than not at all, typically a far
+    surface whose distance is still far too small, counts and gets the gradient
+    that corrects it. Eq. (10) alone removes such a pixel as long as it is wrong,
+    so it never learns (issue 17's far-range trap). 0: Eq. (10) as it is.
     """
     warped = min_reprojection(warped_errors).detach()
     identity = _stack_errors("identity_errors", identity_errors).detach()
@@ -305,7 +315,10 @@ def automask(
     if tie_noise > 0:
         noise = torch.randn(identity.shape, generator=generator, dtype=identity.dtype, device="cpu")
         identity = identity + tie_noise * noise.to(identity.device)
-    return (warped < identity).to(warped.dtype)
+    omega = warped < identity
+    if identity_limit > 0:
+        omega = omega | ((identity >= identity_limit) & is_valid_error(warped))
+    return omega.to(warped.dtype)
 
 
 def percentile_threshold(error: Tensor, valid: Tensor | None = None, q: float = 95.0) -> Tensor:
@@ -375,6 +388,7 @@ def reprojection_loss(
     alpha: float = 0.85,
     clip_percentile: float | None = 95.0,
     counts: Sequence[Tensor | None] | None = None,
+    automask_identity_limit: float = 0.0,
 ) -> tuple[Tensor, dict[str, Tensor]]:
     """Photometric term of one target frame: Eq. (8) with Eq. (10) and clipping.
 
@@ -385,7 +399,8 @@ def reprojection_loss(
     None per source) where each source may count at all: elsewhere its warped and
     its identity error are the sentinel. Unlike ``valid`` it is applied to the
     finished error, so it does not change the SSIM window of a neighbouring pixel
-    (a choice of sources, not a hole in the warp). Steps: per-source error with ego mask,
+    (a choice of sources, not a hole in the warp). ``automask_identity_limit``: omega's
+    ``identity_limit`` (:func:`automask`). Steps: per-source error with ego mask,
     per-pixel minimum over sources, omega, percentile clipping over the pixels
     that count, mean over those pixels (0 if none).
 
@@ -412,7 +427,7 @@ def reprojection_loss(
             raise ValueError(f"fdn.objective.losses.reprojection_loss: {len(warped)} warped images but "
                              f"{len(sources)} sources")
         identity = [_counted(photometric_error(target, s, alpha), k) for s, k in zip(sources, counts)]
-        omega = automask(errors, identity)
+        omega = automask(errors, identity, identity_limit=automask_identity_limit)
         mask = mask & (omega > 0)
     else:
         omega = torch.ones_like(error)

@@ -99,6 +99,8 @@ class ObjectiveOptions:
     gamma: float = 0.001  # CSDCL weight, Eq. (12)
     percentile: float | None = 95.0  # photometric clipping; None = none
     automask: bool = True  # Eq. (10)
+    # omega removes a pixel only where its identity error is below this too (losses.automask); 0 = Eq. (10)
+    automask_identity_limit: float = 0.0
     ego_mask: bool = True  # M_{t->t'}
     backward_sequence: bool = True
     csdcl: bool = True
@@ -122,6 +124,9 @@ class ObjectiveOptions:
         if self.wide_sources not in WIDE_SOURCES:
             raise ValueError(f"fdn.objective.objective: wide_sources must be one of {WIDE_SOURCES}, "
                              f"got {self.wide_sources!r}")
+        if not self.automask_identity_limit >= 0.0:
+            raise ValueError(f"fdn.objective.objective: automask_identity_limit must be >= 0, "
+                             f"got {self.automask_identity_limit!r}")
         if not self.wide_source_max_flow >= 0.0:
             raise ValueError(f"fdn.objective.objective: wide_source_max_flow must be >= 0, "
                              f"got {self.wide_source_max_flow!r}")
@@ -137,7 +142,7 @@ class ObjectiveOptions:
     @classmethod
     def from_config(cls, loss: LossConfig) -> "ObjectiveOptions":
         return cls(alpha=loss.alpha, beta=loss.beta, gamma=loss.gamma, percentile=loss.percentile,
-                   automask=loss.automask, ego_mask=loss.ego_mask, backward_sequence=loss.backward_sequence,
+                   automask=loss.automask, automask_identity_limit=loss.automask_identity_limit, ego_mask=loss.ego_mask, backward_sequence=loss.backward_sequence,
                    csdcl=loss.csdcl, scale_resolution=loss.scale_resolution,
                    max_offset_by_scale=tuple(loss.max_offset_by_scale),
                    wide_source_max_flow=loss.wide_source_max_flow, wide_sources=loss.wide_sources)  # fmt: skip
@@ -250,6 +255,7 @@ def photometric_forward(
         images[:, centre], warped, valids,
         sources=[images[:, s] for s in sources] if options.automask else None,
         alpha=options.alpha, clip_percentile=options.percentile, counts=counts,
+        automask_identity_limit=options.automask_identity_limit,
     )  # fmt: skip
     return loss, info, warped
 
@@ -275,6 +281,7 @@ def photometric_backward(
             sources=[images[:, centre]] if options.automask else None,
             alpha=options.alpha, clip_percentile=options.percentile,
             counts=[wide_count(grid, t - centre, options, input_pixels)],
+            automask_identity_limit=options.automask_identity_limit,
         )  # fmt: skip
         back.append(loss_b)
     return torch.stack(back).mean()
