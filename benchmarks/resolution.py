@@ -21,12 +21,22 @@ their ground-truth distance and poses, at each network size (default 128x64, 256
 
     python -m benchmarks.resolution [--sizes 128x64,256x128,512x256] [--snippets 12]
     python -m benchmarks.resolution --breakdown RUN [RUN ...]   # trained runs of benchmarks/work/runs
+    python -m benchmarks.resolution --automask [--sizes 256x128] [--snippets 24]
 
 Writes benchmarks/results/resolution.json (a clean commit; see benchmarks/common.py).
 ``--breakdown`` scores trained runs (benchmarks.absrel's run folders, each with its
 config.toml) on the test split at 40 m per ground-truth distance band and per eighth of
 the image rows, beside the per-pixel prior at the same size, into
 resolution_breakdown.json: where a model's error lies.
+
+``--automask`` (resolution_automask.json): what the static-pixel mask omega (Eq. 10)
+keeps of each band of the static scene when the distance in the 20-40 m band is the
+truth times k (the truth elsewhere, the true poses): a far surface estimated too near
+is warped worse than not at all and removed, so it gets no gradient; with
+loss.automask_identity_limit (fdn.objective.losses.automask) it is removed only where
+the unwarped sources also fit it within the limit. Beside it, the quantiles of that
+minimum identity error on the static bands, the moving objects (the renders' motion
+masks) and the sky, which is what a limit must separate.
 """
 
 from __future__ import annotations
@@ -43,7 +53,7 @@ import torch.nn.functional as F
 
 from benchmarks.common import RESULTS, commit, machine, write_json
 
-__all__ = ["flow_bands", "landscape", "gradient_shares", "main"]
+__all__ = ["flow_bands", "landscape", "gradient_shares", "automask_keep", "main"]
 
 DISTANCE_BANDS = ((0.0, 5.0), (5.0, 20.0), (20.0, 40.0))
 #: Row bands as fractions of the height, bottom first: the nearest road is the bottom eighth.
@@ -288,11 +298,66 @@ def breakdown(runs: Sequence[str], row_bands: int = 8, snippets: int = 24) -> di
     return out
 
 
+#: Static bands of the automask measurement (metres) and the multiples k of the truth in the far one.
+AUTOMASK_BANDS = ((0.0, 5.0), (5.0, 20.0), (20.0, 40.0))
+AUTOMASK_K = (1.0, 0.8, 0.6, 0.4, 0.3, 0.2)
+AUTOMASK_LIMITS = (0.0, 0.01, 0.02, 0.05)
+IDENTITY_QUANTILES = (0.1, 0.25, 0.5, 0.75, 0.9)
+
+
+def automask_keep(batch: dict, cfg: Any) -> dict[str, Any]:
+    """omega's keep fraction per static band with the far band's distance = truth x k (module docstring).
+
+    ``batch``: training snippets with distance, poses and motion masks. Returns {"k", "limits",
+    "keep": {limit: {band: [fraction per k, None where the band has no pixels]}},
+    "identity_error": {region: {"quantiles", "values", "pixels"}}}.
+    """
+    from fdn.geometry.warp import inverse_warp
+    from fdn.objective import losses
+
+    images, camera = batch["images"], batch["camera"]
+    b, n, _, h, w = images.shape
+    c = n // 2
+    sources = [s for s in range(n) if s != c]
+    poses = _true_poses(batch)
+    truth = batch["distance"][:, c]
+    sky = truth <= 0
+    truth = torch.where(sky, torch.full_like(truth, cfg.model.max_distance), truth)
+    fov = camera.pixel_rays("cpu")[1][None, None].expand(b, 1, h, w)
+    moving = batch["moving"][:, c].bool()
+    static = fov & ~sky & ~moving
+    far_lo, far_hi = AUTOMASK_BANDS[-1]
+    in_far = (truth >= far_lo) & (truth < far_hi)
+    identity = [losses.photometric_error(images[:, c], images[:, s], cfg.loss.alpha) for s in sources]
+    minimum_identity = torch.cat(identity, 1).min(1, keepdim=True).values
+    keep: dict[str, dict[str, list[float]]] = {f"{limit:g}": {_band_name(*band): [] for band in AUTOMASK_BANDS}
+                                               for limit in AUTOMASK_LIMITS}  # fmt: skip
+    for k in AUTOMASK_K:
+        distance = torch.where(in_far, truth * k, truth)
+        warped, valids = zip(*(inverse_warp(images[:, s], distance, poses[(s, c)], camera) for s in sources))
+        errors = [losses.photometric_error(images[:, c], wi, cfg.loss.alpha, v) for wi, v in zip(warped, valids)]
+        for limit in AUTOMASK_LIMITS:
+            omega = losses.automask(errors, identity, identity_limit=limit) > 0
+            for lo, hi in AUTOMASK_BANDS:
+                band = static & (truth >= lo) & (truth < hi)
+                keep[f"{limit:g}"][_band_name(lo, hi)].append(float(omega[band].float().mean()) if bool(band.any()) else None)
+    regions = {**{f"static {_band_name(lo, hi)} m": static & (truth >= lo) & (truth < hi) for lo, hi in AUTOMASK_BANDS},
+               "moving objects": fov & moving, "sky": fov & sky}  # fmt: skip
+    q = torch.tensor(IDENTITY_QUANTILES, dtype=minimum_identity.dtype)
+    quantiles = {name: {"quantiles": list(IDENTITY_QUANTILES), "pixels": int(m.sum()),
+                        "values": torch.quantile(minimum_identity[m], q).tolist() if bool(m.any()) else None}
+                 for name, m in regions.items()}  # fmt: skip
+    return {"k": list(AUTOMASK_K), "k_band": _band_name(far_lo, far_hi), "limits": list(AUTOMASK_LIMITS),
+            "keep": keep, "identity_error": quantiles}  # fmt: skip
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.resolution", description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", default="128x64,256x128,512x256", help="network sizes WxH, comma-separated")
     parser.add_argument("--snippets", type=int, default=12, help="training snippets per measurement")
     parser.add_argument("--gradient-snippets", type=int, default=4, help="snippets of the gradient measurement")
+    parser.add_argument("--automask", action="store_true",
+                        help="what the static-pixel mask keeps of a far band estimated too near (resolution_automask.json)")
     parser.add_argument("--breakdown", nargs="+", metavar="RUN", default=[],
                         help="score these trained runs (benchmarks/work/runs/RUN) per distance band and row band")
     args = parser.parse_args(argv)
@@ -306,6 +371,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     torch.set_num_threads(max(1, torch.get_num_threads()))
     dataset = render("full")
+    if args.automask:
+        return automask_command(str(dataset), args.sizes.split(",")[0], args.snippets)
     record: dict[str, Any] = {"commit": commit(), "machine": machine(), "data": "absrel full (train split)",
                               "snippets": args.snippets, "sizes": {}}  # fmt: skip
     for size in args.sizes.split(","):
@@ -321,6 +388,30 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"{size}: bottom rows' flow {flow['flow_px_median']:.1f} px (p90 {flow['flow_px_p90']:.1f}), "
               f"a constant start misses it by {flow['init_error_px_median']:.1f} px", flush=True)
         write_json(RESULTS / "resolution.json", record)
+    return 0
+
+
+def automask_command(dataset: str, size: str, snippets: int) -> int:
+    """``--automask``: :func:`automask_keep` on ``snippets`` training snippets at ``size``; prints and records it."""
+    from fdn.config import load_config
+    from fdn.data.snippets import SnippetDataset, collate_snippets
+    from fdn.data.subsets import evenly_spaced
+
+    width, height = (int(v) for v in size.lower().split("x"))
+    cfg = load_config("cpu", [f"data.dataset={dataset}", f"data.width={width}", f"data.height={height}"])
+    ds = SnippetDataset.from_config(cfg, split="train", augment=False, load_distance=True, load_pose=True,
+                                    load_moving=True)  # fmt: skip
+    result = automask_keep(collate_snippets([ds[i] for i in evenly_spaced(len(ds), snippets)]), cfg)
+    for limit, bands in result["keep"].items():
+        for band, values in bands.items():
+            print(f"limit {limit}: static {band} m kept at k = " +
+                  ", ".join(f"{k:g}: {v:.2f}" for k, v in zip(result["k"], values)))  # fmt: skip
+    for region, entry in result["identity_error"].items():
+        print(f"identity error, {region}: " + ("none" if entry["values"] is None else
+              ", ".join(f"q{q:g} {v:.4f}" for q, v in zip(entry["quantiles"], entry["values"]))))  # fmt: skip
+    record = {"commit": commit(), "machine": machine(), "data": "absrel full (train split)", "size": size,
+              "snippets": snippets, **result}  # fmt: skip
+    print(f"wrote {write_json(RESULTS / 'resolution_automask.json', record)}")
     return 0
 
 

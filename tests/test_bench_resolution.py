@@ -89,3 +89,32 @@ def test_the_truth_scores_better_than_a_wrong_prediction(tiny_set):
         assert r["pred_over_gt_median"] == pytest.approx(0.5, abs=1e-3)
         assert r["at_truth"] < r["at_prediction"], band
         assert 0.0 <= r["counted_at_truth"] <= 1.0
+
+
+@pytest.mark.slow
+def test_the_automask_measurement_is_ordered_as_its_definition_says(tiny_set):
+    """omega with a limit keeps every pixel Eq. (10) keeps and more, the fewer the higher the limit;
+    the sky (unchanged between frames) has the smallest identity error."""
+    from benchmarks import resolution
+    from fdn.config import load_config
+    from fdn.data.snippets import SnippetDataset, collate_snippets
+
+    cfg = load_config("cpu", [f"data.dataset={tiny_set}", "data.width=64", "data.height=32"])
+    ds = SnippetDataset.from_config(cfg, split="train", augment=False, load_distance=True, load_pose=True,
+                                    load_moving=True)  # fmt: skip
+    result = resolution.automask_keep(collate_snippets([ds[0], ds[1]]), cfg)
+    limits = [f"{v:g}" for v in resolution.AUTOMASK_LIMITS]
+    assert limits[0] == "0" and result["k"][0] == 1.0
+    for band in result["keep"]["0"]:
+        rows = [result["keep"][limit][band] for limit in limits]
+        for row in rows:
+            assert len(row) == len(resolution.AUTOMASK_K)
+            assert all(v is None or 0.0 <= v <= 1.0 for v in row), band
+        for i in range(len(resolution.AUTOMASK_K)):
+            values = [row[i] for row in rows]
+            if None not in values:
+                assert values[0] <= min(values[1:]) and all(a >= b for a, b in zip(values[1:], values[2:])), (band, values)
+    near = result["keep"]["0"]["0-5"]
+    assert near == [near[0]] * len(near)  # only the far band's distance changes
+    errors = result["identity_error"]
+    assert errors["sky"]["values"][2] < errors["static 0-5 m"]["values"][2]
