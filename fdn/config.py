@@ -137,6 +137,11 @@ class LossConfig:
     # photometric error (it barely changes between frames: a car at the ego's speed, the sky);
     # a far surface estimated too near then still counts (fdn.objective.losses.automask); 0 = Eq. (10)
     automask_identity_limit: float = 0.0
+    # the limit applies from this optimiser step on, Eq. (10) alone before it: at the start
+    # Eq. (10) also removes the near road's pixels that the constant start leaves out of the
+    # fine scales' reach, which the coarse scales then bring in (with the limit from step 0
+    # they count, and the near road is predicted far: issue 17's sweep_idlimit)
+    automask_identity_limit_from_step: int = 0
     ego_mask: bool = True  # M_{t->t'}: pixels without a valid projection are ignored
     backward_sequence: bool = True  # warps I_t -> I_{t-1}, I_{t+1} (ablation: false)
     csdcl: bool = True  # Eq. (12) over every pair of the snippet (ablation: false)
@@ -262,6 +267,7 @@ RULES: dict[tuple[str, str], Field] = {
     ("loss", "alpha"): Float(0.0, 1.0),
     ("loss", "beta"): Float(0.0),
     ("loss", "automask_identity_limit"): Float(0.0),
+    ("loss", "automask_identity_limit_from_step"): Int(0),
     ("loss", "gamma"): Float(0.0),
     ("loss", "percentile"): Float(0.0, 100.0, lo_open=True),
     ("loss", "num_scales"): Int(1, len(NUM_CH_DEC)),  # one distance head per decoder stage

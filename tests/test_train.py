@@ -360,3 +360,27 @@ def test_a_data_error_in_a_loader_worker_is_the_same_one_line(tiny_sequence, tmp
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1, err
     assert err.startswith(f"fdn train: error: {seq / 'distance'}") and "ground-truth distance has 1 NaN" in err, err
+
+
+def test_the_automask_identity_limit_applies_from_its_step(tiny_sequence, tmp_path, monkeypatch):
+    """loss.automask_identity_limit_from_step: Eq. (10) alone before that optimiser step, the limit from it on."""
+    from fdn.objective import objective
+
+    trainer = Trainer(_cfg(tiny_sequence, "model.deformable=false", "loss.automask_identity_limit=0.02",
+                           "loss.automask_identity_limit_from_step=3"), tmp_path / "run")  # fmt: skip
+    seen = []
+    original = objective.objective
+
+    def spy(*args, **kwargs):
+        seen.append(args[4].automask_identity_limit)
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(objective, "objective", spy)
+    batch = collate_snippets([SnippetDataset.from_config(trainer.cfg, augment=False)[0]])
+    for step in (0, 2, 3, 7):
+        trainer.step = step
+        trainer.compute_losses(batch)
+    assert seen == [0.0, 0.0, 0.02, 0.02]
+    assert objective.ObjectiveOptions(automask_identity_limit=0.02).at_step(0).automask_identity_limit == 0.02
+    with pytest.raises(ValueError, match="automask_identity_limit_from_step must be >= 0"):
+        objective.ObjectiveOptions(automask_identity_limit_from_step=-1)

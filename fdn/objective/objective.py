@@ -49,7 +49,7 @@ and :func:`objective` sums them over the scales (Eq. 13, fdn.objective.losses.mu
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Mapping, Sequence
 
 import torch
@@ -101,6 +101,7 @@ class ObjectiveOptions:
     automask: bool = True  # Eq. (10)
     # omega removes a pixel only where its identity error is below this too (losses.automask); 0 = Eq. (10)
     automask_identity_limit: float = 0.0
+    automask_identity_limit_from_step: int = 0  # the optimiser step from which the limit applies (at_step)
     ego_mask: bool = True  # M_{t->t'}
     backward_sequence: bool = True
     csdcl: bool = True
@@ -127,9 +128,19 @@ class ObjectiveOptions:
         if not self.automask_identity_limit >= 0.0:
             raise ValueError(f"fdn.objective.objective: automask_identity_limit must be >= 0, "
                              f"got {self.automask_identity_limit!r}")
+        if self.automask_identity_limit_from_step < 0:
+            raise ValueError(f"fdn.objective.objective: automask_identity_limit_from_step must be >= 0, "
+                             f"got {self.automask_identity_limit_from_step!r}")
         if not self.wide_source_max_flow >= 0.0:
             raise ValueError(f"fdn.objective.objective: wide_source_max_flow must be >= 0, "
                              f"got {self.wide_source_max_flow!r}")
+
+    def at_step(self, step: int) -> "ObjectiveOptions":
+        """The options of optimiser step ``step``: without the automask's identity limit before
+        ``automask_identity_limit_from_step``, these options from it on."""
+        if self.automask_identity_limit > 0 and step < self.automask_identity_limit_from_step:
+            return replace(self, automask_identity_limit=0.0)
+        return self
 
     def frames_at(self, scale: int, n: int) -> list[int]:
         """The frames of an n-frame snippet that scale ``scale``'s terms use (the target n // 2 always)."""
@@ -142,7 +153,8 @@ class ObjectiveOptions:
     @classmethod
     def from_config(cls, loss: LossConfig) -> "ObjectiveOptions":
         return cls(alpha=loss.alpha, beta=loss.beta, gamma=loss.gamma, percentile=loss.percentile,
-                   automask=loss.automask, automask_identity_limit=loss.automask_identity_limit, ego_mask=loss.ego_mask, backward_sequence=loss.backward_sequence,
+                   automask=loss.automask, automask_identity_limit=loss.automask_identity_limit,
+                   automask_identity_limit_from_step=loss.automask_identity_limit_from_step, ego_mask=loss.ego_mask, backward_sequence=loss.backward_sequence,
                    csdcl=loss.csdcl, scale_resolution=loss.scale_resolution,
                    max_offset_by_scale=tuple(loss.max_offset_by_scale),
                    wide_source_max_flow=loss.wide_source_max_flow, wide_sources=loss.wide_sources)  # fmt: skip

@@ -313,8 +313,8 @@ class Trainer:
                 raise UserError(f"loss.motion_mask needs the sequences' dynamic/ masks: {self._describe_batch(batch)}")
             moving = batch["moving"].to(dev)
             keep = {f: ~moving[:, f] for f in range(n)}
-        result = objective.objective(images, dist, poses, camera, self.objective_options, output=self.cfg.model.output,
-                                     keep=keep)  # fmt: skip
+        result = objective.objective(images, dist, poses, camera, self.objective_options.at_step(self.step),
+                                     output=self.cfg.model.output, keep=keep)  # fmt: skip
         logs = dict(result.logs)
         if trans is not None:
             logs["translation_norm"] = trans.detach().norm(dim=-1).mean()
