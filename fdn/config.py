@@ -142,6 +142,10 @@ class LossConfig:
     # fine scales' reach, which the coarse scales then bring in (with the limit from step 0
     # they count, and the near road is predicted far: issue 17's sweep_idlimit)
     automask_identity_limit_from_step: int = 0
+    # and at the scales from this one on (scale 0 the finest), Eq. (10) alone at the finer ones:
+    # a coarse scale's pixel is 2^s input pixels wide, so a far surface estimated too near is
+    # within its reach while the near road's out-of-reach pixels stay removed at the fine scales
+    automask_identity_limit_from_scale: int = 0
     ego_mask: bool = True  # M_{t->t'}: pixels without a valid projection are ignored
     backward_sequence: bool = True  # warps I_t -> I_{t-1}, I_{t+1} (ablation: false)
     csdcl: bool = True  # Eq. (12) over every pair of the snippet (ablation: false)
@@ -268,6 +272,7 @@ RULES: dict[tuple[str, str], Field] = {
     ("loss", "beta"): Float(0.0),
     ("loss", "automask_identity_limit"): Float(0.0),
     ("loss", "automask_identity_limit_from_step"): Int(0),
+    ("loss", "automask_identity_limit_from_scale"): Int(0),
     ("loss", "gamma"): Float(0.0),
     ("loss", "percentile"): Float(0.0, 100.0, lo_open=True),
     ("loss", "num_scales"): Int(1, len(NUM_CH_DEC)),  # one distance head per decoder stage

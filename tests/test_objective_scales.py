@@ -225,3 +225,25 @@ def test_the_identity_limit_keeps_a_far_surface_estimated_too_near(road):
     assert torch.all(limit[inside] == 0) and torch.all(eq10[inside] == 0)  # the car: removed by both
     assert bool((none[inside] != 0).any())  # which without the automask it is not
 
+
+
+def test_the_identity_limit_from_a_scale_leaves_the_finer_scales_to_eq_10(road):
+    """automask_identity_limit_from_scale = 2: scales 0-1 are Eq. (10)'s terms, scales 2-3 the limit's."""
+    cam, images, truth, poses, keep = road
+    maps = {s: _maps(truth, 0.3, s)[s] for s in range(4)}
+    keep = {f: d > 0 for f, d in enumerate(truth)}
+
+    def terms(**options):
+        opts = objective.ObjectiveOptions(**{**OPTIONS, "automask": True, **options})
+        return objective.objective(images, maps, poses, cam, opts, keep=keep).terms
+
+    eq10, everywhere = terms(), terms(automask_identity_limit=0.02)
+    coarse = terms(automask_identity_limit=0.02, automask_identity_limit_from_scale=2)
+    for s in range(4):
+        for name, value in coarse[s].items():
+            expected = (eq10 if s < 2 else everywhere)[s][name]
+            assert torch.equal(value, expected), (s, name)
+            if name == "photometric_forward":
+                assert not torch.equal(eq10[s][name], everywhere[s][name]), s  # the limit changes every scale
+    with pytest.raises(ValueError, match="automask_identity_limit_from_scale must be >= 0"):
+        objective.ObjectiveOptions(automask_identity_limit_from_scale=-1)

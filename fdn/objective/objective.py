@@ -102,6 +102,7 @@ class ObjectiveOptions:
     # omega removes a pixel only where its identity error is below this too (losses.automask); 0 = Eq. (10)
     automask_identity_limit: float = 0.0
     automask_identity_limit_from_step: int = 0  # the optimiser step from which the limit applies (at_step)
+    automask_identity_limit_from_scale: int = 0  # the finest scale at which it applies (at_scale)
     ego_mask: bool = True  # M_{t->t'}
     backward_sequence: bool = True
     csdcl: bool = True
@@ -128,9 +129,9 @@ class ObjectiveOptions:
         if not self.automask_identity_limit >= 0.0:
             raise ValueError(f"fdn.objective.objective: automask_identity_limit must be >= 0, "
                              f"got {self.automask_identity_limit!r}")
-        if self.automask_identity_limit_from_step < 0:
-            raise ValueError(f"fdn.objective.objective: automask_identity_limit_from_step must be >= 0, "
-                             f"got {self.automask_identity_limit_from_step!r}")
+        for name in ("automask_identity_limit_from_step", "automask_identity_limit_from_scale"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"fdn.objective.objective: {name} must be >= 0, got {getattr(self, name)!r}")
         if not self.wide_source_max_flow >= 0.0:
             raise ValueError(f"fdn.objective.objective: wide_source_max_flow must be >= 0, "
                              f"got {self.wide_source_max_flow!r}")
@@ -139,6 +140,13 @@ class ObjectiveOptions:
         """The options of optimiser step ``step``: without the automask's identity limit before
         ``automask_identity_limit_from_step``, these options from it on."""
         if self.automask_identity_limit > 0 and step < self.automask_identity_limit_from_step:
+            return replace(self, automask_identity_limit=0.0)
+        return self
+
+    def at_scale(self, scale: int) -> "ObjectiveOptions":
+        """The options of scale ``scale``'s terms: without the identity limit at the scales finer
+        than ``automask_identity_limit_from_scale``."""
+        if self.automask_identity_limit > 0 and scale < self.automask_identity_limit_from_scale:
             return replace(self, automask_identity_limit=0.0)
         return self
 
@@ -154,7 +162,8 @@ class ObjectiveOptions:
     def from_config(cls, loss: LossConfig) -> "ObjectiveOptions":
         return cls(alpha=loss.alpha, beta=loss.beta, gamma=loss.gamma, percentile=loss.percentile,
                    automask=loss.automask, automask_identity_limit=loss.automask_identity_limit,
-                   automask_identity_limit_from_step=loss.automask_identity_limit_from_step, ego_mask=loss.ego_mask, backward_sequence=loss.backward_sequence,
+                   automask_identity_limit_from_step=loss.automask_identity_limit_from_step,
+                   automask_identity_limit_from_scale=loss.automask_identity_limit_from_scale, ego_mask=loss.ego_mask, backward_sequence=loss.backward_sequence,
                    csdcl=loss.csdcl, scale_resolution=loss.scale_resolution,
                    max_offset_by_scale=tuple(loss.max_offset_by_scale),
                    wide_source_max_flow=loss.wide_source_max_flow, wide_sources=loss.wide_sources)  # fmt: skip
@@ -446,17 +455,18 @@ def objective(
     info0: dict[str, Tensor] = {}
     for s in sorted(distances):
         maps = distances[s]
-        frames = options.frames_at(s, images.shape[1])
+        at_s = options.at_scale(s)  # the identity limit may apply at the coarse scales only
+        frames = at_s.frames_at(s, images.shape[1])
         size = tuple(next(iter(maps.values())).shape[-2:])
-        if options.scale_resolution == "own" and size != tuple(images.shape[-2:]):
+        if at_s.scale_resolution == "own" and size != tuple(images.shape[-2:]):
             cam_s = camera_at(camera, size)
             keep_s = None if keep is None else {f: mask_at(m, size) for f, m in keep.items()}
             defined_s = None if defined is None else {f: mask_at(m, size) for f, m in defined.items()}
-            terms, info = scale_terms(images_at(images, size), maps, poses, cam_s, options, output, keep_s,
+            terms, info = scale_terms(images_at(images, size), maps, poses, cam_s, at_s, output, keep_s,
                                       defined_s, pixel_valid(cam_s, b, images.device), frames,
                                       images.shape[-1] / size[1])  # fmt: skip
         else:
-            terms, info = scale_terms(images, maps, poses, camera, options, output, keep, defined, valid_input,
+            terms, info = scale_terms(images, maps, poses, camera, at_s, output, keep, defined, valid_input,
                                       frames)  # fmt: skip
         per_scale[s] = terms
         if not info0:
