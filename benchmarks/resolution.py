@@ -340,7 +340,8 @@ def automask_keep(batch: dict, cfg: Any) -> dict[str, Any]:
             omega = losses.automask(errors, identity, identity_limit=limit) > 0
             for lo, hi in AUTOMASK_BANDS:
                 band = static & (truth >= lo) & (truth < hi)
-                keep[f"{limit:g}"][_band_name(lo, hi)].append(float(omega[band].float().mean()) if bool(band.any()) else None)
+                fraction = float(omega[band].float().mean()) if bool(band.any()) else None
+                keep[f"{limit:g}"][_band_name(lo, hi)].append(fraction)
     regions = {**{f"static {_band_name(lo, hi)} m": static & (truth >= lo) & (truth < hi) for lo, hi in AUTOMASK_BANDS},
                "moving objects": fov & moving, "sky": fov & sky}  # fmt: skip
     q = torch.tensor(IDENTITY_QUANTILES, dtype=minimum_identity.dtype)

@@ -163,8 +163,9 @@ class ObjectiveOptions:
         return cls(alpha=loss.alpha, beta=loss.beta, gamma=loss.gamma, percentile=loss.percentile,
                    automask=loss.automask, automask_identity_limit=loss.automask_identity_limit,
                    automask_identity_limit_from_step=loss.automask_identity_limit_from_step,
-                   automask_identity_limit_from_scale=loss.automask_identity_limit_from_scale, ego_mask=loss.ego_mask, backward_sequence=loss.backward_sequence,
-                   csdcl=loss.csdcl, scale_resolution=loss.scale_resolution,
+                   automask_identity_limit_from_scale=loss.automask_identity_limit_from_scale,
+                   ego_mask=loss.ego_mask, backward_sequence=loss.backward_sequence, csdcl=loss.csdcl,
+                   scale_resolution=loss.scale_resolution,
                    max_offset_by_scale=tuple(loss.max_offset_by_scale),
                    wide_source_max_flow=loss.wide_source_max_flow, wide_sources=loss.wide_sources)  # fmt: skip
 
