@@ -299,9 +299,9 @@ def breakdown(runs: Sequence[str], row_bands: int = 8, snippets: int = 24) -> di
 
 
 #: Static bands of the automask measurement (metres) and the multiples k of the truth in the far one.
-AUTOMASK_BANDS = ((0.0, 5.0), (5.0, 20.0), (20.0, 40.0))
+AUTOMASK_BANDS = ((0.0, 2.0), (2.0, 5.0), (5.0, 20.0), (20.0, 40.0))  # 0-2 m: the nearest road
 AUTOMASK_K = (1.0, 0.8, 0.6, 0.4, 0.3, 0.2)
-AUTOMASK_LIMITS = (0.0, 0.01, 0.02, 0.05)
+AUTOMASK_LIMITS = (0.0, 0.01, 0.02, 0.05, 0.1)
 IDENTITY_QUANTILES = (0.1, 0.25, 0.5, 0.75, 0.9)
 
 
@@ -310,7 +310,8 @@ def automask_keep(batch: dict, cfg: Any) -> dict[str, Any]:
 
     ``batch``: training snippets with distance, poses and motion masks. Returns {"k", "limits",
     "keep": {limit: {band: [fraction per k, None where the band has no pixels]}},
-    "identity_error": {region: {"quantiles", "values", "pixels"}}}.
+    "keep_at_start": {limit: {band: fraction}} (every pixel at the constant start,
+    model.init_distance, as training begins), "identity_error": {region: {"quantiles", "values", "pixels"}}}.
     """
     from fdn.geometry.warp import inverse_warp
     from fdn.objective import losses
@@ -330,18 +331,26 @@ def automask_keep(batch: dict, cfg: Any) -> dict[str, Any]:
     in_far = (truth >= far_lo) & (truth < far_hi)
     identity = [losses.photometric_error(images[:, c], images[:, s], cfg.loss.alpha) for s in sources]
     minimum_identity = torch.cat(identity, 1).min(1, keepdim=True).values
-    keep: dict[str, dict[str, list[float]]] = {f"{limit:g}": {_band_name(*band): [] for band in AUTOMASK_BANDS}
-                                               for limit in AUTOMASK_LIMITS}  # fmt: skip
-    for k in AUTOMASK_K:
-        distance = torch.where(in_far, truth * k, truth)
+
+    def kept(distance: torch.Tensor) -> dict[str, dict[str, float | None]]:
         warped, valids = zip(*(inverse_warp(images[:, s], distance, poses[(s, c)], camera) for s in sources))
         errors = [losses.photometric_error(images[:, c], wi, cfg.loss.alpha, v) for wi, v in zip(warped, valids)]
+        out: dict[str, dict[str, float | None]] = {}
         for limit in AUTOMASK_LIMITS:
             omega = losses.automask(errors, identity, identity_limit=limit) > 0
+            out[f"{limit:g}"] = {}
             for lo, hi in AUTOMASK_BANDS:
                 band = static & (truth >= lo) & (truth < hi)
                 fraction = float(omega[band].float().mean()) if bool(band.any()) else None
-                keep[f"{limit:g}"][_band_name(lo, hi)].append(fraction)
+                out[f"{limit:g}"][_band_name(lo, hi)] = fraction
+        return out
+
+    by_k = [kept(torch.where(in_far, truth * k, truth)) for k in AUTOMASK_K]
+    keep = {limit: {band: [row[limit][band] for row in by_k] for band in by_k[0][limit]} for limit in by_k[0]}
+    # the constant start: model.init_distance, or with 0 the zero-bias heads' sigmoid 0.5 (mid-range, linear map)
+    m = cfg.model
+    start = m.init_distance if m.init_distance > 0 else 0.5 * (m.min_distance + m.max_distance)
+    at_start = kept(torch.full_like(truth, float(start)))
     regions = {**{f"static {_band_name(lo, hi)} m": static & (truth >= lo) & (truth < hi) for lo, hi in AUTOMASK_BANDS},
                "moving objects": fov & moving, "sky": fov & sky}  # fmt: skip
     q = torch.tensor(IDENTITY_QUANTILES, dtype=minimum_identity.dtype)
@@ -349,7 +358,8 @@ def automask_keep(batch: dict, cfg: Any) -> dict[str, Any]:
                         "values": torch.quantile(minimum_identity[m], q).tolist() if bool(m.any()) else None}
                  for name, m in regions.items()}  # fmt: skip
     return {"k": list(AUTOMASK_K), "k_band": _band_name(far_lo, far_hi), "limits": list(AUTOMASK_LIMITS),
-            "keep": keep, "identity_error": quantiles}  # fmt: skip
+            "keep": keep, "keep_at_start": at_start, "start_distance": float(start),
+            "identity_error": quantiles}  # fmt: skip
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -358,7 +368,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--snippets", type=int, default=12, help="training snippets per measurement")
     parser.add_argument("--gradient-snippets", type=int, default=4, help="snippets of the gradient measurement")
     parser.add_argument("--automask", action="store_true",
-                        help="what the static-pixel mask keeps of a far band estimated too near (resolution_automask.json)")
+                        help="what the static-pixel mask keeps of a far band estimated too near "
+                             "(resolution_automask.json)")
     parser.add_argument("--breakdown", nargs="+", metavar="RUN", default=[],
                         help="score these trained runs (benchmarks/work/runs/RUN) per distance band and row band")
     args = parser.parse_args(argv)
@@ -407,6 +418,9 @@ def automask_command(dataset: str, size: str, snippets: int) -> int:
         for band, values in bands.items():
             print(f"limit {limit}: static {band} m kept at k = " +
                   ", ".join(f"{k:g}: {v:.2f}" for k, v in zip(result["k"], values)))  # fmt: skip
+    for limit, bands in result["keep_at_start"].items():
+        print(f"limit {limit}, every pixel at the {result['start_distance']:g} m start: kept " +
+              ", ".join(f"static {band} m {v:.2f}" for band, v in bands.items() if v is not None))  # fmt: skip
     for region, entry in result["identity_error"].items():
         print(f"identity error, {region}: " + ("none" if entry["values"] is None else
               ", ".join(f"q{q:g} {v:.4f}" for q, v in zip(entry["quantiles"], entry["values"]))))  # fmt: skip

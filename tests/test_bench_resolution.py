@@ -114,7 +114,11 @@ def test_the_automask_measurement_is_ordered_as_its_definition_says(tiny_set):
             values = [row[i] for row in rows]
             if None not in values:
                 assert values[0] <= min(values[1:]) and all(a >= b for a, b in zip(values[1:], values[2:])), (band, values)
-    near = result["keep"]["0"]["0-5"]
+    assert result["start_distance"] == cfg.model.init_distance == 6.0
+    for band, eq10 in result["keep_at_start"]["0"].items():  # every pixel at the start
+        if eq10 is not None:
+            assert all(eq10 <= result["keep_at_start"][limit][band] <= 1.0 for limit in limits[1:]), band
+    near = result["keep"]["0"]["0-2"]
     assert near == [near[0]] * len(near)  # only the far band's distance changes
     errors = result["identity_error"]
-    assert errors["sky"]["values"][2] < errors["static 0-5 m"]["values"][2]
+    assert errors["sky"]["values"][2] < errors["static 2-5 m"]["values"][2]
