@@ -146,6 +146,10 @@ class LossConfig:
     # a coarse scale's pixel is 2^s input pixels wide, so a far surface estimated too near is
     # within its reach while the near road's out-of-reach pixels stay removed at the fine scales
     automask_identity_limit_from_scale: int = 0
+    # an oracle (it reads the ground truth, like train.supervision's): the limit applies only at
+    # pixels whose true distance is beyond this many metres, Eq. (10) alone nearer; 0 = everywhere.
+    # It asks whether the limit would free the far range if the far pixels were known
+    automask_limit_oracle_m: float = 0.0
     ego_mask: bool = True  # M_{t->t'}: pixels without a valid projection are ignored
     backward_sequence: bool = True  # warps I_t -> I_{t-1}, I_{t+1} (ablation: false)
     csdcl: bool = True  # Eq. (12) over every pair of the snippet (ablation: false)
@@ -273,6 +277,7 @@ RULES: dict[tuple[str, str], Field] = {
     ("loss", "automask_identity_limit"): Float(0.0),
     ("loss", "automask_identity_limit_from_step"): Int(0),
     ("loss", "automask_identity_limit_from_scale"): Int(0),
+    ("loss", "automask_limit_oracle_m"): Float(0.0),
     ("loss", "gamma"): Float(0.0),
     ("loss", "percentile"): Float(0.0, 100.0, lo_open=True),
     ("loss", "num_scales"): Int(1, len(NUM_CH_DEC)),  # one distance head per decoder stage

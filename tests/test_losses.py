@@ -158,6 +158,9 @@ def test_automask_constructed_case():
     # pixel 2 (identity 0.05: barely changes) is still removed; an invalid warp still never counts
     limited = L.automask(warped, identity, identity_limit=0.1)
     np.testing.assert_array_equal(limited.numpy().ravel(), [1.0, 1.0, 0.0, 1.0])
+    where = torch.tensor([[[[True, False, True, True]]]])  # the limit only where this holds: pixel 1 is Eq. 10's again
+    np.testing.assert_array_equal(L.automask(warped, identity, identity_limit=0.1, limit_where=where).numpy().ravel(),
+                                  [1.0, 0.0, 0.0, 1.0])  # fmt: skip
     assert torch.all(L.automask([torch.full((1, 1, 1, 1), L.INVALID_ERROR)], [torch.full((1, 1, 1, 1), 1.0)],
                                 identity_limit=0.1) == 0)  # fmt: skip
     # optional tie noise is reproducible

@@ -384,3 +384,28 @@ def test_the_automask_identity_limit_applies_from_its_step(tiny_sequence, tmp_pa
     assert objective.ObjectiveOptions(automask_identity_limit=0.02).at_step(0).automask_identity_limit == 0.02
     with pytest.raises(ValueError, match="automask_identity_limit_from_step must be >= 0"):
         objective.ObjectiveOptions(automask_identity_limit_from_step=-1)
+
+
+def test_the_oracle_limits_the_automask_beyond_the_true_distance(tiny_sequence, tmp_path, monkeypatch):
+    """loss.automask_limit_oracle_m: the objective gets where the true distance is beyond it, for every frame."""
+    from fdn.objective import objective
+
+    trainer = Trainer(_cfg(tiny_sequence, "model.deformable=false", "loss.automask_identity_limit=0.02",
+                           "loss.automask_limit_oracle_m=10"), tmp_path / "run")  # fmt: skip
+    seen = []
+    original = objective.objective
+
+    def spy(*args, **kwargs):
+        seen.append(kwargs["limit_where"])
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(objective, "objective", spy)
+    batch = collate_snippets([trainer.dataset[0]])  # the oracle's training set reads the ground truth
+    assert bool(batch["has_distance"].all())
+    total, _ = trainer.compute_losses(batch)
+    assert torch.isfinite(total)
+    where = seen[0]
+    assert sorted(where) == list(range(batch["images"].shape[1]))
+    for f, mask in where.items():
+        assert torch.equal(mask, batch["distance"][:, f] > 10)
+    assert 0 < float(where[1].float().mean()) < 1

@@ -281,6 +281,7 @@ def automask(
     tie_noise: float = 0.0,
     generator: torch.Generator | None = None,
     identity_limit: float = 0.0,
+    limit_where: Tensor | None = None,
 ) -> Tensor:
     """Static-pixel mask omega of Eq. (10), float {0, 1} ``[B, 1, H, W]``.
 
@@ -303,6 +304,8 @@ def automask(
     surface whose distance is still far too small, counts and gets the gradient
     that corrects it. Eq. (10) alone removes such a pixel as long as it is wrong,
     so it never learns (issue 17's far-range trap). 0: Eq. (10) as it is.
+    ``limit_where`` (bool ``[B, 1, H, W]``, optional): the pixels where the limit
+    applies (elsewhere Eq. 10 alone); None: everywhere.
     """
     warped = min_reprojection(warped_errors).detach()
     identity = _stack_errors("identity_errors", identity_errors).detach()
@@ -317,7 +320,8 @@ def automask(
         identity = identity + tie_noise * noise.to(identity.device)
     omega = warped < identity
     if identity_limit > 0:
-        omega = omega | ((identity >= identity_limit) & is_valid_error(warped))
+        lifted = (identity >= identity_limit) & is_valid_error(warped)
+        omega = omega | (lifted if limit_where is None else lifted & _as_mask("limit_where", limit_where, warped))
     return omega.to(warped.dtype)
 
 
@@ -389,6 +393,7 @@ def reprojection_loss(
     clip_percentile: float | None = 95.0,
     counts: Sequence[Tensor | None] | None = None,
     automask_identity_limit: float = 0.0,
+    automask_limit_where: Tensor | None = None,
 ) -> tuple[Tensor, dict[str, Tensor]]:
     """Photometric term of one target frame: Eq. (8) with Eq. (10) and clipping.
 
@@ -399,8 +404,8 @@ def reprojection_loss(
     None per source) where each source may count at all: elsewhere its warped and
     its identity error are the sentinel. Unlike ``valid`` it is applied to the
     finished error, so it does not change the SSIM window of a neighbouring pixel
-    (a choice of sources, not a hole in the warp). ``automask_identity_limit``: omega's
-    ``identity_limit`` (:func:`automask`). Steps: per-source error with ego mask,
+    (a choice of sources, not a hole in the warp). ``automask_identity_limit``,
+    ``automask_limit_where``: omega's ``identity_limit`` and ``limit_where`` (:func:`automask`). Steps: per-source error with ego mask,
     per-pixel minimum over sources, omega, percentile clipping over the pixels
     that count, mean over those pixels (0 if none).
 
@@ -427,7 +432,7 @@ def reprojection_loss(
             raise ValueError(f"fdn.objective.losses.reprojection_loss: {len(warped)} warped images but "
                              f"{len(sources)} sources")
         identity = [_counted(photometric_error(target, s, alpha), k) for s, k in zip(sources, counts)]
-        omega = automask(errors, identity, identity_limit=automask_identity_limit)
+        omega = automask(errors, identity, identity_limit=automask_identity_limit, limit_where=automask_limit_where)
         mask = mask & (omega > 0)
     else:
         omega = torch.ones_like(error)

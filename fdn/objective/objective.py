@@ -254,6 +254,7 @@ def _instead(counts: list[Tensor | None], offsets: Sequence[int], like: Tensor) 
 def photometric_forward(
     images: Tensor, distance: Tensor, poses: Poses, camera: Cameras, centre: int, sources: Sequence[int],
     options: ObjectiveOptions, keep: Masks | None = None, grids: Grids | None = None, input_pixels: float = 1.0,
+    limit_where: Masks | None = None,
 ) -> tuple[Tensor, dict[str, Tensor], list[Tensor]]:  # fmt: skip
     """^nL_p^f: I_c reconstructed from every source (Eq. 7-10, fdn.objective.losses.reprojection_loss).
 
@@ -278,6 +279,7 @@ def photometric_forward(
         sources=[images[:, s] for s in sources] if options.automask else None,
         alpha=options.alpha, clip_percentile=options.percentile, counts=counts,
         automask_identity_limit=options.automask_identity_limit,
+        automask_limit_where=None if limit_where is None else limit_where.get(centre),
     )  # fmt: skip
     return loss, info, warped
 
@@ -285,7 +287,7 @@ def photometric_forward(
 def photometric_backward(
     images: Tensor, distances: Mapping[int, Tensor], poses: Poses, camera: Cameras, centre: int,
     targets: Sequence[int], options: ObjectiveOptions, keep: Masks | None = None, grids: Grids | None = None,
-    input_pixels: float = 1.0,
+    input_pixels: float = 1.0, limit_where: Masks | None = None,
 ) -> Tensor:  # fmt: skip
     """^nL_p^b: each frame t of ``targets`` reconstructed from I_c (poses[(c, t)] = T_c_t), averaged.
 
@@ -304,6 +306,7 @@ def photometric_backward(
             alpha=options.alpha, clip_percentile=options.percentile,
             counts=[wide_count(grid, t - centre, options, input_pixels)],
             automask_identity_limit=options.automask_identity_limit,
+            automask_limit_where=None if limit_where is None else limit_where.get(t),
         )  # fmt: skip
         back.append(loss_b)
     return torch.stack(back).mean()
@@ -396,7 +399,7 @@ def scale_terms(
     images: Tensor, distances: Mapping[int, Tensor], poses: Poses, camera: Cameras,
     options: ObjectiveOptions, output: str = "distance", keep: Masks | None = None,
     defined: Masks | None = None, valid: Tensor | None = None, frames: Sequence[int] | None = None,
-    input_pixels: float = 1.0,
+    input_pixels: float = 1.0, limit_where: Masks | None = None,
 ) -> tuple[dict[str, Tensor], dict[str, Any]]:  # fmt: skip
     """The terms of L_n for one scale (see the module docstring). Returns (terms, forward info).
 
@@ -405,7 +408,8 @@ def scale_terms(
     it for the photometric and consistency terms; the smoothness uses them as they are);
     ``keep``, ``defined`` and ``valid`` (the field of view) at the images' resolution;
     ``frames`` the snippet frames the terms use (default all; the target N // 2 always);
-    ``input_pixels`` input pixels per pixel of this resolution (:func:`wide_count`).
+    ``input_pixels`` input pixels per pixel of this resolution (:func:`wide_count`);
+    ``limit_where`` where the automask's identity limit applies (:func:`objective`).
     """
     b, n, _, h, w = images.shape
     c = n // 2
@@ -417,12 +421,12 @@ def scale_terms(
     grids: Grids = {}
     terms: dict[str, Tensor] = {}
     loss_f, info, warped = photometric_forward(images, full[c], poses, camera, c, sources, options, keep, grids,
-                                               input_pixels)  # fmt: skip
+                                               input_pixels, limit_where)  # fmt: skip
     terms["photometric_forward"] = loss_f
     info = {"error": info["error"], "mask": info["mask"], "automask": info["automask"], "warped": warped[0].detach()}
     if options.backward_sequence:
         terms["photometric_backward"] = photometric_backward(images, full, poses, camera, c, sources, options, keep,
-                                                             grids, input_pixels)  # fmt: skip
+                                                             grids, input_pixels, limit_where)  # fmt: skip
     if options.csdcl and options.gamma > 0:
         terms["distance_consistency"] = distance_consistency(full, poses, camera, frames, keep, defined, grids)
     if options.beta > 0:
@@ -434,7 +438,7 @@ def scale_terms(
 def objective(
     images: Tensor, distances: Mapping[int, Mapping[int, Tensor]], poses: Poses, camera: Cameras,
     options: ObjectiveOptions, output: str = "distance", keep: Masks | None = None,
-    defined: Masks | None = None,
+    defined: Masks | None = None, limit_where: Masks | None = None,
 ) -> ObjectiveResult:  # fmt: skip
     """Eq. (13): L = sum_n L_n / 2^(n-1) (averaged over the scales when options.mean_over_scales).
 
@@ -447,8 +451,10 @@ def objective(
     otherwise training passes none), ``defined`` (never in training: the networks' maps are
     defined everywhere) says where a
     frame's distance is defined (ground truth: > 0) for CSDCL's source samples and the
-    smoothness term. At a coarser resolution a pixel is kept or defined when all of its
-    input pixels are. ``info`` of the result is the finest scale's.
+    smoothness term. ``limit_where`` (the same form) says where the automask's identity limit
+    applies (only the oracle loss.automask_limit_oracle_m passes it: pixels whose true distance
+    is beyond that). At a coarser resolution a pixel is kept or defined (or limited) when all of
+    its input pixels are. ``info`` of the result is the finest scale's.
     """
     b = images.shape[0]
     valid_input = pixel_valid(camera, b, images.device)
@@ -463,12 +469,13 @@ def objective(
             cam_s = camera_at(camera, size)
             keep_s = None if keep is None else {f: mask_at(m, size) for f, m in keep.items()}
             defined_s = None if defined is None else {f: mask_at(m, size) for f, m in defined.items()}
+            where_s = None if limit_where is None else {f: mask_at(m, size) for f, m in limit_where.items()}
             terms, info = scale_terms(images_at(images, size), maps, poses, cam_s, at_s, output, keep_s,
                                       defined_s, pixel_valid(cam_s, b, images.device), frames,
-                                      images.shape[-1] / size[1])  # fmt: skip
+                                      images.shape[-1] / size[1], where_s)  # fmt: skip
         else:
             terms, info = scale_terms(images, maps, poses, camera, at_s, output, keep, defined, valid_input,
-                                      frames)  # fmt: skip
+                                      frames, limit_where=limit_where)  # fmt: skip
         per_scale[s] = terms
         if not info0:
             info0 = info

@@ -177,7 +177,9 @@ class Trainer:
         # (the oracles of train.supervision read the one they substitute).
         sup = t.supervision
         self.dataset = (dataset if dataset is not None
-                        else SnippetDataset.from_config(config, augment=True, load_distance=sup == "gt_distance",
+                        else SnippetDataset.from_config(config, augment=True,
+                                                        load_distance=sup == "gt_distance"
+                                                        or config.loss.automask_limit_oracle_m > 0,
                                                         load_pose=sup == "gt_pose",
                                                         load_moving=config.loss.motion_mask))  # fmt: skip
         if config.model.pose_init == "travel" and not resume:
@@ -273,7 +275,7 @@ class Trainer:
         """Eq. (13) for one batch (fdn.objective.objective on the networks' outputs). Returns (total loss, detached logs).
 
         Reads only images, images_aug, dx and camera (and, under loss.motion_mask, the recorded motion
-        masks): never the ground truth.
+        masks): never the ground truth, but for the oracles (train.supervision, loss.automask_limit_oracle_m).
         """
         dev = self.device
         images = batch["images"].to(dev)  # [B, N, 3, H, W], un-augmented (loss)
@@ -313,8 +315,15 @@ class Trainer:
                 raise UserError(f"loss.motion_mask needs the sequences' dynamic/ masks: {self._describe_batch(batch)}")
             moving = batch["moving"].to(dev)
             keep = {f: ~moving[:, f] for f in range(n)}
+        limit_where = None
+        if lc.automask_limit_oracle_m > 0:  # the oracle: the true distance says where the limit applies
+            if "distance" not in batch or not bool(torch.as_tensor(batch["has_distance"]).all()):
+                raise UserError("loss.automask_limit_oracle_m needs the ground-truth distance: "
+                                f"{self._describe_batch(batch)}")  # fmt: skip
+            truth = batch["distance"].to(dev)
+            limit_where = {f: truth[:, f] > lc.automask_limit_oracle_m for f in range(n)}
         result = objective.objective(images, dist, poses, camera, self.objective_options.at_step(self.step),
-                                     output=self.cfg.model.output, keep=keep)  # fmt: skip
+                                     output=self.cfg.model.output, keep=keep, limit_where=limit_where)  # fmt: skip
         logs = dict(result.logs)
         if trans is not None:
             logs["translation_norm"] = trans.detach().norm(dim=-1).mean()
