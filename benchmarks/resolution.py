@@ -65,15 +65,25 @@ def _band_name(lo: float, hi: float) -> str:
     return f"{lo:g}-{hi:g}"
 
 
-def _snippets(dataset: str, width: int, height: int, count: int, overrides: Sequence[str] = ()) -> tuple[Any, dict]:
-    """(config, a collated batch of ``count`` evenly spaced training snippets with ground truth)."""
+def _snippets(dataset: str, width: int, height: int, count: int, overrides: Sequence[str] = (),
+              load_moving: bool = False) -> tuple[Any, dict]:  # fmt: skip
+    """(config, a collated batch of ``count`` evenly spaced training snippets with ground truth;
+    with ``load_moving`` the frames' motion masks too)."""
     from fdn.config import load_config
     from fdn.data.snippets import SnippetDataset, collate_snippets
     from fdn.data.subsets import evenly_spaced
 
     cfg = load_config("cpu", [f"data.dataset={dataset}", f"data.width={width}", f"data.height={height}", *overrides])
-    ds = SnippetDataset.from_config(cfg, split="train", augment=False, load_distance=True, load_pose=True)
+    ds = SnippetDataset.from_config(cfg, split="train", augment=False, load_distance=True, load_pose=True,
+                                    load_moving=load_moving)  # fmt: skip
     return cfg, collate_snippets([ds[i] for i in evenly_spaced(len(ds), count)])
+
+
+def _target(batch: dict) -> tuple[int, list[int], dict]:
+    """(the target frame c = N // 2, its sources, the true poses of every pair) of a snippet batch."""
+    n = batch["images"].shape[1]
+    c = n // 2
+    return c, [s for s in range(n) if s != c], _true_poses(batch)
 
 
 def _true_poses(batch: dict) -> dict:
@@ -137,10 +147,8 @@ def landscape(batch: dict, cfg: Any, coarsest: int = 3) -> dict[str, Any]:
     from fdn.objective import losses, objective
 
     images, camera = batch["images"], batch["camera"]
-    b, n, _, h, w = images.shape
-    c = n // 2
-    sources = [s for s in range(n) if s != c]
-    poses = _true_poses(batch)
+    h, w = images.shape[-2:]
+    c, sources, poses = _target(batch)
     truth = batch["distance"][:, c]
     truth = torch.where(truth > 0, truth, torch.full_like(truth, cfg.model.max_distance))  # sky: far
     size = (h // 2**coarsest, w // 2**coarsest)
@@ -236,10 +244,7 @@ def truth_or_prediction(net: torch.nn.Module, batch: dict, cfg: Any) -> dict[str
     from fdn.objective import losses
 
     images, camera = batch["images"], batch["camera"]
-    n = images.shape[1]
-    c = n // 2
-    sources = [s for s in range(n) if s != c]
-    poses = _true_poses(batch)
+    c, sources, poses = _target(batch)
     with torch.no_grad():
         pred = net(images[:, c])[0]
     gt = batch["distance"][:, c]
@@ -317,10 +322,8 @@ def automask_keep(batch: dict, cfg: Any) -> dict[str, Any]:
     from fdn.objective import losses
 
     images, camera = batch["images"], batch["camera"]
-    b, n, _, h, w = images.shape
-    c = n // 2
-    sources = [s for s in range(n) if s != c]
-    poses = _true_poses(batch)
+    b, _, _, h, w = images.shape
+    c, sources, poses = _target(batch)
     truth = batch["distance"][:, c]
     sky = truth <= 0
     truth = torch.where(sky, torch.full_like(truth, cfg.model.max_distance), truth)
@@ -405,15 +408,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def automask_command(dataset: str, size: str, snippets: int) -> int:
     """``--automask``: :func:`automask_keep` on ``snippets`` training snippets at ``size``; prints and records it."""
-    from fdn.config import load_config
-    from fdn.data.snippets import SnippetDataset, collate_snippets
-    from fdn.data.subsets import evenly_spaced
-
     width, height = (int(v) for v in size.lower().split("x"))
-    cfg = load_config("cpu", [f"data.dataset={dataset}", f"data.width={width}", f"data.height={height}"])
-    ds = SnippetDataset.from_config(cfg, split="train", augment=False, load_distance=True, load_pose=True,
-                                    load_moving=True)  # fmt: skip
-    result = automask_keep(collate_snippets([ds[i] for i in evenly_spaced(len(ds), snippets)]), cfg)
+    cfg, batch = _snippets(dataset, width, height, snippets, load_moving=True)
+    result = automask_keep(batch, cfg)
     for limit, bands in result["keep"].items():
         for band, values in bands.items():
             print(f"limit {limit}: static {band} m kept at k = " +

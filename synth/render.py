@@ -159,14 +159,17 @@ def srgb_decode(encoded: np.ndarray) -> np.ndarray:
 MAX_EXPOSURE_EV = 8.0
 
 
-def check_exposure_ev(value: Any) -> float:
-    """``value`` as a float within +-MAX_EXPOSURE_EV stops, else ValueError saying so."""
+def check_exposure_ev(value: Any, shading: str = "path") -> float:
+    """``value`` as a float within +-MAX_EXPOSURE_EV stops (and 0 unless ``shading`` is "path"),
+    else ValueError saying so."""
     try:
         ev = float(value)
     except (TypeError, ValueError):
         raise ValueError(f"exposure_ev must be a number of stops, got {value!r}") from None
     if not math.isfinite(ev) or abs(ev) > MAX_EXPOSURE_EV:
         raise ValueError(f"exposure_ev must be within +-{MAX_EXPOSURE_EV:g} stops, got {value!r}")
+    if ev != 0.0 and shading != "path":
+        raise ValueError(f"exposure_ev applies to path shading only (got {ev:g} with {shading!r} shading)")
     return ev
 
 
@@ -313,10 +316,7 @@ class Renderer:
     ) -> None:
         if shading not in ("path", "albedo"):
             raise ValueError(f"shading must be 'path' or 'albedo', got {shading!r}")
-        exposure_ev = check_exposure_ev(exposure_ev)
-        if exposure_ev != 0.0 and shading != "path":
-            raise ValueError(f"exposure_ev applies to path shading only (got {exposure_ev:g} with {shading!r} shading)")
-        self.exposure_ev = exposure_ev
+        self.exposure_ev = check_exposure_ev(exposure_ev, shading)
         spp = DEFAULT_SPP if spp is None else int(spp)
         if spp < 1:
             raise ValueError(f"spp must be >= 1, got {spp}")

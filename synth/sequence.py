@@ -379,11 +379,9 @@ def render_sequence(
     albedo_samples_resolved = int(DEFAULT_ALBEDO_SAMPLES if albedo_samples is None else albedo_samples)
     try:
         subpixel_offsets(albedo_samples_resolved)
-        exposure_ev = check_exposure_ev(exposure_ev)
+        exposure_ev = check_exposure_ev(exposure_ev, shading)
     except ValueError as e:
         raise SequenceError(str(e)) from None
-    if exposure_ev != 0.0 and shading != "path":
-        raise SequenceError(f"exposure_ev applies to path shading only (got {exposure_ev:g} with {shading!r} shading)")
     # before the calibration, the world or meta.json: a size the machine cannot render is refused first
     check_render_resources(out_dir, frames, (width, height), shading, spp_resolved, albedo_samples_resolved,
                            max_memory_gb)  # fmt: skip

@@ -136,16 +136,21 @@ def test_a_complete_set_is_read_beside_a_render_lock_and_a_changed_config_render
         os.close(fd)
 
 
-def test_the_24_scene_set_is_the_full_set_with_more_training_scenes(tmp_path):
-    """--data scenes24 differs from the full set only in its training split (a superset)."""
+def _dataset_configs(tmp_path, *kinds: str) -> list[dict]:
+    """The benchmark's dataset configs of these kinds, loaded as synth.dataset loads a TOML file."""
     from synth.dataset import load_config as load_dataset_config
 
-    configs = {}
-    for kind in ("full", "scenes24"):
+    configs = []
+    for kind in kinds:
         path = tmp_path / f"{kind}.toml"
         path.write_text(absrel.DATASETS[kind])
-        configs[kind] = load_dataset_config(path)
-    full, more = configs["full"], configs["scenes24"]
+        configs.append(load_dataset_config(path))
+    return configs
+
+
+def test_the_24_scene_set_is_the_full_set_with_more_training_scenes(tmp_path):
+    """--data scenes24 differs from the full set only in its training split (a superset)."""
+    full, more = _dataset_configs(tmp_path, "full", "scenes24")
     assert more["splits"]["val"] == full["splits"]["val"] and more["splits"]["test"] == full["splits"]["test"]
     assert {k: v for k, v in more.items() if k not in ("splits", "name")} == \
         {k: v for k, v in full.items() if k not in ("splits", "name")}  # fmt: skip
@@ -158,14 +163,7 @@ def test_the_24_scene_set_is_the_full_set_with_more_training_scenes(tmp_path):
 
 def test_the_brighter_set_is_the_full_set_one_stop_up(tmp_path):
     """--data exposure_1ev differs from the full set only in its exposure (and name)."""
-    from synth.dataset import load_config as load_dataset_config
-
-    configs = {}
-    for kind in ("full", "exposure_1ev"):
-        path = tmp_path / f"{kind}.toml"
-        path.write_text(absrel.DATASETS[kind])
-        configs[kind] = load_dataset_config(path)
-    full, bright = configs["full"], configs["exposure_1ev"]
+    full, bright = _dataset_configs(tmp_path, "full", "exposure_1ev")
     assert full["exposure_ev"] == 0.0 and bright["exposure_ev"] == 1.0
     assert {k: v for k, v in bright.items() if k not in ("exposure_ev", "name")} == \
         {k: v for k, v in full.items() if k not in ("exposure_ev", "name")}  # fmt: skip

@@ -96,13 +96,9 @@ def test_the_automask_measurement_is_ordered_as_its_definition_says(tiny_set):
     """omega with a limit keeps every pixel Eq. (10) keeps and more, the fewer the higher the limit;
     the sky (unchanged between frames) has the smallest identity error."""
     from benchmarks import resolution
-    from fdn.config import load_config
-    from fdn.data.snippets import SnippetDataset, collate_snippets
 
-    cfg = load_config("cpu", [f"data.dataset={tiny_set}", "data.width=64", "data.height=32"])
-    ds = SnippetDataset.from_config(cfg, split="train", augment=False, load_distance=True, load_pose=True,
-                                    load_moving=True)  # fmt: skip
-    result = resolution.automask_keep(collate_snippets([ds[0], ds[1]]), cfg)
+    cfg, batch = resolution._snippets(tiny_set, 64, 32, 2, load_moving=True)
+    result = resolution.automask_keep(batch, cfg)
     limits = [f"{v:g}" for v in resolution.AUTOMASK_LIMITS]
     assert limits[0] == "0" and result["k"][0] == 1.0
     for band in result["keep"]["0"]:

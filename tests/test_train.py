@@ -362,24 +362,33 @@ def test_a_data_error_in_a_loader_worker_is_the_same_one_line(tiny_sequence, tmp
     assert err.startswith(f"fdn train: error: {seq / 'distance'}") and "ground-truth distance has 1 NaN" in err, err
 
 
+def _spy_on_the_objective(monkeypatch) -> list[tuple[tuple, dict]]:
+    """The (args, kwargs) of every fdn.objective.objective call from now on (the call itself unchanged)."""
+    from fdn.objective import objective
+
+    calls = []
+    original = objective.objective
+
+    def spy(*args, **kwargs):
+        calls.append((args, kwargs))
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(objective, "objective", spy)
+    return calls
+
+
 def test_the_automask_identity_limit_applies_from_its_step(tiny_sequence, tmp_path, monkeypatch):
     """loss.automask_identity_limit_from_step: Eq. (10) alone before that optimiser step, the limit from it on."""
     from fdn.objective import objective
 
     trainer = Trainer(_cfg(tiny_sequence, "model.deformable=false", "loss.automask_identity_limit=0.02",
                            "loss.automask_identity_limit_from_step=3"), tmp_path / "run")  # fmt: skip
-    seen = []
-    original = objective.objective
-
-    def spy(*args, **kwargs):
-        seen.append(args[4].automask_identity_limit)
-        return original(*args, **kwargs)
-
-    monkeypatch.setattr(objective, "objective", spy)
+    calls = _spy_on_the_objective(monkeypatch)
     batch = collate_snippets([SnippetDataset.from_config(trainer.cfg, augment=False)[0]])
     for step in (0, 2, 3, 7):
         trainer.step = step
         trainer.compute_losses(batch)
+    seen = [args[4].automask_identity_limit for args, _ in calls]
     assert seen == [0.0, 0.0, 0.02, 0.02]
     assert objective.ObjectiveOptions(automask_identity_limit=0.02).at_step(0).automask_identity_limit == 0.02
     with pytest.raises(ValueError, match="automask_identity_limit_from_step must be >= 0"):
@@ -388,23 +397,14 @@ def test_the_automask_identity_limit_applies_from_its_step(tiny_sequence, tmp_pa
 
 def test_the_oracle_limits_the_automask_beyond_the_true_distance(tiny_sequence, tmp_path, monkeypatch):
     """loss.automask_limit_oracle_m: the objective gets where the true distance is beyond it, for every frame."""
-    from fdn.objective import objective
-
     trainer = Trainer(_cfg(tiny_sequence, "model.deformable=false", "loss.automask_identity_limit=0.02",
                            "loss.automask_limit_oracle_m=10"), tmp_path / "run")  # fmt: skip
-    seen = []
-    original = objective.objective
-
-    def spy(*args, **kwargs):
-        seen.append(kwargs["limit_where"])
-        return original(*args, **kwargs)
-
-    monkeypatch.setattr(objective, "objective", spy)
+    calls = _spy_on_the_objective(monkeypatch)
     batch = collate_snippets([trainer.dataset[0]])  # the oracle's training set reads the ground truth
     assert bool(batch["has_distance"].all())
     total, _ = trainer.compute_losses(batch)
     assert torch.isfinite(total)
-    where = seen[0]
+    where = calls[0][1]["limit_where"]
     assert sorted(where) == list(range(batch["images"].shape[1]))
     for f, mask in where.items():
         assert torch.equal(mask, batch["distance"][:, f] > 10)
