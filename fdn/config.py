@@ -150,6 +150,10 @@ class LossConfig:
     # pixels whose true distance is beyond this many metres, Eq. (10) alone nearer; 0 = everywhere.
     # It asks whether the limit would free the far range if the far pixels were known
     automask_limit_oracle_m: float = 0.0
+    # the same selection without the truth: the limit applies only at pixels whose predicted
+    # distance (the network's own, at the finest scale, no gradient) is beyond this many metres,
+    # so a far surface estimated too near still counts once it is estimated beyond it; 0 = everywhere
+    automask_limit_predicted_m: float = 0.0
     ego_mask: bool = True  # M_{t->t'}: pixels without a valid projection are ignored
     backward_sequence: bool = True  # warps I_t -> I_{t-1}, I_{t+1} (ablation: false)
     csdcl: bool = True  # Eq. (12) over every pair of the snippet (ablation: false)
@@ -278,6 +282,7 @@ RULES: dict[tuple[str, str], Field] = {
     ("loss", "automask_identity_limit_from_step"): Int(0),
     ("loss", "automask_identity_limit_from_scale"): Int(0),
     ("loss", "automask_limit_oracle_m"): Float(0.0),
+    ("loss", "automask_limit_predicted_m"): Float(0.0),
     ("loss", "gamma"): Float(0.0),
     ("loss", "percentile"): Float(0.0, 100.0, lo_open=True),
     ("loss", "num_scales"): Int(1, len(NUM_CH_DEC)),  # one distance head per decoder stage
@@ -399,6 +404,9 @@ def validate(cfg: Config, origin: str = "config") -> None:
     need(not cfg.loss.max_offset_by_scale or max(cfg.loss.max_offset_by_scale) <= d.snippet_length // 2,
          "loss.max_offset_by_scale", f"offsets beyond the snippet's reach: data.snippet_length = {d.snippet_length} "
          f"holds frames up to {d.snippet_length // 2} from the target (got {cfg.loss.max_offset_by_scale})")
+    need(not (cfg.loss.automask_limit_oracle_m > 0 and cfg.loss.automask_limit_predicted_m > 0),
+         "loss.automask_limit_predicted_m", "the oracle loss.automask_limit_oracle_m already says where the limit "
+         f"applies: set one of them (got {cfg.loss.automask_limit_oracle_m!r} and {cfg.loss.automask_limit_predicted_m!r})")
     need(t.epochs >= 1 or t.time_budget_s > 0 or t.max_steps > 0, "train.epochs",
          "must be >= 1 unless train.time_budget_s or train.max_steps bounds the run (got 0)")
 

@@ -409,3 +409,42 @@ def test_the_oracle_limits_the_automask_beyond_the_true_distance(tiny_sequence, 
     for f, mask in where.items():
         assert torch.equal(mask, batch["distance"][:, f] > 10)
     assert 0 < float(where[1].float().mean()) < 1
+
+
+def test_the_predicted_selection_limits_the_automask_beyond_the_network_distance(tiny_sequence, tmp_path,
+                                                                                  monkeypatch):  # fmt: skip
+    """loss.automask_limit_predicted_m: the objective gets where the network's own distance (upsampled to the
+    input size, no gradient) is beyond it, for every frame the network predicts; a known ramp stands in for it."""
+    trainer = Trainer(_cfg(tiny_sequence, "model.deformable=false", "loss.automask_identity_limit=0.02",
+                           "loss.automask_limit_predicted_m=10"), tmp_path / "run")  # fmt: skip
+    calls = _spy_on_the_objective(monkeypatch)
+    batch = collate_snippets([trainer.dataset[0]])
+    b, n, _, h, w = batch["images"].shape
+    assert not bool(torch.as_tensor(batch.get("has_distance", False)).any())  # no truth read for it
+    real = trainer.distance_net
+    finest = []
+
+    def ramp(x):  # the real network's scales and shapes, its finest map a ramp 1-30 m down the rows
+        out = real(x)
+        s0 = min(out)
+        finest.append(tuple(out[s0].shape[-2:]))
+        rows = torch.linspace(1.0, 30.0, out[s0].shape[-2]).view(1, 1, -1, 1)
+        out[s0] = (out[s0] * 0 + rows).requires_grad_(out[s0].requires_grad)
+        return out
+
+    monkeypatch.setattr(trainer, "distance_net", ramp)
+    total, _ = trainer.compute_losses(batch)
+    assert torch.isfinite(total)
+    where = calls[0][1]["limit_where"]
+    assert sorted(where) == list(range(n))  # the backward sequence and CSDCL predict every frame
+    assert finest == [(h, w)]  # the finest scale at the input size: the mask is the ramp's rows beyond 10 m
+    expected = torch.linspace(1.0, 30.0, h).view(1, 1, -1, 1).expand(b, 1, h, w) > 10
+    for mask in where.values():
+        assert mask.shape == (b, 1, h, w) and mask.dtype == torch.bool
+        assert torch.equal(mask, expected)
+    assert 0 < float(expected.float().mean()) < 1
+
+
+def test_the_predicted_selection_and_the_oracle_are_exclusive(tiny_sequence):
+    with pytest.raises(ConfigError, match="loss.automask_limit_predicted_m.*set one of them"):
+        _cfg(tiny_sequence, "loss.automask_limit_oracle_m=10", "loss.automask_limit_predicted_m=10")

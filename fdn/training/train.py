@@ -322,6 +322,11 @@ class Trainer:
                                 f"{self._describe_batch(batch)}")  # fmt: skip
             truth = batch["distance"].to(dev)
             limit_where = {f: truth[:, f] > lc.automask_limit_oracle_m for f in range(n)}
+        elif lc.automask_limit_predicted_m > 0:  # the same selection by the network's own distance
+            s0 = min(dist)
+            predicted = objective.upsample_distances({f: dist[s0][f].detach() for f in frames}, (h, w), camera,
+                                                     self.cfg.model.output)  # fmt: skip
+            limit_where = {f: d > lc.automask_limit_predicted_m for f, d in predicted.items()}
         result = objective.objective(images, dist, poses, camera, self.objective_options.at_step(self.step),
                                      output=self.cfg.model.output, keep=keep, limit_where=limit_where)  # fmt: skip
         logs = dict(result.logs)
