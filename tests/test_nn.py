@@ -234,6 +234,61 @@ def test_deformconv2d_module_is_plain_conv_at_init_and_learns_offsets():
     assert (layer(x) - ref).abs().max() > 1e-3
 
 
+def test_deformconv2d_layouts_weight_channels_last_output_nchw_input_gradient_as_the_input():
+    """The weight is stored channels-last (the kernel's GEMM matrix, no copy): an nn.Conv2d state dict
+    loads into it and keeps the layout, its gradient equals the pure-torch reference's and keeps the
+    layout (autograd takes it without a copy), and an Adam step keeps it. The output is NCHW, the
+    input's gradient the reference's in the input's own layout."""
+    cl = torch.channels_last
+    torch.manual_seed(8)
+    layer = DeformConv2d(6, 5, kernel_size=3, padding=1)
+    assert layer.weight.is_contiguous(memory_format=cl) and not layer.weight.is_contiguous()
+    plain = nn.Conv2d(6, 5, 3, padding=1)  # an NCHW state dict, e.g. an older checkpoint's
+    state = {**layer.state_dict(), "weight": plain.weight.detach().clone(), "bias": plain.bias.detach().clone()}
+    layer.load_state_dict(state)
+    assert layer.weight.is_contiguous(memory_format=cl)
+    assert torch.equal(layer.weight, plain.weight)
+    with torch.no_grad():
+        layer.offset_conv.bias[:18].uniform_(-1.5, 1.5, generator=torch.Generator().manual_seed(9))
+    x = torch.randn(2, 6, 7, 9, requires_grad=True)
+    offset, mask = (t.detach() for t in layer.offsets_and_mask(x))
+    out = _kernel_deform_conv2d(x, offset, layer.weight, layer.bias, padding=1, mask=mask)
+    assert out.is_contiguous()  # NCHW for the group norm after it
+    out.square().sum().backward()
+    weight = plain.weight.detach().clone().requires_grad_()
+    x_ref = x.detach().clone().requires_grad_()
+    deform_conv2d_reference(x_ref, offset, weight, plain.bias.detach(), padding=1, mask=mask).square().sum().backward()
+    torch.testing.assert_close(layer.weight.grad, weight.grad, atol=1e-4, rtol=1e-4)
+    assert layer.weight.grad.is_contiguous(memory_format=cl)
+    torch.testing.assert_close(x.grad, x_ref.grad, atol=1e-4, rtol=1e-4)
+    assert x.grad.is_contiguous()  # the input's gradient in the input's layout (NCHW here) ...
+    x_cl = x.detach().contiguous(memory_format=cl).requires_grad_()
+    _kernel_deform_conv2d(x_cl, offset, layer.weight, layer.bias, padding=1, mask=mask).square().sum().backward()
+    assert x_cl.grad.is_contiguous(memory_format=cl)  # ... and channels-last for a channels-last input
+    torch.testing.assert_close(x_cl.grad, x_ref.grad, atol=1e-4, rtol=1e-4)
+    torch.optim.Adam(layer.parameters(), lr=1e-3, fused=True).step()
+    assert layer.weight.is_contiguous(memory_format=cl)
+
+
+@pytest.mark.parametrize("shape", [(2, 3, 5, 7), (1, 2, 2, 2), (1, 1, 2, 9), (3, 4, 8, 2)])
+def test_reflection_pad_by_slices_equals_torch_in_value_and_gradient(shape):
+    """The decoder's one-pixel reflection pad (slices, explicit backward) against F.pad's reflect mode:
+    equal values, equal gradients for a random upstream gradient (exact: each input pixel's sum has at
+    most four terms, added in the same order), gradcheck in float64; size-1 axes replicate."""
+    from fdn.nn.decoder import _pad1
+
+    x = torch.randn(shape, dtype=torch.float64, requires_grad=True)
+    ours, theirs = _pad1(x), F.pad(x, (1, 1, 1, 1), mode="reflect")
+    assert torch.equal(ours, theirs)
+    upstream = torch.randn_like(theirs)
+    (g_ours,) = torch.autograd.grad(ours, x, upstream)
+    (g_theirs,) = torch.autograd.grad(theirs, x, upstream)
+    torch.testing.assert_close(g_ours, g_theirs, rtol=0, atol=1e-12)
+    assert torch.autograd.gradcheck(_pad1, (x,))
+    thin = torch.randn(1, 2, 1, 5)
+    assert torch.equal(_pad1(thin), F.pad(thin, (1, 1, 1, 1), mode="replicate"))
+
+
 def test_icnr_pixelshuffle_equals_nearest_upsampling_at_init():
     torch.manual_seed(7)
     up = SubPixelUpsample(channels=5)

@@ -35,10 +35,46 @@ _WHERE = "fdn/nn/decoder.py"
 NUM_CH_DEC = (16, 32, 64, 128, 256)
 
 
+class _ReflectPad1(torch.autograd.Function):
+    """``F.pad(x, (1, 1, 1, 1), mode="reflect")`` of x [..., H, W] (H, W >= 2) by slices.
+
+    The same values and gradient; torch's CPU reflection-pad backward walks the padded map
+    pixel by pixel and cost 2% of a 256x128 training step, more than twice these slice
+    copies (forward and backward, 6x96x64x128, one EPYC core). The gradient folds the
+    border rows onto the rows they copy (1 and H-2), then the border columns (the corners
+    go with their rows first, as they were copied).
+    """
+
+    @staticmethod
+    def forward(ctx, x: Tensor) -> Tensor:  # type: ignore[override]
+        h, w = x.shape[-2:]
+        out = x.new_empty((*x.shape[:-2], h + 2, w + 2))
+        out[..., 1 : h + 1, 1 : w + 1] = x
+        out[..., 0, 1 : w + 1] = x[..., 1, :]
+        out[..., h + 1, 1 : w + 1] = x[..., h - 2, :]
+        out[..., :, 0] = out[..., :, 2]
+        out[..., :, w + 1] = out[..., :, w - 1]
+        return out
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> Tensor:  # type: ignore[override]
+        h, w = grad.shape[-2] - 2, grad.shape[-1] - 2
+        rows = grad[..., 1 : h + 1, :].clone()
+        rows[..., 1, :] += grad[..., 0, :]
+        rows[..., h - 2, :] += grad[..., h + 1, :]
+        out = rows[..., 1 : w + 1].clone()
+        out[..., :, 1] += rows[..., :, 0]
+        out[..., :, w - 2] += rows[..., :, w + 1]
+        return out
+
+
 def _pad1(x: Tensor) -> Tensor:
     """Reflection padding by one pixel (replicate on size-1 axes, where reflect is undefined)."""
-    mode = "reflect" if min(x.shape[-2:]) > 1 else "replicate"
-    return F.pad(x, (1, 1, 1, 1), mode=mode)
+    if min(x.shape[-2:]) < 2:
+        return F.pad(x, (1, 1, 1, 1), mode="replicate")
+    if torch.onnx.is_in_onnx_export() or torch.jit.is_tracing() or torch.jit.is_scripting():
+        return F.pad(x, (1, 1, 1, 1), mode="reflect")
+    return _ReflectPad1.apply(x)
 
 
 class _TapSum(torch.autograd.Function):

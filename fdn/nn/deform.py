@@ -195,8 +195,8 @@ def deform_conv2d(
     On CPU with the C++ kernel built (`python -m fdn.nn.build`, run by `make
     setup`) the sampling is the kernel's bilinear im2col, contracted with the
     weight a cache-sized tile at a time (bfloat16 under autocast), with an
-    explicit backward; the output then has channels-last strides. Otherwise, and always while tracing
-    or exporting to ONNX, it is `deform_conv2d_reference` (pure torch).
+    explicit backward. Otherwise, and always while tracing or exporting to
+    ONNX, it is `deform_conv2d_reference` (pure torch).
     """
     geo = _check(input, offset, weight, bias, stride, padding, dilation, mask)
     if _use_kernel(input):
@@ -294,6 +294,22 @@ class _DeformConv2dGemm(torch.autograd.Function):
         return grad_image, grad_offset, grad_mask, grad_matrix, grad_bias, None, None
 
 
+class _ToChannelsLast(torch.autograd.Function):
+    """x [B, C, H, W] -> [B, H, W, C] contiguous (free when x is channels-last); the gradient
+    comes back in x's own layout: an NCHW input's consumers (ReLU, the residual sums) would
+    otherwise run their backward on mixed layouts, several times slower than this one copy."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor) -> Tensor:  # type: ignore[override]
+        ctx.nchw = x.is_contiguous()
+        return x.permute(0, 2, 3, 1).contiguous()
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> Tensor:  # type: ignore[override]
+        grad = grad.permute(0, 3, 1, 2)
+        return grad.contiguous() if ctx.nchw else grad
+
+
 def _deform_conv2d_kernel(input: Tensor, offset: Tensor, weight: Tensor, bias: Tensor | None,
                           mask: Tensor | None, geo: _Geometry) -> Tensor:
     batch, in_ch = input.shape[:2]
@@ -306,7 +322,7 @@ def _deform_conv2d_kernel(input: Tensor, offset: Tensor, weight: Tensor, bias: T
             and torch.get_autocast_dtype("cpu") == torch.bfloat16:
         dtype = torch.bfloat16
     acc = torch.float64 if dtype == torch.float64 else torch.float32
-    image = input.to(dtype).permute(0, 2, 3, 1).contiguous()  # free when input is channels-last
+    image = _ToChannelsLast.apply(input.to(dtype))
     # Any strides: the kernel reads the offset branch's channels-last output in place.
     offset = offset.to(acc)
     if mask is None:
@@ -330,7 +346,9 @@ def _deform_conv2d_kernel(input: Tensor, offset: Tensor, weight: Tensor, bias: T
         output = _DeformConv2dGemm.apply(image, offset, mask, matrix, bias, params, tile)
     else:  # inference: the columns live one tile at a time
         output, _ = torch.ops.fdn.deform_conv2d_forward(image, offset, mask, matrix, bias, *params, tile, False)
-    return output.permute(0, 3, 1, 2)  # [B, C_out, Ho, Wo] with channels-last strides
+    # [B, C_out, Ho, Wo], made contiguous: every consumer in fdn's nets is group norm, whose CPU
+    # kernels run 4-6x slower on channels-last strides than the copy there and back costs
+    return output.permute(0, 3, 1, 2).contiguous()
 
 
 def _deform_conv2d_grid_sample(input: Tensor, offset: Tensor, weight: Tensor, bias: Tensor | None,
@@ -403,7 +421,12 @@ class DeformConv2d(nn.Module):
         self.stride = (stride, stride)
         self.padding = (padding, padding)
         self.dilation = (dilation, dilation)
-        self.weight = nn.Parameter(torch.empty(out_ch, in_ch, kernel_size, kernel_size))
+        # Stored channels-last ([C_out, kh, kw, C_in] in memory): that is the C++ kernel's GEMM
+        # matrix, so neither the forward's matrix nor the backward's weight gradient is a copy
+        # (a 512x512x3x3 weight is 9 MB copied twice a step otherwise). Values, state dicts
+        # and checkpoints are those of an nn.Conv2d weight; only the strides differ.
+        self.weight = nn.Parameter(torch.empty(out_ch, in_ch, kernel_size, kernel_size,
+                                               memory_format=torch.channels_last))
         self.bias = nn.Parameter(torch.empty(out_ch)) if bias else None
         taps = kernel_size * kernel_size
         self.offset_conv = nn.Conv2d(in_ch, 3 * taps, kernel_size, stride=stride, padding=padding,
