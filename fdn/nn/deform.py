@@ -346,8 +346,8 @@ def _deform_conv2d_kernel(input: Tensor, offset: Tensor, weight: Tensor, bias: T
         output = _DeformConv2dGemm.apply(image, offset, mask, matrix, bias, params, tile)
     else:  # inference: the columns live one tile at a time
         output, _ = torch.ops.fdn.deform_conv2d_forward(image, offset, mask, matrix, bias, *params, tile, False)
-    # [B, C_out, Ho, Wo], made contiguous: every consumer in fdn's nets is group norm, whose CPU
-    # kernels run 4-6x slower on channels-last strides than the copy there and back costs
+    # [B, C_out, Ho, Wo], made contiguous: in fdn's nets a normalisation layer or a ReLU reads it, and
+    # group norm's CPU kernels run 4-6x slower on channels-last strides than the copy there and back costs
     return output.permute(0, 3, 1, 2).contiguous()
 
 
