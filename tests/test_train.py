@@ -433,7 +433,7 @@ def test_the_predicted_selection_limits_the_automask_beyond_the_network_distance
         return out
 
     monkeypatch.setattr(trainer, "distance_net", ramp)
-    total, _ = trainer.compute_losses(batch)
+    total, logs = trainer.compute_losses(batch)
     assert torch.isfinite(total)
     where = calls[0][1]["limit_where"]
     assert sorted(where) == list(range(n))  # the backward sequence and CSDCL predict every frame
@@ -443,6 +443,7 @@ def test_the_predicted_selection_limits_the_automask_beyond_the_network_distance
         assert mask.shape == (b, 1, h, w) and mask.dtype == torch.bool
         assert torch.equal(mask, expected)
     assert 0 < float(expected.float().mean()) < 1
+    assert float(logs["automask_limit_where"]) == pytest.approx(float(expected.float().mean()))  # logged
 
 
 def test_the_predicted_selection_and_the_oracle_are_exclusive(tiny_sequence):

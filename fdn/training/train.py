@@ -332,6 +332,8 @@ class Trainer:
         logs = dict(result.logs)
         if trans is not None:
             logs["translation_norm"] = trans.detach().norm(dim=-1).mean()
+        if limit_where is not None:  # how much of the target frame the identity limit may lift
+            logs["automask_limit_where"] = limit_where[c].float().mean()
         s0 = min(dist)
         logs["distance_mean"] = dist[s0][c].detach().mean()
         self.last_outputs = {"image": images[:, c].detach(), "distance": dist[s0][c].detach(), **result.info}
