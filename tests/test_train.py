@@ -429,7 +429,7 @@ def test_the_predicted_selection_limits_the_automask_beyond_the_network_distance
         s0 = min(out)
         finest.append(tuple(out[s0].shape[-2:]))
         rows = torch.linspace(1.0, 30.0, out[s0].shape[-2]).view(1, 1, -1, 1)
-        out[s0] = (out[s0] * 0 + rows).requires_grad_(out[s0].requires_grad)
+        out[s0] = out[s0] * 0 + rows  # still in the graph, so the objective's backward would run
         return out
 
     monkeypatch.setattr(trainer, "distance_net", ramp)
