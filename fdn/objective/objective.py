@@ -452,8 +452,8 @@ def objective(
     defined everywhere) says where a
     frame's distance is defined (ground truth: > 0) for CSDCL's source samples and the
     smoothness term. ``limit_where`` (the same form) says where the automask's identity limit
-    applies (only the oracle loss.automask_limit_oracle_m passes it: pixels whose true distance
-    is beyond that). At a coarser resolution a pixel is kept or defined (or limited) when all of
+    applies (the trainer passes it for loss.automask_limit_oracle_m, pixels whose true distance is
+    beyond that, and for loss.automask_limit_predicted_m, the network's own). At a coarser resolution a pixel is kept or defined (or limited) when all of
     its input pixels are. ``info`` of the result is the finest scale's.
     """
     b = images.shape[0]

@@ -295,10 +295,10 @@ class Trainer:
         out = to_float32(out)
         dist = {s: {f: out[s].reshape(b, len(frames), 1, *out[s].shape[-2:])[:, k] for k, f in enumerate(frames)}
                 for s in sorted(out)}  # fmt: skip
+        s0 = min(dist)  # the finest scale
 
         if self.cfg.train.supervision == "gt_distance":  # oracle: no poses, no photometric loss
             total = objective.log_l1_to_ground_truth(dist, batch["distance"].to(dev), frames, (h, w))
-            s0 = min(dist)
             self.last_outputs = {}
             return total, {"loss": total.detach(), "distance_mean": dist[s0][c].detach().mean()}
 
@@ -323,7 +323,6 @@ class Trainer:
             truth = batch["distance"].to(dev)
             limit_where = {f: truth[:, f] > lc.automask_limit_oracle_m for f in range(n)}
         elif lc.automask_limit_predicted_m > 0:  # the same selection by the network's own distance
-            s0 = min(dist)
             predicted = objective.upsample_distances({f: dist[s0][f].detach() for f in frames}, (h, w), camera,
                                                      self.cfg.model.output)  # fmt: skip
             limit_where = {f: d > lc.automask_limit_predicted_m for f, d in predicted.items()}
@@ -334,7 +333,6 @@ class Trainer:
             logs["translation_norm"] = trans.detach().norm(dim=-1).mean()
         if limit_where is not None:  # how much of the target frame the identity limit may lift
             logs["automask_limit_where"] = limit_where[c].float().mean()
-        s0 = min(dist)
         logs["distance_mean"] = dist[s0][c].detach().mean()
         self.last_outputs = {"image": images[:, c].detach(), "distance": dist[s0][c].detach(), **result.info}
         return result.total, logs
