@@ -289,6 +289,26 @@ def test_reflection_pad_by_slices_equals_torch_in_value_and_gradient(shape):
     assert torch.equal(_pad1(thin), F.pad(thin, (1, 1, 1, 1), mode="replicate"))
 
 
+@pytest.mark.parametrize("scale", [2, 3])
+def test_pixel_shuffle_by_permute_equals_torch_in_value_and_gradient(scale):
+    """The sub-pixel upsampler's shuffle (a view, a permute and one copy) against F.pixel_shuffle:
+    the same values and the same gradient (both are permutations, so exactly), and the module
+    uses it outside tracing and nn.PixelShuffle while tracing (ONNX's DepthToSpace)."""
+    from fdn.nn.decoder import _pixel_shuffle
+
+    x = torch.randn(2, 3 * scale * scale, 5, 7, dtype=torch.float64, requires_grad=True)
+    ours, theirs = _pixel_shuffle(x, scale), F.pixel_shuffle(x, scale)
+    assert torch.equal(ours, theirs)
+    upstream = torch.randn_like(theirs)
+    assert torch.equal(*(torch.autograd.grad(y, x, upstream)[0] for y in (ours, theirs)))
+    up = SubPixelUpsample(channels=4).double()
+    image = torch.randn(1, 4, 6, 5, dtype=torch.float64)
+    with torch.no_grad():
+        traced = torch.jit.trace(up, image)
+        assert torch.equal(up(image), traced(image))
+    assert "pixel_shuffle" in str(traced.inlined_graph)
+
+
 def test_icnr_pixelshuffle_equals_nearest_upsampling_at_init():
     torch.manual_seed(7)
     up = SubPixelUpsample(channels=5)

@@ -77,6 +77,18 @@ def _pad1(x: Tensor) -> Tensor:
     return _ReflectPad1.apply(x)
 
 
+def _pixel_shuffle(x: Tensor, scale: int) -> Tensor:
+    """``F.pixel_shuffle(x, scale)`` of x [B, C*r^2, H, W] as one view, permute and copy.
+
+    The same values and gradient; torch's CPU pixel_shuffle (and pixel_unshuffle, its
+    backward) ran at about half the speed of this permuted copy (fwd+bwd 10 ms against 5.5
+    at 1x128x64x128, one EPYC core): 1.3% of a 256x128 training step.
+    """
+    b, c, h, w = x.shape
+    out_c = c // (scale * scale)
+    return x.reshape(b, out_c, scale, scale, h, w).permute(0, 1, 4, 2, 5, 3).reshape(b, out_c, h * scale, w * scale)
+
+
 class _TapSum(torch.autograd.Function):
     """[B, 9, H+2, W+2] per-tap products -> [B, 1, H, W]: out(p) = sum_t taps_t(p + offset_t).
 
@@ -183,7 +195,10 @@ class SubPixelUpsample(nn.Module):
         nn.init.zeros_(self.conv.bias)
 
     def forward(self, x: Tensor) -> Tensor:
-        return self.shuffle(self.conv(_pad1(x)))
+        y = self.conv(_pad1(x))
+        if torch.onnx.is_in_onnx_export() or torch.jit.is_tracing() or torch.jit.is_scripting():
+            return self.shuffle(y)  # ONNX's DepthToSpace
+        return _pixel_shuffle(y, self.scale)
 
 
 class NearestUpsample(nn.Module):
