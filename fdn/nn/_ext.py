@@ -8,7 +8,8 @@ deformable convolution's gather fused with its GEMM (``deform_im2col``: the gath
 alone), ``torch.ops.fdn.fisheye_pixel_rays``,
 fdn.geometry.camera's per-pixel ray table, ``torch.ops.fdn.photometric_error``
 (+ backward), the objective's per-pixel error of Eq. (8) (fdn.objective.losses), and
-``torch.ops.fdn.max_pool3x3s2`` (+ backward), the ResNet stem's pooling (fdn.nn.pool).
+``torch.ops.fdn.max_pool3x3s2`` (+ backward), the ResNet stem's pooling (fdn.nn.pool), and
+``torch.ops.fdn.elu_``, the decoder's activation (fdn.nn.activation).
 Anything missing (no compiler, a stale or absent build, a non-CPU torch
 without the headers) leaves the pure-torch path in place: `load()` returns
 False and `why_unavailable()` says why, once, in one line.
@@ -33,7 +34,7 @@ import torch
 __all__ = ["SOURCES", "FLAGS", "BUILD_DIR", "library_path", "build", "load", "available", "why_unavailable", "disabled"]
 
 SOURCES = tuple(Path(__file__).resolve().parent / "csrc" / name
-                for name in ("deform_im2col.cpp", "fisheye_rays.cpp", "photometric.cpp", "max_pool.cpp"))
+                for name in ("deform_im2col.cpp", "fisheye_rays.cpp", "photometric.cpp", "max_pool.cpp", "elu.cpp"))
 BUILD_DIR = Path(__file__).resolve().parent / "_build"
 _DISABLE_ENV = "FDN_DISABLE_CPP_EXT"
 

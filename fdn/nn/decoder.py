@@ -25,6 +25,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from .activation import ELU
 from .deform import DeformConv2d
 from .resnet import make_norm
 
@@ -154,7 +155,7 @@ class ConvBlock(nn.Module):
         else:
             self.conv = nn.Conv2d(in_ch, out_ch, kernel_size=3, padding=0, bias=norm == "none")
         self.norm = make_norm(norm, out_ch)
-        self.act = nn.ELU(inplace=True)
+        self.act = ELU()
 
     def forward(self, x: Tensor) -> Tensor:
         return self.act(self.norm(self.conv(_pad1(x))))
