@@ -141,6 +141,34 @@ def test_zero_speed_snippet_gives_finite_loss_and_gradients(tiny_sequence, tmp_p
     assert logs["photometric_forward"] >= 0
 
 
+@pytest.mark.parametrize("clip", [0.0, 1e-3])
+def test_gradient_clipping_scales_to_the_limit_and_logs_the_norm_before(tiny_sequence, tmp_path, clip):
+    """optim.grad_clip: the step's gradients (left in .grad after the step) have the norm
+    min(norm, clip), each scaled by the same factor as torch's clip_grad_norm_; the log's
+    grad_norm is the norm before clipping."""
+    cfg = _cfg(tiny_sequence, "model.deformable=false", "data.width=64", "data.height=32",
+               f"optim.grad_clip={clip}")  # fmt: skip
+    trainer = Trainer(cfg, tmp_path / "run")
+    batch = collate_snippets([trainer.dataset[0], trainer.dataset[1]])
+    reference = Trainer(cfg, tmp_path / "reference")
+    reference.distance_net.load_state_dict(trainer.distance_net.state_dict())
+    reference.pose_net.load_state_dict(trainer.pose_net.state_dict())
+    record = trainer.train_step(batch)
+    grads = [p.grad for p in trainer.parameters if p.grad is not None]
+    after = torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads])).item()
+    assert record["grad_norm"] > 10 * 1e-3  # so that 1e-3 clips
+    if clip == 0.0:
+        assert after == pytest.approx(record["grad_norm"], rel=1e-5)
+        return
+    assert after == pytest.approx(clip, rel=1e-4)
+    total, _ = reference.compute_losses(batch)  # the same forward and backward, clipped by torch
+    total.backward()
+    torch.nn.utils.clip_grad_norm_(reference.parameters, clip)
+    for mine, theirs in zip(trainer.parameters, reference.parameters):
+        if mine.grad is not None:
+            torch.testing.assert_close(mine.grad, theirs.grad, rtol=1e-4, atol=1e-9)
+
+
 def test_nan_stops_with_a_clear_message(tiny_sequence, tmp_path, monkeypatch):
     cfg = _cfg(tiny_sequence, "model.deformable=false", "train.max_steps=3")
     trainer = Trainer(cfg, tmp_path / "run")

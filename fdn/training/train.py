@@ -442,8 +442,8 @@ class Trainer:
         grad_norm = torch.nn.utils.get_total_norm(grads) if grads else torch.zeros(())
         if not torch.isfinite(grad_norm):
             raise NonFiniteLossError(f"non-finite gradient (norm {float(grad_norm)}) at {where}")
-        if self.cfg.optim.grad_clip > 0:
-            torch.nn.utils.clip_grad_norm_(self.parameters, self.cfg.optim.grad_clip)
+        if self.cfg.optim.grad_clip > 0 and grads:  # the norm above, not computed a second time
+            torch.nn.utils.clip_grads_with_norm_(self.parameters, self.cfg.optim.grad_clip, grad_norm)
         self.optimizer.step()
         record = {k: float(v) for k, v in logs.items()}
         record.update(grad_norm=float(grad_norm), lr=lr, epoch=self.epoch, step=self.step)
