@@ -41,9 +41,10 @@ class _ReflectPad1(torch.autograd.Function):
 
     The same values and gradient; torch's CPU reflection-pad backward walks the padded map
     pixel by pixel and cost 2% of a 256x128 training step, more than twice these slice
-    copies (forward and backward, 6x96x64x128, one EPYC core). The gradient folds the
-    border rows onto the rows they copy (1 and H-2), then the border columns (the corners
-    go with their rows first, as they were copied).
+    copies (forward and backward, 6x96x64x128, one EPYC core). The gradient is one copy of
+    the interior with the border rows added onto the rows they copy (1 and H-2) and the
+    border columns, their corners folded in first, onto columns 1 and W-2 (copying the
+    gradient's rows and then its columns took 4x as long at 6x16x128x256).
     """
 
     @staticmethod
@@ -60,12 +61,17 @@ class _ReflectPad1(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad: Tensor) -> Tensor:  # type: ignore[override]
         h, w = grad.shape[-2] - 2, grad.shape[-1] - 2
-        rows = grad[..., 1 : h + 1, :].clone()
-        rows[..., 1, :] += grad[..., 0, :]
-        rows[..., h - 2, :] += grad[..., h + 1, :]
-        out = rows[..., 1 : w + 1].clone()
-        out[..., :, 1] += rows[..., :, 0]
-        out[..., :, w - 2] += rows[..., :, w + 1]
+        out = grad[..., 1 : h + 1, 1 : w + 1].clone()  # one full-size copy; the rest are borders
+        out[..., 1, :] += grad[..., 0, 1 : w + 1]
+        out[..., h - 2, :] += grad[..., h + 1, 1 : w + 1]
+        # The border columns with their corners folded in first, as the rows were copied.
+        left, right = grad[..., 1 : h + 1, 0].clone(), grad[..., 1 : h + 1, w + 1].clone()
+        left[..., 1] += grad[..., 0, 0]
+        left[..., h - 2] += grad[..., h + 1, 0]
+        right[..., 1] += grad[..., 0, w + 1]
+        right[..., h - 2] += grad[..., h + 1, w + 1]
+        out[..., :, 1] += left
+        out[..., :, w - 2] += right
         return out
 
 
