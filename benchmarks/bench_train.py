@@ -19,7 +19,10 @@ Timed in the same run, so that their ratios mean something on a shared box:
 The roofline: the step's floating-point operations are counted
 (torch.utils.flop_counter: convolutions forward and backward, matrix products) and
 divided by the float32 ``torch.mm`` speed of this machine measured in the same run
-(``gemm_peak``). That is a lower bound on the step's time for any float32
+(``gemm_peak``: the fastest of the samples taken at the start, between the cases and at the
+end, all kept in ``gemm_samples``; on a shared VM the product's speed moved between 56 and 82
+GFLOP/s within minutes, and a single sample taken in a slow minute would inflate every
+fraction). That is a lower bound on the step's time for any float32
 implementation of the same network on this CPU, so ``ceiling_samples_per_s`` (and
 ``ceiling_speedup`` against the old code) say how far a speed-up can go here at all.
 
@@ -71,6 +74,19 @@ def _roofline(timing: dict[str, Any], gflop: float, peak: float, per_call: int, 
     timing["roofline_s"] = gflop / peak
     timing["fraction_of_roofline"] = timing["roofline_s"] / timing["median_s"]
     timing[f"ceiling_{unit}_per_s"] = per_call / timing["roofline_s"]
+
+
+def apply_peak(results: dict[str, Any], against: dict[str, Any] | None, peak: float, batch: int) -> None:
+    """Every roofline figure of ``results`` (training and inference cases) and of ``against``
+    recomputed, in place, for the GEMM speed ``peak`` (GFLOP/s)."""
+    for key, r in results.items():
+        if isinstance(r, dict) and "gflop" in r:
+            per_call, unit = (batch, "samples") if key.startswith("train_") else (1, "frames")
+            _roofline(r, r["gflop"], peak, per_call, unit)
+    for key, a in (against or {}).items():
+        if isinstance(a, dict) and "gflop_now" in a:
+            a["roofline_s"] = a["gflop_now"] / peak
+            a["ceiling_speedup"] = a["before"]["median_s"] / a["roofline_s"]
 
 
 def bench_train_step(width: int, height: int, batch: int, deformable: bool, repeats: int,
@@ -264,9 +280,17 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--device cuda: CUDA is not available on this machine")
     if args.threads:
         torch.set_num_threads(args.threads)
-    peak = gemm_peak(device=args.device)
-    print(f"float32 torch.mm: {peak['gflop_per_s']:.1f} GFLOP/s with {peak['threads']} thread(s)", flush=True)
-    info = {"commit": commit(), "machine": machine(), "device": args.device, "batch": args.batch, "gemm_peak": peak,
+    samples: list[dict[str, Any]] = []
+
+    def sample_peak(when: str) -> dict[str, Any]:
+        """Another GEMM sample; returns the fastest so far (the roofline's denominator)."""
+        samples.append({**gemm_peak(device=args.device), "when": when})
+        print(f"float32 torch.mm ({when}): {samples[-1]['gflop_per_s']:.1f} GFLOP/s with "
+              f"{samples[-1]['threads']} thread(s)", flush=True)  # fmt: skip
+        return max(samples, key=lambda p: p["gflop_per_s"])
+
+    peak = sample_peak("start")
+    info = {"commit": commit(), "machine": machine(), "device": args.device, "batch": args.batch,
             "cpp_kernel": _ext.available(), "cpp_kernel_why_not": _ext.why_unavailable()}  # fmt: skip
     results: dict[str, Any] = {}
     sizes = ((256, 128), (512, 256)) if args.paper_size else ((256, 128),)
@@ -282,6 +306,7 @@ def main(argv: list[str] | None = None) -> int:
                       f"{r['gflop']:.1f} GFLOP, roofline {r['roofline_s']:.2f} s)", flush=True)  # fmt: skip
             base, new = results[f"train_{width}x{height}_{kind}_baseline"], results[f"train_{width}x{height}_{kind}_fast"]
             results[f"train_{width}x{height}_{kind}_speedup"] = base["median_s"] / new["median_s"]
+        peak = sample_peak(f"after training {width}x{height}")
         for path in ("fast", "baseline"):
             results[f"train_{width}x{height}_deformable_over_plain_{path}"] = (
                 results[f"train_{width}x{height}_deformable_{path}"]["median_s"]
@@ -303,6 +328,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"{r['ceiling_frames_per_s']:.1f} frames/s)", flush=True)  # fmt: skip
         results[f"inference_512x256_{kind}_speedup"] = (results[f"inference_512x256_{kind}_baseline"]["median_s"]
                                                         / results[f"inference_512x256_{kind}_fast"]["median_s"])
+    peak = sample_peak("after inference")
     payload: dict[str, Any] = {**info, "results": results}
     if args.against:
         cases = [{"key": f"train_{w}x{h}_{'deformable' if d else 'plain'}", "what": "train", "width": w,
@@ -312,6 +338,11 @@ def main(argv: list[str] | None = None) -> int:
         gflop = {c["key"]: results[f"{c['key']}_fast"]["gflop"] for c in cases}
         payload["against"] = bench_against(args.against, cases, args.rounds, 2, torch.get_num_threads(),
                                            peak["gflop_per_s"], gflop, args.device)  # fmt: skip
+        peak = sample_peak("end")
+    apply_peak(results, payload.get("against"), peak["gflop_per_s"], args.batch)
+    payload["gemm_peak"], payload["gemm_samples"] = peak, samples
+    print(f"roofline at the fastest torch.mm of the run: {peak['gflop_per_s']:.1f} GFLOP/s ({peak['when']})")
+    if args.against:
         for c in cases:
             a = payload["against"][c["key"]]
             print(f"{c['key']}: {a['speedup']:.2f}x the code of {payload['against']['commit'][:7]} "

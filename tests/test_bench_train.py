@@ -32,6 +32,25 @@ def test_gemm_peak_is_a_positive_speed_and_restores_threads():
     assert torch.get_num_threads() == before
 
 
+def test_apply_peak_recomputes_every_roofline_for_the_fastest_gemm():
+    """The roofline figures of training, inference and --against cases, recomputed for a new
+    GEMM speed: each is the counted work over that speed (a case timed with a slow sample's
+    roofline would otherwise read closer to it than it is)."""
+    results = {"train_256x128_plain_fast": {"median_s": 2.0, "gflop": 120.0},
+               "inference_512x256_plain_fast": {"median_s": 0.5, "gflop": 20.0},
+               "objective_share_128x64": {"share": 0.1}, "train_256x128_plain_speedup": 1.2}
+    against = {"commit": "abc", "train_256x128_plain": {"before": {"median_s": 3.0}, "gflop_now": 120.0,
+                                                        "roofline_s": 9.0, "ceiling_speedup": 9.0}}
+    bench_train.apply_peak(results, against, 80.0, batch=2)
+    train, infer = results["train_256x128_plain_fast"], results["inference_512x256_plain_fast"]
+    assert train["roofline_s"] == pytest.approx(1.5) and train["fraction_of_roofline"] == pytest.approx(0.75)
+    assert train["ceiling_samples_per_s"] == pytest.approx(2 / 1.5)  # batch 2
+    assert infer["roofline_s"] == pytest.approx(0.25) and infer["ceiling_frames_per_s"] == pytest.approx(4.0)
+    assert results["objective_share_128x64"] == {"share": 0.1}
+    assert against["train_256x128_plain"]["roofline_s"] == pytest.approx(1.5)
+    assert against["train_256x128_plain"]["ceiling_speedup"] == pytest.approx(2.0)
+
+
 @pytest.mark.slow
 def test_train_step_bench_runs_both_paths_with_the_same_work():
     """The trainer builds from the stand-in dataset (a regression: it once needed ``cameras``),
