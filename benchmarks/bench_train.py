@@ -20,7 +20,7 @@ The roofline: the step's floating-point operations are counted
 (torch.utils.flop_counter: convolutions forward and backward, matrix products) and
 divided by the float32 ``torch.mm`` speed of this machine measured in the same run
 (``gemm_peak``: the fastest of the samples taken at the start, between the cases and at the
-end, all kept in ``gemm_samples``; on a shared VM the product's speed moved between 56 and 82
+end, all kept in ``gemm_samples``; on a shared VM the product's speed moved between 56 and 88
 GFLOP/s within minutes, and a single sample taken in a slow minute would inflate every
 fraction). That is a lower bound on the step's time for any float32
 implementation of the same network on this CPU, so ``ceiling_samples_per_s`` (and

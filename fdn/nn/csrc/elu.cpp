@@ -1,6 +1,7 @@
 // ELU (alpha 1) in place on a dense float32 CPU tensor: the activation after every decoder
 // conv block. torch.nn.functional.elu_ is the reference (tests/test_elu_kernel.py: relative
-// error within 2^-23 of float64's ELU over the whole float range; NaN, +-inf and -0 kept).
+// error within 2^-22 of float64's ELU over the whole float range, as torch's own float32 ELU;
+// NaN, +-inf and -0 kept).
 //
 // Why: torch's CPU ELU evaluates Sleef's expm1 (accurate to 1 ulp, not inlined), 5.7 ms for
 // the 16x256x512 map of a 512x256 inference on one EPYC core, twice torch's ReLU; here a
@@ -44,7 +45,8 @@ inline float expm1_nonpositive(float x) {
   e = e * r + 1.0f / 6.0f;
   e = e * r + 0.5f;
   e = e * r * r + r + 1.0f;
-  const int32_t bits = (static_cast<int32_t>(n) + 127) << 23;  // 2^n, n in [-127, 0]
+  // 2^n for n in [-126, 0]; n = -127 (x near -88) gives 0, where exp(x) - 1 rounds to -1 anyway.
+  const int32_t bits = (static_cast<int32_t>(n) + 127) << 23;
   float scale;
   std::memcpy(&scale, &bits, sizeof(scale));
   const float far = e * scale - 1.0f;
