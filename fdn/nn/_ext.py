@@ -31,7 +31,8 @@ from pathlib import Path
 
 import torch
 
-__all__ = ["SOURCES", "FLAGS", "BUILD_DIR", "library_path", "build", "load", "available", "why_unavailable", "disabled"]
+__all__ = ["SOURCES", "FLAGS", "BUILD_DIR", "library_path", "build", "load", "available", "why_unavailable", "disabled",
+           "tracing"]
 
 SOURCES = tuple(Path(__file__).resolve().parent / "csrc" / name
                 for name in ("deform_im2col.cpp", "fisheye_rays.cpp", "photometric.cpp", "max_pool.cpp", "elu.cpp"))
@@ -130,6 +131,12 @@ def why_unavailable() -> str:
     """One line: why the C++ kernel is not in use ("" when it is)."""
     load()
     return str(_state["why"])
+
+
+def tracing() -> bool:
+    """Whether torch is tracing, scripting or exporting to ONNX: the networks then take their plain
+    torch operations (the C++ kernels and fdn's own autograd functions do not trace)."""
+    return torch.jit.is_tracing() or torch.jit.is_scripting() or torch.onnx.is_in_onnx_export()
 
 
 @contextlib.contextmanager

@@ -40,7 +40,7 @@ def _kernel_applies(x: Tensor) -> bool:
         return False
     if not (x.is_contiguous() or (x.dim() == 4 and x.is_contiguous(memory_format=torch.channels_last))):
         return False
-    if torch.onnx.is_in_onnx_export() or torch.jit.is_tracing() or torch.jit.is_scripting():
+    if _ext.tracing():
         return False
     return _ext.available()
 

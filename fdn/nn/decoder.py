@@ -25,6 +25,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from . import _ext
 from .activation import ELU
 from .deform import DeformConv2d
 from .resnet import make_norm
@@ -79,7 +80,7 @@ def _pad1(x: Tensor) -> Tensor:
     """Reflection padding by one pixel (replicate on size-1 axes, where reflect is undefined)."""
     if min(x.shape[-2:]) < 2:
         return F.pad(x, (1, 1, 1, 1), mode="replicate")
-    if torch.onnx.is_in_onnx_export() or torch.jit.is_tracing() or torch.jit.is_scripting():
+    if _ext.tracing():
         return F.pad(x, (1, 1, 1, 1), mode="reflect")
     return _ReflectPad1.apply(x)
 
@@ -143,7 +144,7 @@ class OutputHead(nn.Conv2d):
         super().__init__(in_ch, 1, kernel_size=3, padding=0)
 
     def forward(self, x: Tensor) -> Tensor:
-        if torch.onnx.is_in_onnx_export() or torch.jit.is_tracing() or torch.jit.is_scripting():
+        if _ext.tracing():
             return F.conv2d(x, self.weight, self.bias)
         c = self.in_channels
         taps = F.conv2d(x, self.weight.reshape(c, 9).t().reshape(9, c, 1, 1))
@@ -203,7 +204,7 @@ class SubPixelUpsample(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         y = self.conv(_pad1(x))
-        if torch.onnx.is_in_onnx_export() or torch.jit.is_tracing() or torch.jit.is_scripting():
+        if _ext.tracing():
             return self.shuffle(y)  # ONNX's DepthToSpace
         return _pixel_shuffle(y, self.scale)
 

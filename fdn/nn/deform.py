@@ -230,7 +230,7 @@ def _use_kernel(input: Tensor) -> bool:
     """The C++ path: CPU, float32/float64/bfloat16, not tracing or exporting, kernel built."""
     if input.device.type != "cpu" or input.dtype not in (torch.float32, torch.float64, torch.bfloat16):
         return False
-    if torch.jit.is_tracing() or torch.jit.is_scripting() or torch.onnx.is_in_onnx_export():
+    if _ext.tracing():
         return False
     if _ext.available():
         return True

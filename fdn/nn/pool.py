@@ -35,7 +35,7 @@ class _MaxPool3x3s2(torch.autograd.Function):
 def _kernel_applies(x: Tensor) -> bool:
     if x.device.type != "cpu" or x.dtype not in (torch.float32, torch.float64) or x.dim() != 4:
         return False
-    if torch.onnx.is_in_onnx_export() or torch.jit.is_tracing() or torch.jit.is_scripting():
+    if _ext.tracing():
         return False
     return x.shape[-2] * x.shape[-1] < 2**31 and _ext.available()
 

@@ -453,8 +453,9 @@ def objective(
     frame's distance is defined (ground truth: > 0) for CSDCL's source samples and the
     smoothness term. ``limit_where`` (the same form) says where the automask's identity limit
     applies (the trainer passes it for loss.automask_limit_oracle_m, pixels whose true distance is
-    beyond that, and for loss.automask_limit_predicted_m, the network's own). At a coarser resolution a pixel is kept or defined (or limited) when all of
-    its input pixels are. ``info`` of the result is the finest scale's.
+    beyond that, and for loss.automask_limit_predicted_m, the network's own). At a coarser
+    resolution a pixel is kept or defined (or limited) when all of its input pixels are.
+    ``info`` of the result is the finest scale's.
     """
     b = images.shape[0]
     valid_input = pixel_valid(camera, b, images.device)
