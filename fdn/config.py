@@ -182,6 +182,13 @@ class LossConfig:
     # by a far surface). Needs the masks; an oracle of what moving objects cost the method
     # (the paper trains without it)
     motion_mask: bool = False
+    # not in the paper (issue 17's lever against the "infinite-distance holes" of objects that
+    # move with the camera): weight of fdn.objective.losses.ground_bound, nothing lies under the
+    # road plane of the vehicle frame, the plane from the camera's extrinsic; 0 = off
+    ground_bound: float = 0.0
+    # the bound's plane this many metres under the road (camber, grade and the car's pitch on
+    # real roads; the synthetic streets are flat)
+    ground_margin_m: float = 0.1
 
 
 @dataclass
@@ -290,6 +297,8 @@ RULES: dict[tuple[str, str], Field] = {
     ("loss", "max_offset_by_scale"): List(Int(1)),
     ("loss", "wide_source_max_flow"): Float(0.0),
     ("loss", "wide_sources"): Choice(*WIDE_SOURCES),
+    ("loss", "ground_bound"): Float(0.0),
+    ("loss", "ground_margin_m"): Float(0.0),
     ("optim", "lr"): Float(0.0, lo_open=True),
     ("optim", "lr_final"): Float(0.0, lo_open=True),
     ("optim", "final_fraction"): Float(0.0, 1.0, hi_open=True),

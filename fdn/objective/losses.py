@@ -44,6 +44,7 @@ __all__ = [
     "TERM_NAMES",
     "automask",
     "distance_consistency",
+    "ground_bound",
     "is_valid_error",
     "masked_mean",
     "min_reprojection",
@@ -501,6 +502,25 @@ def distance_consistency(sampled: Tensor, transformed: Tensor, valid: Tensor | N
     _check_pair("distance_consistency", "sampled", sampled, "transformed", transformed)
     mask = None if valid is None else _as_mask("valid", valid, sampled)
     return masked_mean((transformed - sampled).abs(), mask)
+
+
+def ground_bound(distance: Tensor, limit: Tensor) -> Tensor:
+    """Nothing lies under the road: mean over pixels of max(0, log D - log t), t the ground bound.
+
+    ``distance`` D and ``limit`` t ``[B,1,H,W]``: t is where the pixel's ray meets the road
+    plane (fdn.geometry.ground.ground_distance; inf where it never does, and there the term is
+    0). Not a term of the paper: issue 17's lever ``loss.ground_bound`` against the
+    "infinite-distance holes" of objects that move with the camera, whose lower parts a too-far
+    distance puts under the road. In log space, so an excess costs the same at every distance;
+    one-sided, so the road itself (D = t) and everything on it (D < t) cost nothing. Averaged
+    over all pixels (pooled over the batch), the inactive ones included, so its weight does not
+    depend on how many pixels break the bound.
+    """
+    _check_pair("ground_bound", "distance", distance, "limit", limit)
+    finite = torch.isfinite(limit)
+    safe = torch.where(finite, limit, torch.ones_like(limit)).clamp_min(1e-6)
+    excess = torch.relu(distance.clamp_min(1e-6).log() - safe.log())  # no gradient on the plane itself
+    return torch.where(finite, excess, torch.zeros_like(excess)).mean()
 
 
 def multiscale_total(

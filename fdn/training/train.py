@@ -83,7 +83,8 @@ from fdn.data.snippets import SnippetDataset, collate_snippets
 from fdn.errors import UserError
 from fdn.evaluation.curve import LearningCurve
 from fdn.evaluation.validation import HeldOutFrames, HeldOutSnippets
-from fdn.geometry.camera_batch import depth_to_distance as _depth_to_distance  # noqa: F401 - tests/test_kitti.py
+from fdn.geometry.camera_batch import depth_to_distance as _depth_to_distance  # tests/test_kitti.py imports it
+from fdn.geometry.ground import ground_distances
 from fdn.nn.networks import pose_pairs, travel_direction
 from fdn.training.run_dir import RunLock, remove_stale_saves
 from fdn.objective.poses import metric_snippet_poses, scaled_ground_truth_poses
@@ -328,14 +329,36 @@ class Trainer:
             limit_where = {f: d > lc.automask_limit_predicted_m for f, d in predicted.items()}
         result = objective.objective(images, dist, poses, camera, self.objective_options.at_step(self.step),
                                      output=self.cfg.model.output, keep=keep, limit_where=limit_where)  # fmt: skip
-        logs = dict(result.logs)
+        total, logs = result.total, dict(result.logs)
+        if lc.ground_bound > 0:  # not the paper's: nothing lies under the road (fdn.geometry.ground)
+            bound = self.ground_bound(dist, camera, frames)
+            total = total + lc.ground_bound * bound
+            logs["ground_bound"] = bound.detach()
         if trans is not None:
             logs["translation_norm"] = trans.detach().norm(dim=-1).mean()
         if limit_where is not None:  # how much of the target frame the identity limit may lift
             logs["automask_limit_where"] = limit_where[c].float().mean()
         logs["distance_mean"] = dist[s0][c].detach().mean()
         self.last_outputs = {"image": images[:, c].detach(), "distance": dist[s0][c].detach(), **result.info}
-        return result.total, logs
+        return total, logs
+
+    def ground_bound(self, dist: dict[int, dict[int, torch.Tensor]], camera: Any, frames: list[int]) -> torch.Tensor:
+        """loss.ground_bound's term: fdn.objective.losses.ground_bound of every predicted frame, averaged over the
+        frames and the scales, each scale at its own resolution with the camera resized to it."""
+        margin = self.cfg.loss.ground_margin_m
+        terms = []
+        for maps in dist.values():
+            d0 = next(iter(maps.values()))
+            size = tuple(d0.shape[-2:])
+            cam = objective.camera_at(camera, size)
+            try:
+                limit = ground_distances(cam, d0.shape[0], d0.device, plane_height_m=-margin)
+            except ValueError as e:
+                raise UserError(f"loss.ground_bound needs calibrated cameras (an extrinsic): {e}") from None
+            for f in frames:
+                d = maps[f] if self.cfg.model.output == "distance" else _depth_to_distance(maps[f], cam)
+                terms.append(losses.ground_bound(d, limit))
+        return torch.stack(terms).mean()
 
     def predict_poses(self, net_in: torch.Tensor, dx: torch.Tensor) -> tuple[dict[tuple[int, int], torch.Tensor], torch.Tensor]:
         """PoseNet's metric poses of every pair of the snippets (model.pose_order).
