@@ -157,3 +157,34 @@ def test_the_trainer_adds_the_weighted_bound(tmp_path):
     torch.testing.assert_close(total1, total0 + 0.5 * logs1["ground_bound"], rtol=1e-5, atol=1e-6)
     total1.backward()
     assert all(torch.isfinite(p.grad).all() for p in bounded.distance_net.parameters() if p.grad is not None)
+
+
+def test_the_reach_benchmark_counts_ratios_of_bound_to_truth_by_hand():
+    """benchmarks.ground_reach: t / D over the selected pixels with ground truth in (0, 40 m], inf unbounded."""
+    from benchmarks.ground_reach import bound_ratios, summarise
+
+    limit = np.array([[2.0, np.inf, 9.0], [4.0, 1.0, 3.0]])
+    distance = np.array([[1.0, 2.0, 45.0], [2.0, 0.0, 1.0]])  # 45 m: beyond the cap; 0: no ground truth
+    where = np.array([[True, True, True], [True, True, False]])
+    ratios = bound_ratios(limit, distance, where, max_distance=40.0)
+    assert sorted(ratios.tolist()) == [2.0, 2.0, np.inf]
+    s = summarise(ratios)
+    assert s["pixels"] == 3 and s["unbounded"] == pytest.approx(1 / 3)
+    assert s["below"] == {"1.25": 0.0, "1.8": 0.0, "2.5": pytest.approx(2 / 3)}
+    assert s["finite_quantiles_10_50_90"] == [2.0, 2.0, 2.0]
+    assert summarise(np.empty(0)) == {"pixels": 0}
+
+
+def test_the_reach_of_a_road_seen_from_above_is_the_ratio_of_the_heights():
+    """A camera 1.5 m over a road whose truth is the road plane: with the bound's plane 0.1 m under the road
+    every bounded pixel's t / D is 1.6 / 1.5 (the closed form of the margin), the rising rays unbounded."""
+    from benchmarks.ground_reach import bound_ratios
+
+    cam = _down_camera(1.5)
+    road = ground_distance(cam, dtype=torch.float64).numpy()
+    limit = ground_distance(cam, plane_height_m=-0.1, dtype=torch.float64).numpy()
+    truth = np.where(np.isfinite(road), road, 20.0)  # a wall 20 m off where the rays rise
+    ratios = bound_ratios(limit, truth, np.ones_like(truth, dtype=bool), max_distance=40.0)
+    finite = np.isfinite(ratios)
+    assert 0.5 < finite.mean() < 1.0
+    np.testing.assert_allclose(ratios[finite], 1.6 / 1.5, rtol=1e-9)
