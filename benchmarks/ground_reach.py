@@ -16,7 +16,6 @@ benchmarks/results/ground_reach.json:
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 from typing import Any
@@ -27,6 +26,7 @@ import torch
 from benchmarks.absrel import DATASETS, render
 from benchmarks.common import RESULTS, commit, machine, write_json
 from fdn.geometry.ground import ground_distance
+from fdn.sources.dataset import DatasetFolder
 from fdn.sources.woodscape import SequenceFolder
 
 #: prediction / truth factors whose reach is counted: the moving objects' bias is 1.7-1.9 at 250 steps
@@ -56,11 +56,11 @@ def summarise(ratios: np.ndarray) -> dict[str, Any]:
 
 def measure(dataset: Path, margin_m: float, max_distance: float = 40.0) -> dict[str, Any]:
     """{"moving": summary, "static": summary, "scenes": n, "frames": n} over the test split of ``dataset``."""
-    manifest = json.loads((dataset / "manifest.json").read_text(encoding="utf-8"))
+    folders = DatasetFolder(dataset).sequences("test")
     bands: dict[str, list[np.ndarray]] = {"moving": [], "static": []}
     frames = 0
-    for name in manifest["splits"]["test"]:
-        seq = SequenceFolder(dataset / name)
+    for folder in folders:
+        seq = SequenceFolder(folder)
         limit = ground_distance(seq.camera, plane_height_m=-margin_m, dtype=torch.float64).numpy()
         for i in seq.frames:
             distance, moving = seq.distance(i), seq.dynamic(i)
@@ -68,7 +68,7 @@ def measure(dataset: Path, margin_m: float, max_distance: float = 40.0) -> dict[
             bands["static"].append(bound_ratios(limit, distance, ~moving, max_distance))
             frames += 1
     out: dict[str, Any] = {k: summarise(np.concatenate(v)) for k, v in bands.items()}
-    out.update(scenes=len(manifest["splits"]["test"]), frames=frames)
+    out.update(scenes=len(folders), frames=frames)
     return out
 
 
