@@ -18,13 +18,16 @@ Timed in the same run, so that their ratios mean something on a shared box:
 
 The roofline: the step's floating-point operations are counted
 (torch.utils.flop_counter: convolutions forward and backward, matrix products) and
-divided by the float32 ``torch.mm`` speed of this machine measured in the same run
-(``gemm_peak``: the fastest of the samples taken at the start, between the cases and at the
-end, all kept in ``gemm_samples``; on a shared VM the product's speed moved between 56 and 88
-GFLOP/s within minutes, and a single sample taken in a slow minute would inflate every
-fraction). That is a lower bound on the step's time for any float32
-implementation of the same network on this CPU, so ``ceiling_samples_per_s`` (and
+divided by this machine's matrix-product speed in the dtype the case ran in, measured in
+the same run (``gemm_peak``, by dtype: the faster of MKL's ``torch.mm`` and oneDNN's 3x3
+convolution, common.gemm_peak; the fastest of the samples taken at the start, between the
+cases and at the end, all kept in ``gemm_samples``: on a shared VM the product's speed moved
+between 56 and 88 GFLOP/s within minutes, and a single sample taken in a slow minute would
+inflate every fraction). That is a lower bound on the step's time for any implementation of
+the same network in that dtype on this CPU, so ``ceiling_samples_per_s`` (and
 ``ceiling_speedup`` against the old code) say how far a speed-up can go here at all.
+``--fast-precision float32`` times the fast path (the C++ kernels) in float32 on a CPU where
+``auto`` would choose bfloat16, for figures comparable with an AVX2 CPU's.
 
 On a GPU (``--device cuda``) every timed call ends with a CUDA synchronisation, the
 "fast" path is CUDA autocast (bfloat16 where supported, float16 otherwise) and the C++
@@ -32,7 +35,8 @@ kernel plays no part (it is the CPU's); the roofline is then a reference, not a 
 (common.gemm_peak).
 
 Run: .venv/bin/python -m benchmarks.bench_train [--repeats 3] [--batch 2] [--threads 1]
-     [--paper-size] [--against REV] [--rounds 3] [--device cpu|cuda] [--out PATH]
+     [--paper-size] [--against REV] [--rounds 3] [--device cpu|cuda]
+     [--fast-precision auto|float32|bfloat16] [--out PATH]
 Writes benchmarks/results/train_speed.json atomically:
 {"commit", "machine", "gemm_peak", "results": {...}, "against": {...}}.
 """
@@ -48,7 +52,7 @@ import subprocess
 import sys
 import tempfile
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any, Callable, Iterator, Mapping
 
 import torch
 
@@ -76,23 +80,28 @@ def _roofline(timing: dict[str, Any], gflop: float, peak: float, per_call: int, 
     timing[f"ceiling_{unit}_per_s"] = per_call / timing["roofline_s"]
 
 
-def apply_peak(results: dict[str, Any], against: dict[str, Any] | None, peak: float, batch: int) -> None:
+def apply_peak(results: dict[str, Any], against: dict[str, Any] | None, peaks: Mapping[str, float],
+               batch: int) -> None:  # fmt: skip
     """Every roofline figure of ``results`` (training and inference cases) and of ``against``
-    recomputed, in place, for the GEMM speed ``peak`` (GFLOP/s)."""
+    recomputed, in place, for the matrix-product speeds ``peaks`` (GFLOP/s by dtype name): each
+    case against the speed of the dtype it ran in (its ``precision``; float32 where unnamed),
+    as a bfloat16 step measured against the float32 ceiling would read faster than possible."""
     for key, r in results.items():
         if isinstance(r, dict) and "gflop" in r:
             per_call, unit = (batch, "samples") if key.startswith("train_") else (1, "frames")
-            _roofline(r, r["gflop"], peak, per_call, unit)
+            _roofline(r, r["gflop"], peaks[r.get("precision", "float32")], per_call, unit)
     for key, a in (against or {}).items():
         if isinstance(a, dict) and "gflop_now" in a:
-            a["roofline_s"] = a["gflop_now"] / peak
+            a["roofline_s"] = a["gflop_now"] / peaks[a.get("precision", "float32")]
             a["ceiling_speedup"] = a["before"]["median_s"] / a["roofline_s"]
 
 
 def bench_train_step(width: int, height: int, batch: int, deformable: bool, repeats: int,
-                     fast: bool = True, peak: float | None = None, device: str = "cpu") -> dict[str, Any]:  # fmt: skip
-    """Median train_step of the paper preset; with ``peak`` (GFLOP/s) also its roofline."""
-    precision = "auto" if fast else "float32"
+                     fast: bool = True, peak: float | None = None, device: str = "cpu",
+                     fast_precision: str = "auto") -> dict[str, Any]:  # fmt: skip
+    """Median train_step of the paper preset; with ``peak`` (GFLOP/s) also its roofline. The
+    fast path runs in ``fast_precision`` (a ``train.precision`` value), the baseline in float32."""
+    precision = fast_precision if fast else "float32"
     trainer, b = make_trainer(width, height, batch, deformable, [f"train.precision={precision}"], device)
     step = synced(lambda: trainer.train_step(b), device)
     with _path(fast):
@@ -109,8 +118,9 @@ def bench_train_step(width: int, height: int, batch: int, deformable: bool, repe
 
 @torch.no_grad()
 def bench_inference(width: int, height: int, deformable: bool, repeats: int, fast: bool = True,
-                    peak: float | None = None, device: str = "cpu") -> dict[str, Any]:  # fmt: skip
-    """Median DistanceNet forward (the paper preset's network) on one image."""
+                    peak: float | None = None, device: str = "cpu", fast_precision: str = "auto") -> dict[str, Any]:  # fmt: skip
+    """Median DistanceNet forward (the paper preset's network) on one image; the fast path in
+    ``fast_precision``, the baseline in float32."""
     from fdn.checkpoint import build_networks
     from fdn.config import load_config
 
@@ -121,7 +131,7 @@ def bench_inference(width: int, height: int, deformable: bool, repeats: int, fas
     perturb_offsets(net)
     net.to(device)
     image = torch.rand(1, 3, height, width, generator=torch.Generator().manual_seed(0)).to(device)
-    precision = "auto" if fast else "float32"
+    precision = fast_precision if fast else "float32"
 
     def forward() -> None:
         with autocast(device, precision):
@@ -229,12 +239,14 @@ def run_step_timer(tree: Path, what: str, width: int, height: int, batch: int, d
 
 
 def bench_against(rev: str, cases: list[dict[str, Any]], rounds: int, steps: int, threads: int,
-                  peak: float, gflop: dict[str, float], device: str = "cpu") -> dict[str, Any]:  # fmt: skip
+                  peak: float, gflop: dict[str, float], device: str = "cpu",
+                  precision: str = "float32") -> dict[str, Any]:  # fmt: skip
     """Today's tree against REV's, alternated over ``rounds`` rounds of ``steps`` timed calls each.
 
     ``cases``: [{"key", "what", "width", "height", "batch", "deformable"}]; today's tree
-    runs with ``train.precision=auto`` (its default), the old one with its defaults.
-    Returns {"commit": sha, key: {"before", "now", "speedup", "ceiling_speedup"}}.
+    runs with ``train.precision=auto`` (its default, which resolves to ``precision`` here;
+    ``peak`` is that dtype's matrix-product speed), the old one with its defaults.
+    Returns {"commit": sha, key: {"before", "now", "speedup", "ceiling_speedup", "precision"}}.
     """
     out: dict[str, Any] = {}
     with exported_tree(rev) as (old_tree, sha):
@@ -257,7 +269,7 @@ def bench_against(rev: str, cases: list[dict[str, Any]], rounds: int, steps: int
             roofline_s = gflop[key] / peak
             out[key] = {"before": before, "now": now, "speedup": before["median_s"] / now["median_s"],
                         "speedup_cpu": before["median_cpu_s"] / now["median_cpu_s"],
-                        "gflop_now": gflop[key], "roofline_s": roofline_s,
+                        "gflop_now": gflop[key], "roofline_s": roofline_s, "precision": precision,
                         "ceiling_speedup": before["median_s"] / roofline_s}  # fmt: skip
     return out
 
@@ -272,22 +284,36 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--against", metavar="REV", help="also time the code of commit REV, alternated with today's")
     parser.add_argument("--rounds", type=int, default=3, help="alternated rounds of --against (2 timed calls each)")
     parser.add_argument("--device", default="cpu", choices=("cpu", "cuda"), help="where the networks run")
+    parser.add_argument("--fast-precision", default="auto", choices=("auto", "float32", "bfloat16"),
+                        help="train.precision of the fast path (default auto: bfloat16 where the CPU runs it "
+                             "natively); float32 times the C++ kernels alone, as on an AVX2 CPU")
     parser.add_argument("--out", type=Path, default=OUT, help="output JSON path")
     args = parser.parse_args(argv)
     if args.repeats < 1 or args.rounds < 1:
         parser.error("--repeats and --rounds must be >= 1")
+    if args.against and args.fast_precision != "auto":
+        parser.error("--against times both trees at their default precision (auto): leave --fast-precision out")
     if args.device == "cuda" and not torch.cuda.is_available():
         parser.error("--device cuda: CUDA is not available on this machine")
     if args.threads:
         torch.set_num_threads(args.threads)
     samples: list[dict[str, Any]] = []
+    # the baseline cases run in float32, the fast ones in what train.precision=auto resolves to here
+    fast_dtype = str(resolve_precision(args.fast_precision, args.device)).replace("torch.", "")
+    dtypes = ["float32"] + ([fast_dtype] if fast_dtype != "float32" else [])
 
-    def sample_peak(when: str) -> dict[str, Any]:
-        """Another GEMM sample; returns the fastest so far (the roofline's denominator)."""
-        samples.append({**gemm_peak(device=args.device), "when": when})
-        print(f"float32 torch.mm ({when}): {samples[-1]['gflop_per_s']:.1f} GFLOP/s with "
-              f"{samples[-1]['threads']} thread(s)", flush=True)  # fmt: skip
-        return max(samples, key=lambda p: p["gflop_per_s"])
+    def sample_peak(when: str) -> dict[str, dict[str, Any]]:
+        """Another matrix-product sample of each dtype; returns the fastest so far of each (the
+        rooflines' denominators), by dtype name."""
+        for dtype in dtypes:
+            samples.append({**gemm_peak(device=args.device, dtype=dtype), "when": when})
+            p = samples[-1]
+            print(f"{dtype} matrix products ({when}): torch.mm {p['mm_gflop_per_s']:.1f}, 3x3 convolution "
+                  f"{p['conv_gflop_per_s']:.1f} GFLOP/s with {p['threads']} thread(s)", flush=True)  # fmt: skip
+        return {d: max((p for p in samples if p["dtype"] == d), key=lambda p: p["gflop_per_s"]) for d in dtypes}
+
+    def speed(peaks: dict[str, dict[str, Any]], fast: bool) -> float:
+        return peaks[fast_dtype if fast else "float32"]["gflop_per_s"]
 
     peak = sample_peak("start")
     info = {"commit": commit(), "machine": machine(), "device": args.device, "batch": args.batch,
@@ -300,7 +326,8 @@ def main(argv: list[str] | None = None) -> int:
             for fast in (False, True):
                 key = f"train_{width}x{height}_{kind}_{'fast' if fast else 'baseline'}"
                 results[key] = bench_train_step(width, height, args.batch, deformable, args.repeats, fast,
-                                                peak=peak["gflop_per_s"], device=args.device)  # fmt: skip
+                                                peak=speed(peak, fast), device=args.device,
+                                                fast_precision=args.fast_precision)  # fmt: skip
                 r = results[key]
                 print(f"{key}: {r['samples_per_s']:.3f} samples/s (median {r['median_s']:.2f} s/step; "
                       f"{r['gflop']:.1f} GFLOP, roofline {r['roofline_s']:.2f} s)", flush=True)  # fmt: skip
@@ -321,8 +348,8 @@ def main(argv: list[str] | None = None) -> int:
         kind = "deformable" if deformable else "plain"
         for fast in (False, True):
             key = f"inference_512x256_{kind}_{'fast' if fast else 'baseline'}"
-            results[key] = bench_inference(512, 256, deformable, args.repeats, fast, peak=peak["gflop_per_s"],
-                                           device=args.device)  # fmt: skip
+            results[key] = bench_inference(512, 256, deformable, args.repeats, fast, peak=speed(peak, fast),
+                                           device=args.device, fast_precision=args.fast_precision)  # fmt: skip
             r = results[key]
             print(f"{key}: {r['frames_per_s']:.2f} frames/s ({r['gflop']:.1f} GFLOP, ceiling "
                   f"{r['ceiling_frames_per_s']:.1f} frames/s)", flush=True)  # fmt: skip
@@ -337,16 +364,18 @@ def main(argv: list[str] | None = None) -> int:
                    "height": 256, "batch": 1, "deformable": d} for d in (False, True)]  # fmt: skip
         gflop = {c["key"]: results[f"{c['key']}_fast"]["gflop"] for c in cases}
         payload["against"] = bench_against(args.against, cases, args.rounds, 2, torch.get_num_threads(),
-                                           peak["gflop_per_s"], gflop, args.device)  # fmt: skip
+                                           speed(peak, True), gflop, args.device, fast_dtype)  # fmt: skip
         peak = sample_peak("end")
-    apply_peak(results, payload.get("against"), peak["gflop_per_s"], args.batch)
+    apply_peak(results, payload.get("against"), {d: p["gflop_per_s"] for d, p in peak.items()}, args.batch)
     payload["gemm_peak"], payload["gemm_samples"] = peak, samples
-    print(f"roofline at the fastest torch.mm of the run: {peak['gflop_per_s']:.1f} GFLOP/s ({peak['when']})")
+    for dtype, p in peak.items():
+        print(f"{dtype} roofline at the run's fastest matrix product: {p['gflop_per_s']:.1f} GFLOP/s ({p['when']}; "
+              f"torch.mm {p['mm_gflop_per_s']:.1f}, 3x3 convolution {p['conv_gflop_per_s']:.1f})")
     if args.against:
         for c in cases:
             a = payload["against"][c["key"]]
             print(f"{c['key']}: {a['speedup']:.2f}x the code of {payload['against']['commit'][:7]} "
-                  f"(at most {a['ceiling_speedup']:.2f}x for any float32 implementation here)", flush=True)
+                  f"(at most {a['ceiling_speedup']:.2f}x for any {a['precision']} implementation here)", flush=True)
     path = write_json(args.out, payload)
     print(f"wrote {path}")
     return 0

@@ -26,7 +26,7 @@ from typing import Any, Callable, Sequence
 
 from fdn import atomic
 
-__all__ = ["ROOT", "RESULTS", "commit", "machine", "write_json", "time_repeats", "time_alternating",
+__all__ = ["ROOT", "RESULTS", "commit", "machine", "cpu_isa", "ISA_FLAGS", "write_json", "time_repeats", "time_alternating",
            "timing_record", "count_flops", "gemm_peak", "t_interval"]
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -89,20 +89,44 @@ def write_json(path: str | os.PathLike[str], payload: dict[str, Any], made_at: s
     return path
 
 
+#: The CPU flags that decide this project's speed and numerics (vector width, native bfloat16, AMX).
+ISA_FLAGS: tuple[str, ...] = ("avx2", "fma", "avx512f", "avx512_bf16", "avx512_vnni", "amx_tile", "amx_bf16")
+
+
+def cpu_isa(cpuinfo: str) -> list[str]:
+    """The :data:`ISA_FLAGS` present in the first ``flags`` line of a /proc/cpuinfo text, in that order.
+
+    The model name alone does not tell two machines apart: "AMD EPYC" has named both an
+    AVX2-only CPU and one with AVX-512 and bfloat16 on this project's machines, and the
+    second runs oneDNN's float32 convolutions 2.2x faster and `train.precision = "auto"`
+    in bfloat16 (fdn.nn.precision), so every record names its instruction set.
+    """
+    for line in cpuinfo.splitlines():
+        if line.startswith("flags"):
+            flags = set(line.split(":", 1)[1].split())
+            return [f for f in ISA_FLAGS if f in flags]
+    return []
+
+
 def machine() -> dict[str, Any]:
-    """Platform, Python, CPU model and count, numpy / torch versions and threads, CUDA device, 1-min load."""
+    """Platform, Python, CPU model, instruction set and count, numpy / torch versions and threads, the
+    precision ``train.precision = "auto"`` resolves to here, CUDA device, 1-min load."""
     import numpy as np
     import torch
 
+    from fdn.nn.precision import resolve_precision
+
     cpu = platform.processor() or ""
+    cpuinfo = ""
     try:
         with open("/proc/cpuinfo", encoding="utf-8") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
+            cpuinfo = f.read()
     except OSError:
         pass
+    for line in cpuinfo.splitlines():
+        if line.startswith("model name"):
+            cpu = line.split(":", 1)[1].strip()
+            break
     info: dict[str, Any] = {
         "platform": platform.platform(),
         "python": platform.python_version(),
@@ -112,6 +136,9 @@ def machine() -> dict[str, Any]:
         "torch": torch.__version__,
         "torch_threads": torch.get_num_threads(),
         "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
+        "cpu_isa": cpu_isa(cpuinfo),
+        "torch_cpu_capability": torch.backends.cpu.get_cpu_capability(),
+        "auto_precision_cpu": str(resolve_precision("auto", "cpu")).replace("torch.", ""),
     }
     info["thp_mem_alloc"] = os.environ.get("THP_MEM_ALLOC_ENABLE")  # torch's huge pages (fdn/__init__.py)
     try:
@@ -220,37 +247,66 @@ def count_flops(fn: Callable[[], Any]) -> dict[str, Any]:
     return {"gflop": counter.get_total_flops() / 1e9, "by_op": dict(sorted(by_op.items(), key=lambda kv: -kv[1]))}
 
 
-def gemm_peak(threads: int | None = None, size: int = 2048, repeats: int = 5, device: str = "cpu") -> dict[str, Any]:
-    """The machine's float32 matrix-product speed: median GFLOP/s of a size^3 ``torch.mm``.
+def gemm_peak(threads: int | None = None, size: int = 2048, repeats: int = 5, device: str = "cpu",
+              dtype: str = "float32") -> dict[str, Any]:  # fmt: skip
+    """The machine's matrix-product speed in ``dtype``: the faster of two products, median GFLOP/s each.
 
-    The practical ceiling of any float32 network on this CPU with this many threads
-    (MKL's sgemm runs near the FMA units' peak): dividing a step's counted GFLOP by it
-    bounds the step from below, whatever the implementation. On ``device="cuda"``: the
-    GPU's, synchronised. There cuDNN's convolutions may use TF32 (torch's default for
-    cuDNN) while this float32 product does not (torch's default for matmul), so on a GPU
-    the figure is a reference, not a strict bound.
+    - ``mm``: a size^3 ``torch.mm`` (MKL's GEMM on CPU, cuBLAS on CUDA);
+    - ``conv``: a 3x3 convolution, 256 -> 256 channels over 2 x (size/32)^2 pixels (2 x 64 x 64
+      at the default size; oneDNN's direct kernel on CPU, cuDNN on CUDA): the network's own
+      operation at its best shape.
+
+    Dividing a step's counted GFLOP by the faster bounds the step from below for any
+    implementation in that dtype on this CPU with this many threads. Both are needed: MKL
+    picks its code path by CPU vendor and runs AVX2 code on an AMD CPU that has AVX-512,
+    where oneDNN's convolution uses AVX-512 (2.2x MKL's speed on such an EPYC), so ``mm``
+    alone would put the ceiling below what the network's convolutions already achieve.
+    On ``device="cuda"`` both are synchronised; cuDNN's convolutions may use TF32 (torch's
+    default for cuDNN) while the float32 ``mm`` does not (torch's default for matmul), so
+    on a GPU the figure is a reference, not a strict bound.
+
+    Returns {"gflop_per_s" (the faster), "mm_gflop_per_s", "conv_gflop_per_s", "dtype",
+    "size", "threads", "device", "median_s" (of the faster)}.
     """
     import torch
+    import torch.nn.functional as F
 
+    torch_dtype = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}.get(dtype)
+    if torch_dtype is None:
+        raise ValueError(f"gemm_peak: dtype must be float32, bfloat16 or float16, got {dtype!r}")
     previous = torch.get_num_threads()
     if threads:
         torch.set_num_threads(threads)
     try:
         g = torch.Generator().manual_seed(0)
-        a, b = torch.randn(size, size, generator=g).to(device), torch.randn(size, size, generator=g).to(device)
+
+        def make(*shape: int) -> Any:
+            return torch.randn(*shape, generator=g).to(device=device, dtype=torch_dtype)
+
+        a, b = make(size, size), make(size, size)
+        side = max(size // 32, 4)
+        x, w = make(2, 256, side, side), make(256, 256, 3, 3)
         cuda = torch.device(device).type == "cuda"
 
-        def product() -> None:
-            torch.mm(a, b)
-            if cuda:
-                torch.cuda.synchronize(device)
+        def synced(fn: Callable[[], Any]) -> Callable[[], None]:
+            def run() -> None:
+                fn()
+                if cuda:
+                    torch.cuda.synchronize(device)
 
-        timing = time_repeats(product, repeats, warmup=2)
+            return run
+
+        with torch.no_grad():
+            mm = time_repeats(synced(lambda: torch.mm(a, b)), repeats, warmup=2)
+            conv = time_repeats(synced(lambda: F.conv2d(x, w, padding=1)), repeats, warmup=2)
         used = torch.get_num_threads()
     finally:
         torch.set_num_threads(previous)
-    return {"gflop_per_s": 2 * size**3 / timing["median_s"] / 1e9, "size": size, "threads": used,
-            "device": device, "median_s": timing["median_s"]}  # fmt: skip
+    mm_speed = 2 * size**3 / mm["median_s"] / 1e9
+    conv_speed = 2 * x.shape[0] * 256 * 256 * 9 * side * side / conv["median_s"] / 1e9
+    faster = mm if mm_speed >= conv_speed else conv
+    return {"gflop_per_s": max(mm_speed, conv_speed), "mm_gflop_per_s": mm_speed, "conv_gflop_per_s": conv_speed,
+            "dtype": dtype, "size": size, "threads": used, "device": device, "median_s": faster["median_s"]}
 
 
 def t_interval(values: Sequence[float], level: float = 0.95) -> tuple[float, float]:

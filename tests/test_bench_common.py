@@ -73,3 +73,26 @@ def test_nothing_in_fdn_synth_or_the_cli_imports_the_benchmarks():
                 continue
             offenders += [f"{path.relative_to(common.ROOT)}: {n}" for n in names if n.split(".")[0] == "benchmarks"]
     assert offenders == []
+
+
+def test_cpu_isa_names_the_instruction_sets_that_decide_speed_and_precision():
+    """Two CPUs that both call themselves "AMD EPYC" are told apart by their flags; the model name line
+    and a second processor's flags are not read."""
+    zen5 = ("model name\t: AMD EPYC\nflags\t\t: fpu sse2 avx fma avx2 avx512f avx512bw avx512_bf16 avx512_vnni\n"
+            "flags\t\t: amx_tile\n")
+    assert common.cpu_isa(zen5) == ["avx2", "fma", "avx512f", "avx512_bf16", "avx512_vnni"]
+    assert common.cpu_isa("model name\t: AMD EPYC\nflags\t\t: fpu fma avx2\n") == ["avx2", "fma"]
+    assert common.cpu_isa("flags : avx2 amx_bf16 amx_tile avx512f") == ["avx2", "avx512f", "amx_tile", "amx_bf16"]
+    assert common.cpu_isa("model name : avx2 in the name\n") == []
+
+
+def test_machine_records_the_instruction_set_and_the_auto_precision():
+    import torch
+
+    from fdn.nn.precision import cpu_has_bf16
+
+    info = common.machine()
+    assert set(info["cpu_isa"]) <= set(common.ISA_FLAGS)
+    assert info["torch_cpu_capability"] == torch.backends.cpu.get_cpu_capability()
+    assert info["auto_precision_cpu"] == ("bfloat16" if cpu_has_bf16() else "float32")
+    assert ("avx512_bf16" in info["cpu_isa"] or "amx_bf16" in info["cpu_isa"]) == cpu_has_bf16()

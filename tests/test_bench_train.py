@@ -24,31 +24,44 @@ def test_count_flops_matches_closed_forms():
     assert mm["gflop"] * 1e9 == pytest.approx(2 * 30 * 40 * 50) and set(mm["by_op"]) == {"mm"}
 
 
-def test_gemm_peak_is_a_positive_speed_and_restores_threads():
+def test_gemm_peak_is_the_faster_product_and_restores_threads():
     before = torch.get_num_threads()
     peak = common.gemm_peak(threads=1, size=256, repeats=2)
-    assert peak["threads"] == 1 and peak["gflop_per_s"] > 0 and math.isfinite(peak["gflop_per_s"])
-    assert peak["gflop_per_s"] == pytest.approx(2 * 256**3 / peak["median_s"] / 1e9)
+    assert peak["threads"] == 1 and peak["dtype"] == "float32" and math.isfinite(peak["gflop_per_s"])
+    assert peak["mm_gflop_per_s"] > 0 and peak["conv_gflop_per_s"] > 0
+    assert peak["gflop_per_s"] == max(peak["mm_gflop_per_s"], peak["conv_gflop_per_s"])
+    # the median time is the faster product's: its counted work over it is the speed
+    mm_work, conv_work = 2 * 256**3, 2 * 2 * 256 * 256 * 9 * 8 * 8  # 3x3, 256 -> 256 channels, 2 x 8 x 8 pixels
+    work = mm_work if peak["mm_gflop_per_s"] >= peak["conv_gflop_per_s"] else conv_work
+    assert peak["gflop_per_s"] == pytest.approx(work / peak["median_s"] / 1e9)
     assert torch.get_num_threads() == before
+    assert common.gemm_peak(threads=1, size=128, repeats=1, dtype="bfloat16")["dtype"] == "bfloat16"
+    with pytest.raises(ValueError, match="dtype must be float32, bfloat16 or float16, got 'int8'"):
+        common.gemm_peak(size=128, dtype="int8")
 
 
 def test_apply_peak_recomputes_every_roofline_for_the_fastest_gemm():
     """The roofline figures of training, inference and --against cases, recomputed for a new
-    GEMM speed: each is the counted work over that speed (a case timed with a slow sample's
-    roofline would otherwise read closer to it than it is)."""
-    results = {"train_256x128_plain_fast": {"median_s": 2.0, "gflop": 120.0},
+    matrix-product speed: each is the counted work over that speed (a case timed with a slow sample's
+    roofline would otherwise read closer to it than it is), in the dtype the case ran in."""
+    results = {"train_256x128_plain_fast": {"median_s": 2.0, "gflop": 120.0, "precision": "bfloat16"},
+               "train_256x128_plain_baseline": {"median_s": 3.0, "gflop": 120.0, "precision": "float32"},
                "inference_512x256_plain_fast": {"median_s": 0.5, "gflop": 20.0},
                "objective_share_128x64": {"share": 0.1}, "train_256x128_plain_speedup": 1.2}
     against = {"commit": "abc", "train_256x128_plain": {"before": {"median_s": 3.0}, "gflop_now": 120.0,
-                                                        "roofline_s": 9.0, "ceiling_speedup": 9.0}}
-    bench_train.apply_peak(results, against, 80.0, batch=2)
+                                                        "roofline_s": 9.0, "ceiling_speedup": 9.0,
+                                                        "precision": "bfloat16"}}
+    bench_train.apply_peak(results, against, {"float32": 80.0, "bfloat16": 240.0}, batch=2)
     train, infer = results["train_256x128_plain_fast"], results["inference_512x256_plain_fast"]
-    assert train["roofline_s"] == pytest.approx(1.5) and train["fraction_of_roofline"] == pytest.approx(0.75)
-    assert train["ceiling_samples_per_s"] == pytest.approx(2 / 1.5)  # batch 2
+    assert train["roofline_s"] == pytest.approx(0.5) and train["fraction_of_roofline"] == pytest.approx(0.25)
+    assert train["ceiling_samples_per_s"] == pytest.approx(2 / 0.5)  # batch 2
+    base = results["train_256x128_plain_baseline"]
+    assert base["roofline_s"] == pytest.approx(1.5) and base["fraction_of_roofline"] == pytest.approx(0.5)
+    # a case that names no precision ran in float32 (records from before the field)
     assert infer["roofline_s"] == pytest.approx(0.25) and infer["ceiling_frames_per_s"] == pytest.approx(4.0)
     assert results["objective_share_128x64"] == {"share": 0.1}
-    assert against["train_256x128_plain"]["roofline_s"] == pytest.approx(1.5)
-    assert against["train_256x128_plain"]["ceiling_speedup"] == pytest.approx(2.0)
+    assert against["train_256x128_plain"]["roofline_s"] == pytest.approx(0.5)
+    assert against["train_256x128_plain"]["ceiling_speedup"] == pytest.approx(6.0)
 
 
 @pytest.mark.slow
