@@ -11,6 +11,9 @@ Timed in the same run, so that their ratios mean something on a shared box:
 - the objective alone (Eq. 13, forward and backward on the step's network outputs) against
   the whole plain step at 128x64 and 256x128, with the fused photometric kernel and with
   the torch chain (``objective_share_*``: its share of the step);
+- where ``auto`` resolves to a reduced precision (bfloat16 on a CPU with AVX512-BF16 or AMX),
+  the fast path in float32 and in that precision alternated in this process
+  (``precision_pair_*``: what the reduced precision buys here);
 - with ``--against REV``: today's tree and the tree of commit REV (exported with
   ``git archive``, its C++ kernels built if it has any), each in its own subprocess
   (benchmarks/step_timer.py), alternated round after round. ``--against 1b9a203`` is
@@ -146,6 +149,46 @@ def bench_inference(width: int, height: int, deformable: bool, repeats: int, fas
     timing["precision"] = str(resolve_precision(precision, device)).replace("torch.", "")
     timing["frames_per_s"] = 1.0 / timing["median_s"]
     return timing
+
+
+def bench_precision_pair(width: int, height: int, batch: int, deformable: bool, repeats: int, precision: str,
+                         device: str = "cpu") -> dict[str, Any]:  # fmt: skip
+    """The fast path's training step and inference in float32 and in ``precision`` (a dtype name),
+    alternated round after round in this process (``repeats`` rounds): what the reduced precision
+    buys on this machine, with the load of a shared box falling on both alike.
+
+    Returns {"train_<w>x<h>": {"float32": timing, precision: timing, "speedup"},
+    "inference_<2w>x<2h>": the same for DistanceNet on one image at twice the size}.
+    """
+    from fdn.checkpoint import build_networks
+    from fdn.config import load_config
+
+    out: dict[str, Any] = {}
+    steps = {}
+    for p in ("float32", precision):
+        trainer, b = make_trainer(width, height, batch, deformable, [f"train.precision={p}"], device)
+        steps[p] = synced(lambda trainer=trainer, b=b: trainer.train_step(b), device)
+    timed = time_alternating(steps, repeats)
+    out[f"train_{width}x{height}"] = {**timed, "speedup": timed["float32"]["median_s"] / timed[precision]["median_s"]}
+    cfg = load_config("paper", [f"data.width={2 * width}", f"data.height={2 * height}",
+                                f"model.deformable={str(deformable).lower()}"])  # fmt: skip
+    net, _ = build_networks(cfg)
+    net.eval()
+    perturb_offsets(net)
+    net.to(device)
+    image = torch.rand(1, 3, 2 * height, 2 * width, generator=torch.Generator().manual_seed(0)).to(device)
+
+    def forward(p: str) -> Callable[[], None]:
+        def run() -> None:
+            with torch.no_grad(), autocast(device, p):
+                net(image)
+
+        return synced(run, device)
+
+    timed = time_alternating({p: forward(p) for p in ("float32", precision)}, repeats, warmup=2)
+    out[f"inference_{2 * width}x{2 * height}"] = {**timed,
+                                                  "speedup": timed["float32"]["median_s"] / timed[precision]["median_s"]}
+    return out
 
 
 def objective_inputs(trainer: Any, batch: dict[str, Any]) -> Callable[[], None]:
@@ -355,6 +398,14 @@ def main(argv: list[str] | None = None) -> int:
                   f"{r['ceiling_frames_per_s']:.1f} frames/s)", flush=True)  # fmt: skip
         results[f"inference_512x256_{kind}_speedup"] = (results[f"inference_512x256_{kind}_baseline"]["median_s"]
                                                         / results[f"inference_512x256_{kind}_fast"]["median_s"])
+    if fast_dtype != "float32":
+        for deformable in (False, True):
+            kind = "deformable" if deformable else "plain"
+            pair = bench_precision_pair(256, 128, args.batch, deformable, max(args.repeats, 5), fast_dtype, args.device)
+            for what, r in pair.items():
+                results[f"precision_pair_{what}_{kind}"] = r
+                print(f"precision_pair_{what}_{kind}: float32 {r['float32']['median_s']:.3f} s, {fast_dtype} "
+                      f"{r[fast_dtype]['median_s']:.3f} s ({r['speedup']:.2f}x, alternated)", flush=True)  # fmt: skip
     peak = sample_peak("after inference")
     payload: dict[str, Any] = {**info, "results": results}
     if args.against:

@@ -182,3 +182,15 @@ def test_synced_is_the_call_itself_on_cpu_and_cuda_is_refused_without_a_gpu():
         with pytest.raises(SystemExit) as exit_info:
             bench_train.main(["--device", "cuda"])
         assert exit_info.value.code == 2  # argparse's usage error, before any work
+
+
+@pytest.mark.slow
+def test_precision_pair_times_both_precisions_alternated():
+    """float32 and bfloat16 of the same step and network, each timed once per round (the ratio a user of
+    an AVX512-BF16 or AMX CPU gets from train.precision=auto), the speed-up their medians' ratio."""
+    pair = bench_train.bench_precision_pair(64, 32, 1, False, 2, "bfloat16")
+    assert set(pair) == {"train_64x32", "inference_128x64"}
+    for r in pair.values():
+        for p in ("float32", "bfloat16"):
+            assert r[p]["repeats"] == 2 and len(r[p]["times"]) == 2 and r[p]["median_s"] > 0
+        assert r["speedup"] == pytest.approx(r["float32"]["median_s"] / r["bfloat16"]["median_s"])
