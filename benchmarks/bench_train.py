@@ -119,11 +119,10 @@ def bench_train_step(width: int, height: int, batch: int, deformable: bool, repe
     return timing
 
 
-@torch.no_grad()
-def bench_inference(width: int, height: int, deformable: bool, repeats: int, fast: bool = True,
-                    peak: float | None = None, device: str = "cpu", fast_precision: str = "auto") -> dict[str, Any]:  # fmt: skip
-    """Median DistanceNet forward (the paper preset's network) on one image; the fast path in
-    ``fast_precision``, the baseline in float32."""
+def inference_call(width: int, height: int, deformable: bool, precision: str,
+                   device: str = "cpu") -> Callable[[], None]:  # fmt: skip
+    """One DistanceNet forward (the paper preset's network, deformable offsets of about a pixel) on one
+    image under ``precision`` (a ``train.precision`` value), synchronised on a GPU."""
     from fdn.checkpoint import build_networks
     from fdn.config import load_config
 
@@ -134,14 +133,21 @@ def bench_inference(width: int, height: int, deformable: bool, repeats: int, fas
     perturb_offsets(net)
     net.to(device)
     image = torch.rand(1, 3, height, width, generator=torch.Generator().manual_seed(0)).to(device)
-    precision = fast_precision if fast else "float32"
 
     def forward() -> None:
-        with autocast(device, precision):
+        with torch.no_grad(), autocast(device, precision):
             net(image)
 
-    run = synced(forward, device)
+    return synced(forward, device)
 
+
+def bench_inference(width: int, height: int, deformable: bool, repeats: int, fast: bool = True,
+                    peak: float | None = None, device: str = "cpu",
+                    fast_precision: str = "auto") -> dict[str, Any]:  # fmt: skip
+    """Median DistanceNet forward (the paper preset's network) on one image; the fast path in
+    ``fast_precision``, the baseline in float32."""
+    precision = fast_precision if fast else "float32"
+    run = inference_call(width, height, deformable, precision, device)
     with _path(fast):
         timing = time_repeats(run, repeats)
         if peak:
@@ -160,34 +166,17 @@ def bench_precision_pair(width: int, height: int, batch: int, deformable: bool, 
     Returns {"train_<w>x<h>": {"float32": timing, precision: timing, "speedup"},
     "inference_<2w>x<2h>": the same for DistanceNet on one image at twice the size}.
     """
-    from fdn.checkpoint import build_networks
-    from fdn.config import load_config
-
     out: dict[str, Any] = {}
+    pairs = ("float32", precision)
     steps = {}
-    for p in ("float32", precision):
+    for p in pairs:
         trainer, b = make_trainer(width, height, batch, deformable, [f"train.precision={p}"], device)
         steps[p] = synced(lambda trainer=trainer, b=b: trainer.train_step(b), device)
-    timed = time_alternating(steps, repeats)
-    out[f"train_{width}x{height}"] = {**timed, "speedup": timed["float32"]["median_s"] / timed[precision]["median_s"]}
-    cfg = load_config("paper", [f"data.width={2 * width}", f"data.height={2 * height}",
-                                f"model.deformable={str(deformable).lower()}"])  # fmt: skip
-    net, _ = build_networks(cfg)
-    net.eval()
-    perturb_offsets(net)
-    net.to(device)
-    image = torch.rand(1, 3, 2 * height, 2 * width, generator=torch.Generator().manual_seed(0)).to(device)
-
-    def forward(p: str) -> Callable[[], None]:
-        def run() -> None:
-            with torch.no_grad(), autocast(device, p):
-                net(image)
-
-        return synced(run, device)
-
-    timed = time_alternating({p: forward(p) for p in ("float32", precision)}, repeats, warmup=2)
-    out[f"inference_{2 * width}x{2 * height}"] = {**timed,
-                                                  "speedup": timed["float32"]["median_s"] / timed[precision]["median_s"]}
+    forwards = {p: inference_call(2 * width, 2 * height, deformable, p, device) for p in pairs}
+    for what, fns, warmup in ((f"train_{width}x{height}", steps, 1),
+                              (f"inference_{2 * width}x{2 * height}", forwards, 2)):  # fmt: skip
+        timed = time_alternating(fns, repeats, warmup=warmup)
+        out[what] = {**timed, "speedup": timed["float32"]["median_s"] / timed[precision]["median_s"]}
     return out
 
 
