@@ -101,11 +101,10 @@ def cpu_isa(cpuinfo: str) -> list[str]:
     second runs oneDNN's float32 convolutions 2.2x faster and `train.precision = "auto"`
     in bfloat16 (fdn.nn.precision), so every record names its instruction set.
     """
-    for line in cpuinfo.splitlines():
-        if line.startswith("flags"):
-            flags = set(line.split(":", 1)[1].split())
-            return [f for f in ISA_FLAGS if f in flags]
-    return []
+    from fdn.nn.precision import cpu_flags
+
+    flags = cpu_flags(cpuinfo)
+    return [f for f in ISA_FLAGS if f in flags]
 
 
 def machine() -> dict[str, Any]:

@@ -27,7 +27,7 @@ from typing import Any, Literal
 import torch
 from torch import Tensor
 
-__all__ = ["PRECISIONS", "cpu_has_bf16", "resolve_precision", "autocast", "to_float32"]
+__all__ = ["PRECISIONS", "cpu_flags", "cpu_has_bf16", "resolve_precision", "autocast", "to_float32"]
 
 _WHERE = "fdn/nn/precision.py"
 
@@ -35,18 +35,26 @@ Precision = Literal["auto", "float32", "bfloat16", "float16"]
 PRECISIONS: tuple[str, ...] = ("auto", "float32", "bfloat16", "float16")
 
 
+def cpu_flags(cpuinfo: str | None = None) -> frozenset[str]:
+    """The flags of the first processor in a /proc/cpuinfo text (this machine's when None; empty where
+    there is none, e.g. not Linux)."""
+    if cpuinfo is None:
+        try:
+            with open("/proc/cpuinfo", encoding="utf-8") as f:
+                cpuinfo = f.read()
+        except OSError:
+            return frozenset()
+    for line in cpuinfo.splitlines():
+        if line.startswith("flags"):
+            return frozenset(line.split(":", 1)[1].split())
+    return frozenset()
+
+
 @functools.lru_cache(maxsize=1)
 def cpu_has_bf16() -> bool:
-    """True when the CPU executes bfloat16 natively (AMX-BF16 or AVX512-BF16 in /proc/cpuinfo flags)."""
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as f:
-            for line in f:
-                if line.startswith("flags"):
-                    flags = set(line.split(":", 1)[1].split())
-                    return bool(flags & {"amx_bf16", "avx512_bf16"})
-    except OSError:  # not Linux: assume no native bfloat16 (float32 is the safe default)
-        pass
-    return False
+    """True when the CPU executes bfloat16 natively (AMX-BF16 or AVX512-BF16 in /proc/cpuinfo flags);
+    False where they cannot be read (float32 is the safe default)."""
+    return bool(cpu_flags() & {"amx_bf16", "avx512_bf16"})
 
 
 def resolve_precision(precision: str, device: torch.device | str) -> torch.dtype:
