@@ -26,8 +26,8 @@ from typing import Any, Callable, Sequence
 
 from fdn import atomic
 
-__all__ = ["ROOT", "RESULTS", "commit", "machine", "cpu_isa", "ISA_FLAGS", "write_json", "time_repeats", "time_alternating",
-           "timing_record", "count_flops", "gemm_peak", "t_interval"]
+__all__ = ["ROOT", "RESULTS", "commit", "machine", "cpu_isa", "ISA_FLAGS", "write_json", "time_repeats",
+           "time_alternating", "timing_record", "count_flops", "gemm_peak", "t_interval"]
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
@@ -270,6 +270,8 @@ def gemm_peak(threads: int | None = None, size: int = 2048, repeats: int = 5, de
     import torch
     import torch.nn.functional as F
 
+    from benchmarks.step_timer import synced  # the one CUDA-synchronised call of the benchmarks
+
     torch_dtype = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}.get(dtype)
     if torch_dtype is None:
         raise ValueError(f"gemm_peak: dtype must be float32, bfloat16 or float16, got {dtype!r}")
@@ -285,19 +287,9 @@ def gemm_peak(threads: int | None = None, size: int = 2048, repeats: int = 5, de
         a, b = make(size, size), make(size, size)
         side = max(size // 32, 4)
         x, w = make(2, 256, side, side), make(256, 256, 3, 3)
-        cuda = torch.device(device).type == "cuda"
-
-        def synced(fn: Callable[[], Any]) -> Callable[[], None]:
-            def run() -> None:
-                fn()
-                if cuda:
-                    torch.cuda.synchronize(device)
-
-            return run
-
         with torch.no_grad():
-            mm = time_repeats(synced(lambda: torch.mm(a, b)), repeats, warmup=2)
-            conv = time_repeats(synced(lambda: F.conv2d(x, w, padding=1)), repeats, warmup=2)
+            mm = time_repeats(synced(lambda: torch.mm(a, b), device), repeats, warmup=2)
+            conv = time_repeats(synced(lambda: F.conv2d(x, w, padding=1), device), repeats, warmup=2)
         used = torch.get_num_threads()
     finally:
         torch.set_num_threads(previous)
